@@ -1,0 +1,1 @@
+"""The ``advtok`` command line: a thin typer + rich layer over the library."""
