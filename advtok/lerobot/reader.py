@@ -1,0 +1,340 @@
+"""Read LeRobot v2.0 / v2.1 / v3.0 datasets with pyarrow, one data file at a time.
+
+Opening a dataset reads ``meta/info.json`` plus the footer and the
+``episode_index`` column of every data file, so every file's episodes and row
+count are known before any action is read. Actions are then read file by file;
+the whole dataset is never in memory.
+
+Where ``info.json`` disagrees with the data (counts, shapes, dtypes, missing
+columns) the reader warns and the data wins.
+
+>>> src = open_dataset("fixtures/tiny-lerobot")          # doctest: +SKIP
+>>> src.action_dim, src.total_frames                      # doctest: +SKIP
+(6, 600)
+>>> actions = read_actions(src, src.files[0])             # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from advtok.errors import DatasetError, require
+from advtok.lerobot.layouts import ADDED_COLUMNS, INFO_PATH, Layout, layout_for
+
+
+class DatasetWarning(UserWarning):
+    """The dataset's metadata disagrees with its data; the data was used."""
+
+
+def _pa():
+    return require("pyarrow", "lerobot", "Reading LeRobot datasets")
+
+
+def _pq():
+    _pa()
+    import pyarrow.parquet as pq
+
+    return pq
+
+
+@dataclass(frozen=True)
+class Episode:
+    """A contiguous run of rows of one episode inside one data file."""
+
+    index: int  # episode_index (from the column, or from the file name)
+    start: int  # first row, within the file
+    stop: int  # one past the last row, within the file
+
+    @property
+    def length(self) -> int:
+        return self.stop - self.start
+
+
+@dataclass(frozen=True)
+class DataFile:
+    """One parquet data file of a dataset."""
+
+    path: Path
+    rel: str  # path relative to the dataset root, with forward slashes
+    rows: int
+    episodes: tuple[Episode, ...]
+
+
+@dataclass
+class LeRobotSource:
+    """An opened dataset: metadata, data files and what was noticed while reading."""
+
+    root: Path
+    info: dict
+    layout: Layout
+    fps: float | None
+    action_key: str
+    action_dim: int
+    action_arrow_type: str
+    files: list[DataFile]
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def total_frames(self) -> int:
+        return sum(f.rows for f in self.files)
+
+    @property
+    def total_episodes(self) -> int:
+        return sum(len(f.episodes) for f in self.files)
+
+    @property
+    def version(self) -> str:
+        return self.layout.version
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+        warnings.warn(message, DatasetWarning, stacklevel=3)
+
+
+def _load_info(root: Path) -> dict:
+    info_path = root / INFO_PATH
+    if not root.is_dir():
+        raise DatasetError(
+            f"{root}: no such folder; expected a LeRobot dataset folder holding meta/info.json "
+            "and data/. Check the DATASET path."
+        )
+    if not info_path.is_file():
+        raise DatasetError(
+            f"{info_path}: not found; a LeRobot dataset keeps its metadata there. "
+            "Point DATASET at the folder that holds meta/ and data/."
+        )
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{info_path}: not readable JSON ({exc}); restore the file from the original dataset.") from None
+    if not isinstance(info, dict):
+        raise DatasetError(f"{info_path}: expected a JSON object, got {type(info).__name__}; restore the file.")
+    return info
+
+
+def _parquet_file(path: Path):
+    pq = _pq()
+    try:
+        return pq.ParquetFile(path)
+    except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for damaged files
+        raise DatasetError(
+            f"{path}: not a readable parquet file ({_short(exc)}); re-download or restore this file "
+            "from the original dataset."
+        ) from None
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0][:200] if text else type(exc).__name__
+
+
+def _is_float_list(arrow_type) -> bool:
+    pa = _pa()
+    t = pa.types
+    if not (t.is_fixed_size_list(arrow_type) or t.is_list(arrow_type) or t.is_large_list(arrow_type)):
+        return False
+    return t.is_floating(arrow_type.value_type)
+
+
+def _episode_runs(ids: np.ndarray, path: Path) -> list[tuple[int, int, int]]:
+    if len(ids) == 0:
+        return []
+    cut = np.flatnonzero(ids[1:] != ids[:-1]) + 1
+    starts = np.concatenate([[0], cut])
+    stops = np.concatenate([cut, [len(ids)]])
+    runs = [(int(ids[s]), int(s), int(e)) for s, e in zip(starts, stops)]
+    seen: set[int] = set()
+    for ep, _, _ in runs:
+        if ep in seen:
+            raise DatasetError(
+                f"{path}: episode_index {ep} appears in more than one separate run of rows; "
+                "expected each episode's frames to be contiguous. Sort the file by episode_index, frame_index."
+            )
+        seen.add(ep)
+    return runs
+
+
+_EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
+
+
+def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSource:
+    """Open a LeRobot dataset folder and index its data files and episodes.
+
+    Raises ``DatasetError`` (naming the file and what to do) for a missing
+    ``meta/info.json``, an unknown version, a corrupt data file or an unknown
+    action key.
+    """
+    pa = _pa()
+    root = Path(root).expanduser().resolve()
+    info = _load_info(root)
+    layout = layout_for(info.get("codebase_version"), where=str(root / INFO_PATH))
+    paths = sorted(p for p in (root / "data").rglob("*.parquet") if p.is_file()) if (root / "data").is_dir() else []
+    if not paths:
+        raise DatasetError(
+            f"{root / 'data'}: no parquet data files found; expected {layout.data_glob}. "
+            "Check that the dataset was copied completely."
+        )
+    fps = info.get("fps")
+    fps = float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
+
+    src = LeRobotSource(
+        root=root, info=info, layout=layout, fps=fps, action_key=action_key,
+        action_dim=0, action_arrow_type="", files=[],
+    )
+    if fps is None:
+        src.warn(f"{root / INFO_PATH}: no usable fps ({info.get('fps')!r}); --horizon-seconds will not work.")
+
+    arrow_type = None
+    files: list[DataFile] = []
+    seen_episodes: dict[int, str] = {}
+    for number, path in enumerate(paths):
+        rel = path.relative_to(root).as_posix()
+        pf = _parquet_file(path)
+        schema = pf.schema_arrow
+        if action_key not in schema.names:
+            candidates = [f.name for f in schema if _is_float_list(f.type)]
+            hint = f"; float-list columns there: {candidates}" if candidates else ""
+            raise DatasetError(
+                f"{path}: no action column {action_key!r}{hint}. Pass --action-key with the right column name."
+            )
+        present = [c for c in ADDED_COLUMNS if c in schema.names]
+        if present:
+            raise DatasetError(
+                f"{path}: already has advtok token columns {present}; encode the original dataset instead "
+                "of an encoded copy."
+            )
+        ftype = schema.field(action_key).type
+        if not _is_float_list(ftype):
+            raise DatasetError(
+                f"{path}: column {action_key!r} has type {ftype}; expected a list of floats "
+                "(fixed_size_list<float>[D], list<float> or list<double>). Pass --action-key with the action column."
+            )
+        if arrow_type is None:
+            arrow_type = ftype
+        elif not ftype.equals(arrow_type):
+            src.warn(f"{path}: column {action_key!r} is {ftype} here but {arrow_type} in the first file; reading both.")
+        rows = pf.metadata.num_rows
+        if "episode_index" in schema.names:
+            try:
+                ids = pf.read(columns=["episode_index"]).column(0).to_numpy()
+            except Exception as exc:
+                raise DatasetError(f"{path}: episode_index could not be read ({_short(exc)}); restore this file.") from None
+            runs = _episode_runs(np.asarray(ids), path)
+        else:
+            match = _EPISODE_IN_NAME.search(path.name)
+            ep = int(match.group(1)) if match else number
+            runs = [(ep, 0, rows)] if rows else []
+            if number == 0:
+                src.warn(f"{path}: no episode_index column; treating each data file as one episode.")
+        for ep, _, _ in runs:
+            if ep in seen_episodes:
+                raise DatasetError(
+                    f"{path}: episode {ep} also appears in {seen_episodes[ep]}; expected every episode to lie in "
+                    "one data file. Merge the episode's rows into one file."
+                )
+            seen_episodes[ep] = rel
+        files.append(DataFile(path=path, rel=rel, rows=rows, episodes=tuple(Episode(*r) for r in runs)))
+
+    src.files = files
+    src.action_arrow_type = str(arrow_type)
+    src.action_dim = _action_dim(src, arrow_type)
+    _compare_with_info(src)
+    return src
+
+
+def _action_dim(src: LeRobotSource, arrow_type) -> int:
+    pa = _pa()
+    if pa.types.is_fixed_size_list(arrow_type):
+        return int(arrow_type.list_size)
+    for f in src.files:
+        if f.rows:
+            col = _parquet_file(f.path).read_row_group(0, columns=[src.action_key]).column(0)
+            lengths = _pc().list_value_length(col.combine_chunks())
+            if len(lengths):
+                return int(lengths[0].as_py() or 0)
+    raise DatasetError(f"{src.root / 'data'}: every data file is empty; nothing to tokenize.")
+
+
+def _pc():
+    _pa()
+    import pyarrow.compute as pc
+
+    return pc
+
+
+def _compare_with_info(src: LeRobotSource) -> None:
+    info, where = src.info, src.root / INFO_PATH
+    for key, actual in (("total_frames", src.total_frames), ("total_episodes", src.total_episodes)):
+        declared = info.get(key)
+        if declared is not None and declared != actual:
+            src.warn(f"{where}: {key} is {declared} but the data has {actual}; using the data.")
+    feature = (info.get("features") or {}).get(src.action_key)
+    if feature is None:
+        src.warn(f"{where}: features has no entry {src.action_key!r}; using the data's column.")
+        return
+    shape = feature.get("shape")
+    if shape is not None and list(shape) != [src.action_dim]:
+        src.warn(f"{where}: features[{src.action_key!r}].shape is {shape} but the data has {src.action_dim} dims; using the data.")
+
+
+def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.ndarray:
+    """The action column of one data file as a float64 array (rows, D).
+
+    Raises ``DatasetError`` for ragged rows, nulls or non-finite values, naming
+    the file, the first bad row and what to do.
+    """
+    pa = _pa()
+    if table is None:
+        try:
+            table = _parquet_file(data_file.path).read(columns=[src.action_key])
+        except DatasetError:
+            raise
+        except Exception as exc:
+            raise DatasetError(
+                f"{data_file.path}: column {src.action_key!r} could not be read ({_short(exc)}); "
+                "re-download or restore this file."
+            ) from None
+    return actions_from_column(table.column(src.action_key), src.action_dim, data_file.path, src.action_key)
+
+
+def actions_from_column(column, action_dim: int, path: Path | str, key: str = "action") -> np.ndarray:
+    """Convert an arrow list column of floats into a float64 (rows, D) array, checking it."""
+    pa, pc = _pa(), _pc()
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    n = len(arr)
+    if arr.null_count:
+        row = int(np.flatnonzero(~np.asarray(arr.is_valid()))[0])
+        raise DatasetError(f"{path}: {key!r} is null in {arr.null_count} rows (first: row {row}); drop or repair those frames.")
+    if pa.types.is_fixed_size_list(arr.type):
+        values = arr.flatten()
+        if arr.type.list_size != action_dim:
+            raise DatasetError(
+                f"{path}: {key!r} has {arr.type.list_size} dims but the dataset's first file has {action_dim}; "
+                "expected one action size for the whole dataset."
+            )
+    else:
+        lengths = np.asarray(pc.list_value_length(arr))
+        bad = np.flatnonzero(lengths != action_dim)
+        if len(bad):
+            raise DatasetError(
+                f"{path}: {key!r} row {int(bad[0])} has {int(lengths[bad[0]])} values; expected {action_dim} in every row. "
+                "Repair or drop the ragged rows."
+            )
+        values = pc.list_flatten(arr)
+    if values.null_count:
+        raise DatasetError(f"{path}: {key!r} holds {values.null_count} null values; drop or repair those frames.")
+    out = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64).reshape(n, action_dim)
+    finite = np.isfinite(out)
+    if not finite.all():
+        bad_rows = np.flatnonzero(~finite.all(axis=1))
+        raise DatasetError(
+            f"{path}: {key!r} holds NaN or inf in {len(bad_rows)} rows (first: row {int(bad_rows[0])}); "
+            "drop or repair those frames before tokenizing."
+        )
+    return out
