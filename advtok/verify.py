@@ -1,0 +1,625 @@
+"""ADV draft-and-verify scoring, and the co-training examples that match it.
+
+The diffusion expert drafts M candidate chunks; a VLM scores all of them in one
+teacher-forced forward pass conditioned on the same prompt, and the candidate
+with the lowest score is executed. For candidate m with T action tokens t_i,
+
+    C_m = exp(-(1/T) * sum_i log p(t_i | prompt, t_<i))
+
+(the perplexity of its own tokens). This module owns the parts trainers get
+wrong: where the tokens go, what is padding, which positions count, and which
+position's logits predict which token.
+
+Shapes: M candidates, H horizon, D action dims, P prompt tokens, L padded row
+length, V vocabulary size, K the total number of loss tokens in a batch.
+
+Layout of one row (right padding; left padding moves the pads to the front)::
+
+    [prompt (P)] [framing prefix] [action ids (T_m)] [framing suffix] [pad ...]
+
+``training_example`` lays one chunk out with the very same code, and its
+``labels`` are ``input_ids`` on exactly the positions ``loss_mask`` marks in a
+verification batch, so training loss and verification scores can never disagree:
+a transformers model's ``loss`` on a training example equals ``log C``.
+
+Heavy dependencies stay at the edge: nothing here imports torch unless torch
+logits or a torch model are handed in.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence, Union
+
+import numpy as np
+
+from advtok.errors import AdvtokError, ShapeError, require
+
+__all__ = [
+    "Framing",
+    "VerifyBatch",
+    "build_batch",
+    "scores",
+    "select",
+    "shared_prefix_scores",
+    "training_example",
+]
+
+#: Which positions of a row count in the loss (and so in the score).
+LOSS_CHOICES = ("actions", "actions+suffix", "all")
+
+IdMap = Union[None, int, Callable[[np.ndarray], Any]]
+
+
+@dataclass(frozen=True)
+class Framing:
+    """Tokens around the action ids, and whether they count in the loss.
+
+    ``prefix`` and ``suffix`` are text (encoded with the tokenizer's VLM
+    tokenizer, ``tok.vlm.encode``; each piece is encoded on its own, as openpi
+    does) or id sequences taken as they are. ``eos=True`` appends the VLM's EOS
+    id after the suffix.
+
+    ``loss`` says which tokens count in the loss mask, and therefore in the
+    verification score ``C`` and in ``training_example``'s labels:
+
+    - ``"actions"`` (default): exactly the action tokens. The issue's score is
+      defined over a candidate's own tokens; framing tokens are identical for
+      every candidate and would only dilute the mean.
+    - ``"actions+suffix"``: also the suffix (e.g. ``"|"`` + EOS), so a model
+      trained on it learns where an action ends. With variable-length codes
+      (FAST) this also scores "the chunk ends here".
+    - ``"all"``: prefix, actions and suffix, like openpi's postfix loss.
+
+    >>> Framing(prefix=[5, 6], suffix=[7]).prefix
+    (5, 6)
+    >>> Framing.openpi().suffix
+    '|'
+    """
+
+    prefix: Union[str, Sequence[int]] = ()
+    suffix: Union[str, Sequence[int]] = ()
+    eos: bool = False
+    loss: str = "actions"
+
+    def __post_init__(self) -> None:
+        for name in ("prefix", "suffix"):
+            value = getattr(self, name)
+            if not isinstance(value, str):
+                ids = np.asarray(value)
+                if ids.size and (ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0):
+                    raise AdvtokError(
+                        f"Framing {name} must be text or a 1-D sequence of non-negative token ids; "
+                        f"got {value!r}. Pass a string (encoded with the VLM tokenizer) or a list of ints."
+                    )
+                object.__setattr__(self, name, tuple(int(i) for i in ids.reshape(-1)))
+        if self.loss not in LOSS_CHOICES:
+            raise AdvtokError(
+                f"Framing loss must be one of {', '.join(LOSS_CHOICES)}; got {self.loss!r}."
+            )
+
+    @classmethod
+    def openpi(cls, loss: str = "actions") -> "Framing":
+        """openpi's pi0-FAST framing: ``"Action: "`` + ids + ``"|"`` + EOS.
+
+        >>> Framing.openpi(loss="all").loss
+        'all'
+        """
+        return cls(prefix="Action: ", suffix="|", eos=True, loss=loss)
+
+
+@dataclass(frozen=True)
+class VerifyBatch:
+    """One teacher-forced batch of M candidates after a shared prompt.
+
+    Arrays are numpy; ``model_inputs()`` turns them into torch tensors.
+
+    - ``input_ids`` (M, L) int64: prompt, framing, action ids, padding.
+    - ``attention_mask`` (M, L) int64: 1 on real tokens, 0 on padding.
+    - ``loss_mask`` (M, L) bool: the tokens that are scored (see ``Framing.loss``).
+    - ``position_ids`` (M, L) int64: 0.. counted from each row's first real token,
+      so left padding does not shift positions. Pass it to the model.
+    - ``lengths`` (M,) int64: T, the number of scored tokens of each candidate.
+    - ``action_lengths`` (M,) int64: the number of action ids of each candidate.
+    - ``seq_lengths`` (M,) int64: the number of real (non-pad) tokens of each row.
+    - ``starts`` (M,) int64: column of each row's first real token (0 for right padding).
+    - ``prompt_length`` P, ``pad_id``, ``padding_side``.
+    """
+
+    input_ids: np.ndarray
+    attention_mask: np.ndarray
+    loss_mask: np.ndarray
+    position_ids: np.ndarray
+    lengths: np.ndarray
+    action_lengths: np.ndarray
+    seq_lengths: np.ndarray
+    starts: np.ndarray
+    prompt_length: int
+    pad_id: int
+    padding_side: str
+    _loss_rows: np.ndarray = field(repr=False, compare=False, default=None)
+    _loss_cols: np.ndarray = field(repr=False, compare=False, default=None)
+
+    @property
+    def num_candidates(self) -> int:
+        """M."""
+        return int(self.input_ids.shape[0])
+
+    @property
+    def logits_to_keep(self) -> int:
+        """How many trailing positions' logits ``scores`` needs.
+
+        Pass it as transformers' ``logits_to_keep=`` to skip the LM head on the
+        prompt; ``scores`` accepts the shorter logits.
+        """
+        first = int(self._loss_cols.min())  # >= 1: build_batch guarantees a predecessor
+        return int(self.input_ids.shape[1]) - (first - 1)
+
+    def candidate_ids(self, m: int) -> np.ndarray:
+        """The unpadded row of candidate ``m`` (prompt, framing and action ids)."""
+        s = int(self.starts[m])
+        return self.input_ids[m, s : s + int(self.seq_lengths[m])]
+
+    def scored_ids(self, m: int) -> np.ndarray:
+        """The ids of candidate ``m`` that count in its score, in order."""
+        return self.input_ids[m][self.loss_mask[m]]
+
+    def model_inputs(self, device: Any = None) -> dict:
+        """``input_ids``, ``attention_mask`` and ``position_ids`` as torch tensors.
+
+        Usage: ``logits = model(**batch.model_inputs()).logits``.
+        """
+        torch = require("torch", "verify", "Building torch model inputs")
+        return {
+            name: torch.as_tensor(getattr(self, name), device=device)
+            for name in ("input_ids", "attention_mask", "position_ids")
+        }
+
+
+_NO_FRAMING = Framing()
+
+# ---------------------------------------------------------------------------
+# Shared layout code: build_batch and training_example both go through here.
+
+_TEXT_CACHE: dict = {}
+
+
+def _text_ids(tokenizer, text: str, what: str) -> np.ndarray:
+    vlm = getattr(tokenizer, "vlm", None)
+    if vlm is None:
+        raise AdvtokError(
+            f"The framing {what} is given as text ({text!r}), which needs the tokenizer's VLM "
+            f"tokenizer, but this {getattr(tokenizer, 'scheme', '?')} tokenizer has none. Pass the "
+            f"framing as a list of token ids, or fit with vlm_tokenizer='qwen2.5' (or another VLM)."
+        )
+    key = (getattr(vlm, "sha256", None) or id(vlm), text)
+    ids = _TEXT_CACHE.get(key)
+    if ids is None:
+        ids = np.asarray(vlm.encode(text), dtype=np.int64)
+        if len(_TEXT_CACHE) > 256:
+            _TEXT_CACHE.clear()
+        _TEXT_CACHE[key] = ids
+    return ids
+
+
+def _resolve_framing(tokenizer, framing) -> tuple[np.ndarray, np.ndarray, str, bool]:
+    """-> (prefix ids, suffix ids, loss choice, whether any piece was VLM text)."""
+    if framing is None:
+        framing = _NO_FRAMING
+    elif isinstance(framing, tuple) and len(framing) == 2 and not isinstance(framing, Framing):
+        framing = Framing(prefix=framing[0], suffix=framing[1])
+    elif not isinstance(framing, Framing):
+        raise AdvtokError(
+            f"framing must be None, a Framing, or a (prefix, suffix) pair; got {type(framing).__name__}."
+        )
+    used_text = False
+    pieces = []
+    for what in ("prefix", "suffix"):
+        value = getattr(framing, what)
+        if isinstance(value, str):
+            used_text = used_text or bool(value)
+            pieces.append(_text_ids(tokenizer, value, what) if value else np.zeros(0, np.int64))
+        else:
+            pieces.append(np.asarray(value, dtype=np.int64))
+    prefix, suffix = pieces
+    if framing.eos:
+        vlm = getattr(tokenizer, "vlm", None)
+        if vlm is None or getattr(vlm, "eos_id", None) is None:
+            raise AdvtokError(
+                "Framing(eos=True) appends the VLM's EOS id, but this tokenizer has no VLM tokenizer "
+                "with an eos_id. Put the EOS id in the suffix ids yourself, or fit with vlm_tokenizer=."
+            )
+        suffix = np.concatenate([suffix, np.asarray([vlm.eos_id], np.int64)])
+        used_text = True
+    return prefix, suffix, framing.loss, used_text
+
+
+def _prompt_array(prompt_ids) -> np.ndarray:
+    prompt = np.asarray(prompt_ids)
+    if prompt.ndim != 1 or (prompt.size and not np.issubdtype(prompt.dtype, np.integer)):
+        raise ShapeError(
+            f"prompt_ids must be a 1-D sequence of integer token ids (the shared observation and "
+            f"instruction); got an array of shape {prompt.shape} and dtype {prompt.dtype}."
+        )
+    if prompt.size and prompt.min() < 0:
+        raise AdvtokError(f"prompt_ids must be non-negative token ids; got {int(prompt.min())}.")
+    return prompt.astype(np.int64, copy=False)
+
+
+def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> list[np.ndarray]:
+    scheme = getattr(tokenizer, "scheme", None)
+    if text_framing and id_map is None and scheme in ("fast", "bins"):
+        raise AdvtokError(
+            f"The framing is VLM text, but {scheme} ids live in their own space 0..{tokenizer.vocab_size - 1} "
+            f"and would collide with text ids. Pass id_map= to place them in the VLM vocabulary "
+            f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), use textual-fast, or give framing as ids."
+        )
+    ids = tokenizer.encode(chunks)
+    if id_map is None:
+        return [np.asarray(a, dtype=np.int64) for a in ids]
+    if isinstance(id_map, (int, np.integer)):
+        return [np.asarray(a, dtype=np.int64) + int(id_map) for a in ids]
+    if not callable(id_map):
+        raise AdvtokError(
+            f"id_map must be None, an int offset or a function of an id array; got {type(id_map).__name__}."
+        )
+    out = []
+    for a in ids:
+        mapped = np.asarray(id_map(np.asarray(a, dtype=np.int64)), dtype=np.int64)
+        if mapped.shape != np.shape(a) or (mapped.size and mapped.min() < 0):
+            raise AdvtokError(
+                f"id_map must return one non-negative id per input id; for {np.shape(a)} ids it returned "
+                f"shape {mapped.shape}, min {mapped.min() if mapped.size else 'n/a'}."
+            )
+        out.append(mapped)
+    return out
+
+
+def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=None):
+    """Lay out rows; returns the arrays of a VerifyBatch (as a dict)."""
+    if padding_side not in ("left", "right"):
+        raise AdvtokError(f"padding_side must be 'left' or 'right'; got {padding_side!r}.")
+    P, n_pre, n_suf = len(prompt), len(prefix), len(suffix)
+    M = len(actions)
+    act_len = np.fromiter((len(a) for a in actions), dtype=np.int64, count=M)
+    if M and act_len.min() == 0:
+        raise AdvtokError("A candidate encoded to zero action tokens; there is nothing to score.")
+    seq_len = P + n_pre + act_len + n_suf
+    L = int(seq_len.max()) if M else 0
+    if length is not None:
+        if length < L:
+            raise AdvtokError(
+                f"The example needs {L} tokens but length={length}; raise length (nothing is truncated)."
+            )
+        L = int(length)
+    # Score offsets inside a row (before padding).
+    lo_in = P + (0 if loss == "all" else n_pre)
+    hi_extra = 0 if loss == "actions" else n_suf
+    if lo_in < 1:
+        raise AdvtokError(
+            "The first scored token has no token before it to predict it from: prompt_ids is empty and "
+            "the framing has no prefix. Start the prompt with at least one token (e.g. BOS)."
+        )
+    starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
+    input_ids = np.full((M, L), pad_id, dtype=np.int64)
+    # One scatter per piece instead of a Python loop over rows.
+    head = np.concatenate([prompt, prefix])
+    h = len(head)
+    rix = np.arange(M)[:, None]
+    if h:
+        input_ids[rix, starts[:, None] + np.arange(h)] = head
+    if M:
+        flat = np.concatenate(actions) if M > 1 else np.asarray(actions[0])
+        first = np.cumsum(act_len) - act_len
+        owner = np.repeat(np.arange(M), act_len)
+        within = np.arange(len(flat)) - np.repeat(first, act_len)
+        input_ids[owner, np.repeat(starts + h, act_len) + within] = flat
+    if n_suf:
+        input_ids[rix, (starts + h + act_len)[:, None] + np.arange(n_suf)] = suffix
+    col = np.arange(L, dtype=np.int64)[None, :]
+    s2 = starts[:, None]
+    attention = (col >= s2) & (col < s2 + seq_len[:, None])
+    lo = s2 + lo_in
+    hi = s2 + P + n_pre + act_len[:, None] + hi_extra
+    loss_mask = (col >= lo) & (col < hi)
+    position_ids = np.maximum(col - s2, 0)
+    rows, cols = np.nonzero(loss_mask)
+    return dict(
+        input_ids=input_ids,
+        attention_mask=attention.astype(np.int64),
+        loss_mask=loss_mask,
+        position_ids=position_ids,
+        lengths=(hi - lo)[:, 0].astype(np.int64),
+        action_lengths=act_len,
+        seq_lengths=seq_len.astype(np.int64),
+        starts=starts.astype(np.int64),
+        prompt_length=int(P),
+        pad_id=int(pad_id),
+        padding_side=padding_side,
+        _loss_rows=rows,
+        _loss_cols=cols,
+    )
+
+
+def _pad_id(tokenizer, pad_id) -> int:
+    if pad_id is None:
+        pad_id = getattr(tokenizer, "pad_id", None)
+    if pad_id is None or int(pad_id) < 0:
+        raise AdvtokError(
+            f"No pad id: the tokenizer has pad_id={getattr(tokenizer, 'pad_id', None)!r}. "
+            f"Pass pad_id= (the model's pad or EOS id)."
+        )
+    return int(pad_id)
+
+
+def build_batch(
+    tokenizer,
+    prompt_ids,
+    candidates,
+    pad_id: int | None = None,
+    *,
+    framing: Framing | tuple | None = None,
+    padding_side: str = "right",
+    id_map: IdMap = None,
+) -> VerifyBatch:
+    """Lay out M candidate chunks after a shared prompt for one teacher-forced pass.
+
+    ``candidates`` are raw action chunks (M, H, D); they are encoded with
+    ``tokenizer.encode``. Rows are padded to the longest candidate with
+    ``pad_id`` (default ``tokenizer.pad_id``). ``framing`` (a ``Framing``, or a
+    ``(prefix, suffix)`` pair of text or id lists) goes around the action ids.
+    For fast and bins ids, which live in their own id space, ``id_map`` (an int
+    offset or a function of an id array) places them in the model's vocabulary.
+
+    >>> import numpy as np, advtok
+    >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
+    >>> b = build_batch(tok, [1, 2, 3], np.zeros((2, 4, 2)), pad_id=0, framing=([5], [6]))
+    >>> b.input_ids.shape, b.lengths.tolist()
+    ((2, 13), [8, 8])
+    """
+    prompt = _prompt_array(prompt_ids)
+    prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)
+    pad = _pad_id(tokenizer, pad_id)
+    cand = np.asarray(candidates)
+    if cand.ndim != 3:
+        raise ShapeError(
+            f"candidates must be raw action chunks of shape (M, H, D); got shape {cand.shape}. "
+            f"For a single chunk use candidates[None]."
+        )
+    actions = _action_ids(tokenizer, cand, id_map, text)
+    return VerifyBatch(**_layout(prompt, prefix, actions, suffix, loss, pad, padding_side))
+
+
+def training_example(
+    tokenizer,
+    prompt_ids,
+    chunk,
+    *,
+    framing: Framing | tuple | None = None,
+    id_map: IdMap = None,
+    length: int | None = None,
+    pad_id: int | None = None,
+    padding_side: str = "right",
+) -> dict:
+    """``input_ids``, ``attention_mask`` and ``labels`` for one co-training example.
+
+    The row is laid out exactly as ``build_batch`` lays out a candidate (same
+    code). ``labels`` equal ``input_ids`` on the scored positions and are -100 on
+    the prompt, on framing that ``framing.loss`` excludes, and on padding. With
+    ``length`` the row is padded to that many tokens (never truncated). A
+    transformers causal LM's ``loss`` on it is ``log C`` of the same chunk.
+
+    >>> import numpy as np, advtok
+    >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
+    >>> ex = training_example(tok, [1, 2, 3], np.zeros((4, 2)), pad_id=0, length=16)
+    >>> ex["labels"][:4].tolist(), int((ex["labels"] != -100).sum())
+    ([-100, -100, -100, 8], 8)
+    """
+    prompt = _prompt_array(prompt_ids)
+    prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)
+    pad = _pad_id(tokenizer, pad_id)
+    arr = np.asarray(chunk)
+    if arr.ndim != 2:
+        raise ShapeError(
+            f"chunk must be one raw action chunk of shape (H, D); got shape {arr.shape}."
+        )
+    actions = _action_ids(tokenizer, arr[None], id_map, text)
+    lay = _layout(prompt, prefix, actions, suffix, loss, pad, padding_side, length=length)
+    labels = np.where(lay["loss_mask"][0], lay["input_ids"][0], -100).astype(np.int64)
+    return {
+        "input_ids": lay["input_ids"][0],
+        "attention_mask": lay["attention_mask"][0],
+        "position_ids": lay["position_ids"][0],
+        "labels": labels,
+    }
+
+
+# ---------------------------------------------------------------------------
+# Scoring.
+
+
+def _is_torch(x) -> bool:
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def _nll_sums(logits, rows, pred_cols, targets, M: int) -> np.ndarray:
+    """Sum over (rows, pred_cols) positions of -log softmax(logits[r, c])[target], per row.
+
+    Only the K needed positions are gathered, so the log-softmax costs K*V, not M*L*V.
+    """
+    V = int(logits.shape[-1])
+    if targets.size and int(targets.max()) >= V:
+        raise AdvtokError(
+            f"A scored token id ({int(targets.max())}) is outside the logits' vocabulary of {V}: "
+            f"the model's vocab is smaller than the tokenizer's id space. Use a model whose vocab covers "
+            f"tokenizer.vocab_size, or an id_map that lands inside it."
+        )
+    if _is_torch(logits):
+        import torch
+
+        with torch.no_grad():
+            dev = logits.device
+            r = torch.as_tensor(rows, device=dev)
+            c = torch.as_tensor(pred_cols, device=dev)
+            picked = logits[r, c].to(torch.float64)  # (K, V)
+            lse = torch.logsumexp(picked, dim=-1)
+            tgt = torch.as_tensor(targets, device=dev)[:, None]
+            lp = (picked.gather(1, tgt)[:, 0] - lse).cpu().numpy()
+    else:
+        arr = np.asarray(logits)
+        picked = arr[rows, pred_cols].astype(np.float64, copy=False)  # (K, V)
+        mx = picked.max(axis=-1, keepdims=True)
+        lse = (mx + np.log(np.exp(picked - mx).sum(axis=-1, keepdims=True)))[:, 0]
+        lp = picked[np.arange(len(targets)), targets] - lse
+    return np.bincount(rows, weights=-lp, minlength=M)
+
+
+def scores(logits, batch: VerifyBatch) -> np.ndarray:
+    """Perplexity-style score C per candidate, float64 (M,); lower is better.
+
+    ``logits`` (M, L, V) come from one forward pass over ``batch`` (numpy or
+    torch, any float dtype). Position j's logits predict token j+1, and only
+    ``batch.loss_mask`` tokens count: ``C = exp(mean of -log p(t))``. Logits of
+    only the last ``n >= batch.logits_to_keep`` positions (transformers'
+    ``logits_to_keep``) are accepted too. Non-finite logits give NaN, which
+    ``select`` ranks last.
+
+    >>> import numpy as np, advtok
+    >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
+    >>> b = build_batch(tok, [1, 2, 3], np.zeros((2, 4, 2)), pad_id=0)
+    >>> scores(np.zeros((2, b.input_ids.shape[1], 16)), b).round(6).tolist()  # uniform over 16 ids
+    [16.0, 16.0]
+    """
+    if batch._loss_rows is None:
+        raise AdvtokError("scores needs a VerifyBatch made by build_batch.")
+    shape = tuple(logits.shape)
+    M, L = batch.input_ids.shape
+    if len(shape) != 3 or shape[0] != M or shape[1] > L or shape[1] < batch.logits_to_keep:
+        raise ShapeError(
+            f"logits must have shape (M={M}, n, V) with {batch.logits_to_keep} <= n <= L={L} "
+            f"(position j's logits predict token j+1); got {shape}. Pass the model's full logits for "
+            f"batch.input_ids, or logits_to_keep=batch.logits_to_keep."
+        )
+    offset = L - shape[1]
+    rows, cols = batch._loss_rows, batch._loss_cols
+    targets = batch.input_ids[rows, cols]
+    nll = _nll_sums(logits, rows, cols - 1 - offset, targets, M)
+    return np.exp(nll / batch.lengths)
+
+
+def select(scores, k: int = 1, *, batch: VerifyBatch | None = None) -> int:
+    """Index of the k-th best candidate (k = 1: the lowest score).
+
+    Ranking is by score, NaN last. Exact ties go to the candidate whose scored
+    token ids are lexicographically smallest when ``batch`` is given (so the
+    choice does not depend on batch order), else to the lower index.
+
+    >>> select([3.0, 1.0, 2.0]), select([3.0, 1.0, 2.0], k=2)
+    (1, 2)
+    """
+    s = np.asarray(scores.detach().cpu().numpy() if _is_torch(scores) else scores, dtype=np.float64)
+    if s.ndim != 1 or s.size == 0:
+        raise ShapeError(f"scores must be a non-empty 1-D array of M scores; got shape {s.shape}.")
+    k = int(k)
+    if not 1 <= k <= s.size:
+        raise AdvtokError(f"k must be between 1 and M={s.size}; got {k}.")
+    if batch is not None and batch.num_candidates != s.size:
+        raise ShapeError(f"batch holds {batch.num_candidates} candidates but scores has {s.size}.")
+    nan = np.isnan(s)
+    keyed = np.where(nan, np.inf, s)
+    if batch is not None:
+        tie = [tuple(batch.scored_ids(m).tolist()) for m in range(s.size)]
+        order = sorted(range(s.size), key=lambda m: (bool(nan[m]), keyed[m], tie[m], m))
+    else:
+        order = sorted(range(s.size), key=lambda m: (bool(nan[m]), keyed[m], m))
+    return int(order[k - 1])
+
+
+# ---------------------------------------------------------------------------
+# Shared-prefix path.
+
+
+def _call_with_cache(model, cache, **kwargs):
+    import inspect
+
+    params = inspect.signature(model.forward).parameters
+    name = "cache" if "cache" in params else "past_key_values"
+    return model(**{name: cache}, **kwargs)
+
+
+def _output_cache(out):
+    fields = getattr(out, "__dataclass_fields__", {})
+    return out.cache if "cache" in fields else out.past_key_values
+
+
+def _repeat_cache(cache, M: int):
+    if M == 1:
+        return cache
+    if hasattr(cache, "batch_repeat_interleave"):
+        cache.batch_repeat_interleave(M)
+        return cache
+    # Legacy tuple-of-(key, value) caches.
+    return tuple(tuple(t.repeat_interleave(M, dim=0) for t in layer) for layer in cache)
+
+
+def shared_prefix_scores(model, batch: VerifyBatch) -> np.ndarray:
+    """The same scores as ``scores(model(**batch.model_inputs()).logits, batch)``,
+    running the shared prompt only once.
+
+    The prompt goes through ``model`` once with ``use_cache=True``; its KV cache
+    is repeated to M rows and every candidate's continuation (framing and action
+    ids, right-padded) is scored against it. ``model`` is a transformers causal
+    LM (anything taking ``input_ids``, ``attention_mask``, ``position_ids``, a
+    KV cache and ``logits_to_keep``). Works for left- and right-padded batches.
+    """
+    torch = require("torch", "verify", "The shared-prefix verification path")
+    M = batch.num_candidates
+    P = batch.prompt_length
+    if P == 0:
+        raise AdvtokError("The shared-prefix path needs a non-empty prompt; use scores() on the full batch.")
+    s0 = int(batch.starts[0])
+    prompt = batch.input_ids[0, s0 : s0 + P]
+    cont_len = batch.seq_lengths - P
+    Lc = int(cont_len.max())
+    cont = np.full((M, Lc), batch.pad_id, dtype=np.int64)
+    cont_loss = np.zeros((M, Lc), dtype=bool)
+    for m in range(M):
+        s = int(batch.starts[m]) + P
+        n = int(cont_len[m])
+        cont[m, :n] = batch.input_ids[m, s : s + n]
+        cont_loss[m, :n] = batch.loss_mask[m, s : s + n]
+    col = np.arange(Lc)[None, :]
+    cont_attn = (col < cont_len[:, None]).astype(np.int64)
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        first = model(
+            input_ids=torch.as_tensor(prompt[None], device=device),
+            use_cache=True,
+            logits_to_keep=1,
+        )
+        last = first.logits[:, -1]  # (1, V): predicts the first continuation token
+        cache = _repeat_cache(_output_cache(first), M)
+        attn = np.concatenate([np.ones((M, P), np.int64), cont_attn], axis=1)
+        out = _call_with_cache(
+            model,
+            cache,
+            input_ids=torch.as_tensor(cont, device=device),
+            attention_mask=torch.as_tensor(attn, device=device),
+            position_ids=torch.as_tensor(np.broadcast_to(P + col, (M, Lc)).copy(), device=device),
+            use_cache=True,
+        )
+        logits = out.logits  # (M, Lc, V): column c predicts continuation token c+1
+        rows, cols = np.nonzero(cont_loss)
+        targets = cont[rows, cols]
+        at0 = cols == 0
+        nll = np.zeros(M, dtype=np.float64)
+        if (~at0).any():
+            nll += _nll_sums(logits, rows[~at0], cols[~at0] - 1, targets[~at0], M)
+        if at0.any():
+            stacked = last.expand(int(at0.sum()), -1)[:, None, :]  # (K0, 1, V)
+            k0 = np.arange(int(at0.sum()))
+            part = _nll_sums(stacked, k0, np.zeros_like(k0), targets[at0], len(k0))
+            nll += np.bincount(rows[at0], weights=part, minlength=M)
+    return np.exp(nll / batch.lengths)
