@@ -1,0 +1,236 @@
+"""Side-by-side reports: several tokenizers scored on the same action chunks.
+
+:func:`report_chunks` works on numpy chunks; :func:`advtok.report.report_dataset`
+reads a LeRobot dataset first. Both return one JSON-serialisable dict, which the
+terminal table and the HTML page render.
+"""
+
+from __future__ import annotations
+
+import platform
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from advtok.errors import AdvtokError
+from advtok.report.metrics import evaluate
+from advtok.report.sweep import SCHEMES, SweepSpec, cheapest_meeting, parse_sweep, run_sweep
+
+REPORT_FORMAT = 1
+TEXT_SCHEMES = ("vla0", "textual-fast")
+
+
+def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
+    """``"bins,fast"`` -> ``["bins", "fast"]``, checking each name.
+
+    >>> parse_schemes("fast, bins")
+    ['fast', 'bins']
+    """
+    if text is None:
+        return []
+    parts = text.split(",") if isinstance(text, str) else [p for t in text for p in t.split(",")]
+    out = []
+    for p in (p.strip() for p in parts):
+        if not p:
+            continue
+        if p not in SCHEMES:
+            raise AdvtokError(f"unknown scheme {p!r}: expected a comma-separated list of {', '.join(SCHEMES)}")
+        if p not in out:
+            out.append(p)
+    return out
+
+
+def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]:
+    import advtok
+
+    def fit(chunks, scheme, **kw):
+        if scheme in TEXT_SCHEMES:
+            kw.setdefault("vlm_tokenizer", vlm_tokenizer or "qwen2.5")
+        if normalization is not None:
+            kw.setdefault("normalization", normalization)
+        return advtok.fit(chunks, scheme=scheme, **kw)
+
+    return fit
+
+
+def report_chunks(
+    chunks: np.ndarray | Callable[[int], tuple[np.ndarray, dict | None]],
+    *,
+    tokenizers: Sequence[Any] = (),
+    schemes: Sequence[str] | str | None = None,
+    horizon: int | None = None,
+    vlm_tokenizer: str | None = None,
+    normalization: Any = None,
+    sweeps: Sequence[str | SweepSpec] = (),
+    target_rmse: float | None = None,
+    dim_names: Sequence[str] | None = None,
+    frame_ids: dict[str, np.ndarray] | None = None,
+    source: dict[str, Any] | None = None,
+    n_worst: int = 5,
+) -> dict[str, Any]:
+    """Score fitted ``tokenizers`` and freshly fitted ``schemes`` on the same chunks.
+
+    ``chunks`` is an array ``(N, H, D)`` in raw units, or a function
+    ``horizon -> (chunks, frame_ids)`` when tokenizers of different horizons are
+    compared on one dataset. Tokenizers named by ``schemes`` are fitted on the
+    chunks they are scored on (an in-sample score; the report says so).
+
+    >>> import numpy as np
+    >>> x = np.cumsum(np.random.default_rng(0).normal(size=(200, 10, 3)), axis=1)
+    >>> r = report_chunks(x, schemes="bins,fast", sweeps=["bins=64,256"], target_rmse=0.01)
+    >>> [s["scheme"] for s in r["schemes"]], r["target"]["sweeps"][0]["value"]
+    (['bins', 'fast'], 256)
+    """
+    import advtok
+
+    scheme_list = parse_schemes(schemes) if not isinstance(schemes, list) else parse_schemes(",".join(schemes))
+    specs = [s if isinstance(s, SweepSpec) else parse_sweep(s) for s in sweeps]
+    toks = [advtok.load(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else t
+            for t in tokenizers]
+    tok_sources = [str(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else "given"
+                   for t in tokenizers]
+    if not toks and not scheme_list and not specs:
+        raise AdvtokError(
+            "nothing to report: expected --tokenizer TOKDIR and/or --schemes bins,fast,vla0,textual-fast "
+            "(or a --sweep)"
+        )
+    if target_rmse is not None and not target_rmse > 0:
+        raise AdvtokError(f"--target-rmse must be a positive number (normalized units), got {target_rmse}")
+
+    cache: dict[int, tuple[np.ndarray, dict | None]] = {}
+
+    def chunks_for(h: int | None):
+        if callable(chunks):
+            if h is None:
+                raise AdvtokError(
+                    "expected a chunk horizon: pass --horizon H, or a --tokenizer that records its horizon"
+                )
+            if h not in cache:
+                cache[h] = chunks(int(h))
+            return cache[h]
+        arr = np.asarray(chunks, dtype=np.float64)
+        if arr.ndim != 3:
+            from advtok.errors import ShapeError
+
+            raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {arr.shape}")
+        if h is not None and arr.shape[1] != h:
+            raise AdvtokError(
+                f"the chunks have horizon {arr.shape[1]} but horizon {h} was asked for; "
+                "pass chunks of that horizon or drop --horizon"
+            )
+        return arr, frame_ids
+
+    default_h = horizon
+    if default_h is None:
+        hs = [t.horizon for t in toks if getattr(t, "horizon", None)]
+        default_h = hs[0] if hs else (None if callable(chunks) else np.asarray(chunks).shape[1])
+    if default_h is None:
+        default_h = 10  # lerobot-train-tokenizer's default action horizon
+
+    fit = _fitter(vlm_tokenizer, normalization)
+    results = []
+    notes = []
+    for tok, src in zip(toks, tok_sources):
+        h = horizon or getattr(tok, "horizon", None) or default_h
+        x, ids = chunks_for(h)
+        if getattr(tok, "action_dim", None) not in (None, x.shape[2]):
+            raise AdvtokError(
+                f"tokenizer {src} expects action_dim {tok.action_dim} but the data has {x.shape[2]} dims; "
+                "pick the matching --action-key or tokenizer"
+            )
+        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst)
+        m.update({"horizon": int(x.shape[1]), "source": src, "fitted_here": False})
+        results.append(m)
+    if scheme_list:
+        x, ids = chunks_for(default_h)
+        for scheme in scheme_list:
+            tok = fit(x, scheme)
+            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst)
+            m.update({"horizon": int(x.shape[1]), "source": "fitted here", "fitted_here": True})
+            results.append(m)
+        notes.append("Tokenizers fitted here were trained on the same chunks they are scored on "
+                     "(in-sample); token counts on unseen data can be somewhat higher.")
+
+    sweep_results = []
+    if specs:
+        x, _ = chunks_for(default_h)
+        ev = lambda tok, c: evaluate(tok, c, dim_names=dim_names, n_worst=0)  # noqa: E731
+        for spec in specs:
+            sweep_results.append(run_sweep(spec, x, fit, ev))
+
+    target = None
+    if target_rmse is not None:
+        cands = [{"name": m["name"], "tokens_mean": m["tokens"]["mean"],
+                  "rmse": m["error"]["normalized"]["rmse"]}
+                 for m in results if m["decode_failures"]["count"] == 0]
+        best = cheapest_meeting(cands, target_rmse)
+        per_sweep = []
+        for s in sweep_results:
+            pts = [p for p in s["points"] if p["decode_failures"] == 0]
+            hit = cheapest_meeting(pts, target_rmse)
+            per_sweep.append({
+                "spec": s["spec"], "scheme": s["scheme"], "param": s["param"],
+                "value": hit["value"] if hit else None,
+                "tokens_mean": hit["tokens_mean"] if hit else None,
+                "rmse": hit["rmse"] if hit else None,
+                "best_rmse": min((p["rmse"] for p in s["points"] if p["rmse"] is not None), default=None),
+            })
+        target = {"rmse": float(target_rmse), "space": "normalized",
+                  "cheapest_scheme": best["name"] if best else None,
+                  "cheapest_scheme_tokens_mean": best["tokens_mean"] if best else None,
+                  "sweeps": per_sweep}
+
+    first = results[0] if results else None
+    if first is not None:
+        d = len(first["error"]["normalized"]["per_dim"]["names"])
+        names = first["error"]["normalized"]["per_dim"]["names"]
+    else:
+        x, _ = chunks_for(default_h)
+        d = x.shape[2]
+        names = list(dim_names) if dim_names is not None and len(dim_names) == d else [f"dim_{j}" for j in range(d)]
+    src = dict(source or {"kind": "array"})
+    return {
+        "advtok_report": REPORT_FORMAT,
+        "source": src,
+        "horizon": int(default_h),
+        "action_dim": int(d),
+        "dim_names": list(names),
+        "n_chunks": int(first["n_chunks"]) if first else int(chunks_for(default_h)[0].shape[0]),
+        "schemes": results,
+        "sweeps": sweep_results,
+        "target": target,
+        "check": None,
+        "notes": notes,
+        "machine": {"python": platform.python_version(), "processor": platform.machine()},
+    }
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy scalars/arrays turned into Python types and NaN/inf into None."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def to_json(result: dict[str, Any], path=None, *, indent: int = 1) -> str:
+    """The report as strict JSON text (no NaN); written to ``path`` when given.
+
+    >>> to_json({"a": float("nan"), "b": np.int64(3)}, indent=None)
+    '{"a": null, "b": 3}'
+    """
+    import json
+
+    text = json.dumps(jsonable(result), indent=indent, allow_nan=False)
+    if path is not None:
+        from pathlib import Path
+
+        Path(path).write_text(text + "\n", encoding="utf-8")
+    return text

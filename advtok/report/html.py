@@ -1,0 +1,262 @@
+"""The report as one self-contained HTML page: inline CSS and SVG, no scripts, no fetches.
+
+Open it from disk with the network off and every picture is there. The numbers
+behind it are embedded as JSON (``<script type="application/json"
+id="advtok-report">``), which browsers never execute.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from html import escape
+from typing import Any
+
+from advtok.report import svg
+
+CSS = """
+body{margin:0;background:#f6f6f4;color:#1d1d1d;font:14px/1.45 system-ui,-apple-system,"Segoe UI",Helvetica,Arial,sans-serif}
+main{max-width:980px;margin:0 auto;padding:20px 24px 48px}
+h1{font-size:22px;margin:8px 0 4px}h2{font-size:17px;margin:28px 0 8px;border-bottom:1px solid #ddd;padding-bottom:4px}
+.meta{color:#555;margin:0 0 12px}
+table{border-collapse:collapse;background:#fff;font-size:12.5px;margin:6px 0}
+th,td{border:1px solid #ddd;padding:3px 7px;text-align:right;white-space:nowrap}
+th{background:#efefec;font-weight:600}td.l,th.l{text-align:left}
+.scroll{overflow-x:auto;max-width:100%}
+figure{margin:10px 0 18px;background:#fff;border:1px solid #e2e2e2;padding:8px}
+figcaption{font-size:12.5px;color:#444;margin-top:4px}
+.grid{display:flex;flex-wrap:wrap;gap:6px}
+.box{padding:8px 12px;border-radius:4px;margin:8px 0}
+.ok{background:#e8f5e9;border:1px solid #9ccc9f}.bad{background:#fdecea;border:1px solid #e6a29b}
+.info{background:#eef4fb;border:1px solid #a9c4e3}
+.swatch{display:inline-block;width:10px;height:10px;margin-right:5px;vertical-align:baseline}
+code{background:#eee;padding:0 3px;border-radius:3px}
+"""
+
+
+def _f(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
+            return f"{v:.{max(1, digits - 1)}e}"
+        return f"{v:.{digits}g}"
+    return escape(str(v))
+
+
+def _rate(v: Any) -> str:
+    return "–" if v is None else f"{v:,.0f}"
+
+
+def _summary_table(r: dict) -> str:
+    head = ("scheme", "H", "tokens mean", "p50", "p95", "max", "vs H·D bins", "total tokens",
+            "RMSE (norm)", "MAE (norm)", "max abs (norm)", "RMSE (phys)", "clipped (norm.)",
+            "outside code range", "vocab used", "entropy bits", "decode failures", "encode/s", "decode/s")
+    rows = []
+    for i, s in enumerate(r["schemes"]):
+        t, en, ep = s["tokens"], s["error"]["normalized"], s["error"]["physical"]
+        v, c = s["vocab"], s["clipping"]
+        share = "–" if v["share_used"] is None else f'{v["used"]} ({100 * v["share_used"]:.1f}%)'
+        fails = s["decode_failures"]["count"]
+        cells = [
+            f'<td class="l"><span class="swatch" style="background:{svg.color(i)}"></span>{escape(s["name"])}</td>',
+            f'<td>{s["horizon"]}</td>', f'<td>{t["mean"]:.2f}</td>', f'<td>{t["p50"]:g}</td>',
+            f'<td>{t["p95"]:g}</td>', f'<td>{t["max"]}</td>',
+            f'<td>{_f(t["compression"], 3)}×</td>', f'<td>{t["total"]:,}</td>',
+            f'<td>{_f(en["rmse"])}</td>', f'<td>{_f(en["mae"])}</td>', f'<td>{_f(en["max_abs"])}</td>',
+            f'<td>{_f(ep["rmse"])}</td>',
+            f'<td>{c["normalization"]:,} ({100 * c["normalization_share"]:.2f}%)</td>',
+            f'<td>{c["code_range"]:,}</td>', f'<td>{share}</td>',
+            f'<td>{v["entropy_bits"]:.2f}</td>',
+            f'<td style="{"color:#b00;font-weight:600" if fails else ""}">{fails}</td>',
+            f'<td>{_rate(s["throughput"]["encode_chunks_per_s"])}</td>',
+            f'<td>{_rate(s["throughput"]["decode_chunks_per_s"])}</td>',
+        ]
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    ths = "".join(f'<th class="{"l" if i == 0 else ""}">{escape(h)}</th>' for i, h in enumerate(head))
+    return f'<div class="scroll"><table id="summary"><tr>{ths}</tr>{"".join(rows)}</table></div>'
+
+
+def _per_dim_table(r: dict) -> str:
+    names = r["dim_names"]
+    schemes = r["schemes"]
+    head = '<th class="l">dim</th>' + "".join(
+        f'<th>{escape(s["name"])}<br>RMSE norm</th><th>RMSE phys</th><th>max abs phys</th>' for s in schemes)
+    body = []
+    for j, n in enumerate(names):
+        cells = [f'<td class="l">{escape(str(n))}</td>']
+        for s in schemes:
+            en, ep = s["error"]["normalized"]["per_dim"], s["error"]["physical"]["per_dim"]
+            cells += [f'<td>{_f(en["rmse"][j])}</td>', f'<td>{_f(ep["rmse"][j])}</td>',
+                      f'<td>{_f(ep["max_abs"][j])}</td>']
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f'<div class="scroll"><table id="per-dim"><tr>{head}</tr>{"".join(body)}</table></div>'
+
+
+def _worst_table(r: dict) -> str:
+    rows = []
+    for s in r["schemes"]:
+        for w in s["worst_chunks"]:
+            where = ", ".join(f"{k} {w[k]}" for k in ("episode_index", "frame_index", "index") if k in w)
+            rows.append(f'<tr><td class="l">{escape(s["name"])}</td><td>{w["chunk"]}</td>'
+                        f'<td class="l">{escape(where)}</td><td>{_f(w["rmse"])}</td><td>{_f(w["max_abs"])}</td>'
+                        f'<td>{_f(w["max_abs_physical"])}</td><td>{w["tokens"]}</td></tr>')
+    head = ('<tr><th class="l">scheme</th><th>chunk</th><th class="l">frame</th><th>RMSE (norm)</th>'
+            '<th>max abs (norm)</th><th>max abs (phys)</th><th>tokens</th></tr>')
+    return f'<div class="scroll"><table id="worst">{head}{"".join(rows)}</table></div>'
+
+
+def _check_section(c: dict) -> str:
+    if c is None:
+        return ""
+    if c["ok"]:
+        box = (f'<div class="box ok">All {c["frames_checked"]:,} frames of <code>{escape(c["column"])}</code> '
+               f'decode to their action chunk within the bound.</div>')
+    else:
+        box = (f'<div class="box bad"><b>{c["frames_failed"]:,} of {c["frames_checked"]:,} frames</b> of '
+               f'<code>{escape(c["column"])}</code> do not decode to their action chunk within the bound.</div>')
+    rows = "".join(
+        f'<tr><td>{f.get("index", "")}</td><td>{f.get("episode_index", "")}</td><td>{f.get("frame_index", "")}</td>'
+        f'<td class="l">{escape(f["reason"])}</td></tr>' for f in c["failures"][:50])
+    table = ("" if not rows else '<table id="check-failures"><tr><th>index</th><th>episode</th><th>frame</th>'
+             f'<th class="l">what is wrong</th></tr>{rows}</table>')
+    return f'<h2>Stored tokens check</h2>{box}{table}'
+
+
+def _target_section(r: dict) -> str:
+    t = r.get("target")
+    if not t:
+        return ""
+    lines = []
+    if t["cheapest_scheme"]:
+        lines.append(f'Cheapest compared tokenizer with RMSE ≤ {t["rmse"]:g}: <b>{escape(t["cheapest_scheme"])}</b> '
+                     f'({t["cheapest_scheme_tokens_mean"]:.2f} tokens per chunk).')
+    else:
+        lines.append(f'No compared tokenizer reaches RMSE ≤ {t["rmse"]:g}.')
+    for s in t["sweeps"]:
+        if s["value"] is not None:
+            lines.append(f'Sweep <code>{escape(s["spec"])}</code>: cheapest setting <b>{s["param"]}={s["value"]}</b> '
+                         f'({s["tokens_mean"]:.2f} tokens, RMSE {_f(s["rmse"])}).')
+        else:
+            lines.append(f'Sweep <code>{escape(s["spec"])}</code>: no setting meets it (best RMSE {_f(s["best_rmse"])}).')
+    return f'<div class="box info" id="target">{"<br>".join(lines)}</div>'
+
+
+def _figures(r: dict) -> list[str]:
+    out = []
+    schemes = r["schemes"]
+    names = [str(n) for n in r["dim_names"]]
+    if schemes:
+        series = [(s["name"], s["error"]["normalized"]["per_dim"]["rmse"]) for s in schemes]
+        out.append(_figure("error-per-dim", svg.grouped_bars(
+            names, series, ylabel="RMSE (normalized units)", title="Round-trip RMSE per action dim"),
+            "Round-trip RMSE per action dim in normalized space ([-1, 1] per dim), one bar per tokenizer. "
+            "Physical-unit errors are in the table below."))
+        hists = [svg.histogram(s["tokens"]["histogram"]["edges"], s["tokens"]["histogram"]["counts"],
+                               title=s["name"], xlabel="tokens per chunk", fill=svg.color(i))
+                 for i, s in enumerate(schemes)]
+        out.append(_figure("token-lengths", f'<div class="grid">{"".join(hists)}</div>',
+                           "Histogram of tokens per chunk for each tokenizer "
+                           "(naive bins would use H·D tokens for every chunk)."))
+        rows = []
+        for i, s in enumerate(schemes):
+            tr = s.get("worst_trajectory")
+            if not tr:
+                continue
+            h = len(tr["original"][0]) if tr["original"] else 0
+            xs = list(range(h))
+            panels = [svg.lines(xs, [("original", o, False, 7), ("reconstructed", rec, True, i)],
+                                title=f'{s["name"]}: {n}', xlabel="step", ylabel="action (units)")
+                      for n, o, rec in zip(tr["dim_names"], tr["original"], tr["reconstructed"])]
+            rows.append(f'<div class="grid">{"".join(panels)}</div>'
+                        f'<div class="meta">{escape(s["name"])}: worst chunk {tr["chunk"]}, '
+                        f'its {len(panels)} worst dims</div>')
+        out.append(_figure("worst-trajectories", "".join(rows),
+                           "Original (solid black) against reconstructed (dashed) trajectory in physical "
+                           "units for the dims with the largest error in each tokenizer's worst chunk."))
+    target = (r.get("target") or {}).get("rmse")
+    if r.get("sweeps"):
+        series = [(s["spec"], [(p["tokens_mean"], p["rmse"], f'{s["param"]}={p["value"]}') for p in s["points"]])
+                  for s in r["sweeps"]]
+        hi = []
+        for s in (r.get("target") or {}).get("sweeps", []):
+            if s["value"] is not None:
+                hi.append((s["tokens_mean"], s["rmse"]))
+        out.append(_figure("sweep", svg.curve(series, title="Tokens against error", xlabel="mean tokens per chunk",
+                                              ylabel="RMSE (normalized, log)", hline=target, highlight=hi),
+                           "Each sweep refits its scheme at every setting; lower left is better. "
+                           + ("The dashed line is the target RMSE; the ringed point is the cheapest setting "
+                              "meeting it." if target else "")))
+    elif schemes:
+        series = [(s["name"], [(s["tokens"]["mean"], s["error"]["normalized"]["rmse"], "")]) for s in schemes]
+        out.append(_figure("sweep", svg.curve(series, title="Tokens against error", xlabel="mean tokens per chunk",
+                                              ylabel="RMSE (normalized, log)", hline=target),
+                           "The compared tokenizers as points (run with --sweep scale=5,10,20,50 to trace a curve)."))
+    return out
+
+
+def _figure(key: str, body: str, caption: str) -> str:
+    return f'<figure class="fig" data-fig="{key}">{body}<figcaption>{escape(caption)}</figcaption></figure>'
+
+
+def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
+    """The whole page as a string; write it to a file and open it in any browser.
+
+    >>> page = render_html({"source": {}, "horizon": 4, "action_dim": 1, "dim_names": ["x"],
+    ...     "n_chunks": 0, "schemes": [], "sweeps": [], "target": None, "check": None, "notes": []})
+    >>> page.startswith("<!DOCTYPE html>") and "http" not in page.replace('xmlns="http://www.w3.org/2000/svg"', "")
+    True
+    """
+    src = result.get("source") or {}
+    name = src.get("name") or src.get("path") or "action chunks"
+    title = title or f"advtok report: {name}"
+    meta = [f'{result.get("n_chunks", 0):,} chunks', f'horizon H={result.get("horizon")}',
+            f'{result.get("action_dim")} action dims']
+    for k in ("action_key", "n_episodes", "fps"):
+        if src.get(k) is not None:
+            meta.append(f"{k.replace('_', ' ')} {src[k]}")
+    parts = [f"<h1>{escape(title)}</h1>", f'<p class="meta">{escape(" · ".join(str(m) for m in meta))}</p>']
+    parts.append(_check_section(result.get("check")))
+    if result.get("schemes"):
+        parts.append("<h2>Summary</h2>")
+        parts.append(_summary_table(result))
+        parts.append(_target_section(result))
+    figs = _figures(result)
+    if figs:
+        parts.append("<h2>Pictures</h2>")
+        parts.extend(figs)
+    if result.get("schemes"):
+        parts.append("<h2>Error per dim</h2>")
+        parts.append(_per_dim_table(result))
+        parts.append("<h2>Worst chunks</h2>")
+        parts.append(_worst_table(result))
+    if result.get("sweeps"):
+        parts.append("<h2>Sweeps</h2>")
+        for s in result["sweeps"]:
+            rows = "".join(f'<tr><td>{p["value"]}</td><td>{p["tokens_mean"]:.2f}</td><td>{p["tokens_p95"]:g}</td>'
+                           f'<td>{_f(p["rmse"])}</td><td>{_f(p["max_abs"])}</td><td>{p["decode_failures"]}</td></tr>'
+                           for p in s["points"])
+            parts.append(f'<p><code>{escape(s["spec"])}</code></p><table class="sweep"><tr><th>{escape(s["param"])}</th>'
+                         f'<th>tokens mean</th><th>p95</th><th>RMSE (norm)</th><th>max abs (norm)</th>'
+                         f'<th>decode failures</th></tr>{rows}</table>')
+    notes = list(result.get("notes") or [])
+    notes.append("Normalized error compares against the original clipped to [-1, 1] as the encoder sees it; "
+                 "physical error compares against the raw actions, so clipping shows up there.")
+    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{escape(n)}</li>" for n in notes) + "</ul>")
+    data = json.dumps(result, allow_nan=False, default=_json_default).replace("</", "<\\/")
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>{escape(title)}</title>"
+            f"<style>{CSS}</style></head><body><main>{''.join(parts)}</main>"
+            f'<script type="application/json" id="advtok-report">{data}</script></body></html>\n')
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,326 @@
+"""Round-trip metrics of one fitted tokenizer on a batch of action chunks.
+
+Everything here works on plain numpy chunks ``(N, H, D)`` in raw (physical)
+units, so it runs the same on a LeRobot dataset, a ``.npy`` file or synthetic
+data. The result is a plain dict of JSON types.
+
+Error is measured twice:
+
+* **normalized**: in the tokenizer's own normalized space, where the original is
+  first clipped to [-1, 1] exactly as the encoder clips it. This is the space the
+  quantization bounds of the contract are stated in, and the one that compares
+  across robots.
+* **physical**: in the dataset's units (radians, servo ticks, ...), against the
+  unclipped original, so clipping by the normalizer shows up as error here.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+# Tolerance added to the quantization bounds: decode runs through float64 DCTs
+# and denormalization, which are exact only to a few ulps.
+BOUND_TOL = 1e-6
+
+
+def tokenizer_params(tok) -> dict[str, Any]:
+    """The knobs that distinguish one fitted tokenizer from another, for labels.
+
+    Reads whatever of the usual attribute names the tokenizer carries; missing
+    ones are left out rather than guessed.
+    """
+    out: dict[str, Any] = {"scheme": tok.scheme}
+    for name in ("scale", "bins", "vla0_max", "vocab_size", "min_token"):
+        value = _attr(tok, name)
+        if value is not None:
+            out[name] = value
+    norm = getattr(tok, "normalizer", None)
+    if norm is not None:
+        mode = getattr(norm, "mode", None)
+        out["normalization"] = str(mode) if mode is not None else "fitted"
+    else:
+        out["normalization"] = None
+    vlm = getattr(tok, "vlm", None)
+    if vlm is not None:
+        out["vlm_tokenizer"] = getattr(vlm, "name", None)
+    return out
+
+
+def _attr(tok, name: str):
+    """``tok.name`` or ``tok.config[name]`` / ``tok.params[name]``, as a JSON scalar."""
+    value = getattr(tok, name, None)
+    if value is None:
+        for holder in ("config", "params", "manifest"):
+            cfg = getattr(tok, holder, None)
+            if isinstance(cfg, dict) and name in cfg:
+                value = cfg[name]
+                break
+            if cfg is not None and hasattr(cfg, name):
+                value = getattr(cfg, name)
+                break
+    if isinstance(value, (np.integer, np.floating)):
+        value = value.item()
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        return value
+    return None
+
+
+def scheme_label(params: dict[str, Any]) -> str:
+    """A short human name such as ``fast (scale 10)`` or ``bins (256)``."""
+    scheme = params.get("scheme", "?")
+    if scheme in ("fast", "textual-fast") and "scale" in params:
+        return f"{scheme} (scale {_num(params['scale'])})"
+    if scheme == "bins" and "bins" in params:
+        return f"bins ({params['bins']})"
+    if scheme == "vla0" and "vla0_max" in params:
+        return f"vla0 (B={params['vla0_max']})"
+    return str(scheme)
+
+
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any] | None:
+    """The quantization bound a correct round trip stays within, in normalized units.
+
+    Returns ``{"kind": "l2", "value": b}`` (FAST: the whole chunk's L2 error) or
+    ``{"kind": "max_abs", "value": b}`` (bins, vla0: every scalar), or ``None``
+    when the tokenizer does not expose the parameter the bound needs.
+
+    >>> class T: scheme, scale = "fast", 10.0
+    >>> round_trip_bound(T(), 16, 6)["kind"]
+    'l2'
+    """
+    scheme = tok.scheme
+    if scheme in ("fast", "textual-fast"):
+        scale = _attr(tok, "scale")
+        if not scale:
+            return None
+        return {"kind": "l2", "value": 0.5 * math.sqrt(horizon * action_dim) / float(scale)}
+    if scheme == "bins":
+        n = _attr(tok, "bins")
+        return None if not n else {"kind": "max_abs", "value": 1.0 / float(n)}
+    if scheme == "vla0":
+        b = _attr(tok, "vla0_max")
+        return None if not b else {"kind": "max_abs", "value": 1.0 / float(b)}
+    return None
+
+
+def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
+    """The original chunks in normalized space, clipped to [-1, 1] like the encoder does."""
+    z = np.asarray(tok.normalize(chunks), dtype=np.float64)
+    return np.clip(z, -1.0, 1.0)
+
+
+def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray | None:
+    """Per chunk: error minus its bound (> 0 means out of bounds), or None without a bound.
+
+    ``decoded`` rows that are NaN (decode failures) give ``inf``.
+    """
+    n, h, d = chunks.shape
+    bound = round_trip_bound(tok, h, d)
+    if bound is None:
+        return None
+    err = np.asarray(tok.normalize(decoded), dtype=np.float64) - normalized_reference(tok, chunks)
+    if bound["kind"] == "l2":
+        stat = np.sqrt(np.sum(err.reshape(n, -1) ** 2, axis=1))
+    else:
+        stat = np.max(np.abs(err.reshape(n, -1)), axis=1)
+    stat = np.where(np.isfinite(stat), stat, np.inf)
+    return stat - (bound["value"] + BOUND_TOL)
+
+
+def error_stats(err: np.ndarray, dim_names: Sequence[str]) -> dict[str, Any]:
+    """RMSE, MAE and max abs error overall and per dim of an error array ``(N, H, D)``."""
+    d = err.shape[-1]
+    if err.shape[0] == 0:
+        nan = [None] * d
+        return {"rmse": None, "mae": None, "max_abs": None,
+                "per_dim": {"names": list(dim_names), "rmse": nan, "mae": nan, "max_abs": nan}}
+    flat = err.reshape(-1, d)
+    sq = flat ** 2
+    ab = np.abs(flat)
+    return {
+        "rmse": float(np.sqrt(sq.mean())),
+        "mae": float(ab.mean()),
+        "max_abs": float(ab.max()),
+        "per_dim": {
+            "names": list(dim_names),
+            "rmse": np.sqrt(sq.mean(axis=0)).tolist(),
+            "mae": ab.mean(axis=0).tolist(),
+            "max_abs": ab.max(axis=0).tolist(),
+        },
+    }
+
+
+def length_histogram(lengths: np.ndarray, max_bars: int = 40) -> dict[str, list]:
+    """Token-length histogram as ``edges`` (len k+1) and ``counts`` (len k), integer-aligned."""
+    if lengths.size == 0:
+        return {"edges": [0, 1], "counts": [0]}
+    lo, hi = int(lengths.min()), int(lengths.max())
+    width = max(1, math.ceil((hi - lo + 1) / max_bars))
+    edges = list(range(lo, hi + width + 1, width))
+    counts, _ = np.histogram(lengths, bins=edges)
+    return {"edges": edges, "counts": counts.tolist()}
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else 0.0
+
+
+def _frame_ref(frame_ids, i: int) -> dict[str, Any]:
+    ref: dict[str, Any] = {"chunk": int(i)}
+    if frame_ids is not None:
+        ref.update({k: int(v[i]) for k, v in frame_ids.items()})
+    return ref
+
+
+def evaluate(
+    tok,
+    chunks: np.ndarray,
+    *,
+    dim_names: Sequence[str] | None = None,
+    frame_ids: dict[str, np.ndarray] | None = None,
+    n_worst: int = 5,
+    n_traj_dims: int = 3,
+    name: str | None = None,
+) -> dict[str, Any]:
+    """Encode and decode ``chunks`` with ``tok`` and measure what the round trip costs.
+
+    ``frame_ids`` maps names such as ``index``, ``episode_index``, ``frame_index``
+    to arrays of length N, so the worst chunks can be named by frame.
+
+    >>> import advtok, numpy as np
+    >>> x = np.random.default_rng(0).normal(size=(64, 8, 2))
+    >>> m = evaluate(advtok.fit(x, scheme="bins"), x)
+    >>> m["tokens"]["naive"], m["decode_failures"]["count"]
+    (16, 0)
+    """
+    chunks = np.asarray(chunks, dtype=np.float64)
+    if chunks.ndim != 3:
+        from advtok.errors import ShapeError
+
+        raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {chunks.shape}")
+    n, h, d = chunks.shape
+    names = list(dim_names) if dim_names is not None else [f"dim_{j}" for j in range(d)]
+    if len(names) != d:
+        names = [f"dim_{j}" for j in range(d)]
+
+    t0 = time.perf_counter()
+    ids = tok.encode(chunks)
+    enc_s = time.perf_counter() - t0
+    lengths = np.array([len(s) for s in ids], dtype=np.int64)
+
+    decode_kwargs = {}
+    if getattr(tok, "horizon", None) is None:
+        decode_kwargs = {"horizon": h, "action_dim": d}
+    t0 = time.perf_counter()
+    decoded, valid = tok.decode(ids, on_error="mask", **decode_kwargs)
+    dec_s = time.perf_counter() - t0
+    decoded = np.asarray(decoded, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+
+    ok = np.flatnonzero(valid)
+    ref_n = normalized_reference(tok, chunks[ok])
+    err_n = np.asarray(tok.normalize(decoded[ok]), dtype=np.float64) - ref_n
+    err_p = decoded[ok] - chunks[ok]
+
+    # Worst chunks by normalized RMSE: that is what compares across dims.
+    per_chunk = np.sqrt(np.mean(err_n.reshape(len(ok), -1) ** 2, axis=1)) if len(ok) else np.zeros(0)
+    order = np.argsort(-per_chunk, kind="stable")[:n_worst]
+    worst = []
+    for j in order:
+        i = int(ok[j])
+        ref = _frame_ref(frame_ids, i)
+        ref.update({
+            "rmse": float(per_chunk[j]),
+            "max_abs": float(np.abs(err_n[j]).max()),
+            "max_abs_physical": float(np.abs(err_p[j]).max()),
+            "tokens": int(lengths[i]),
+        })
+        worst.append(ref)
+
+    trajectory = None
+    if len(order):
+        j = int(order[0])
+        dim_err = np.sqrt(np.mean(err_n[j] ** 2, axis=0))
+        dims = [int(k) for k in np.argsort(-dim_err, kind="stable")[:n_traj_dims]]
+        trajectory = {
+            "chunk": int(ok[j]),
+            "dims": dims,
+            "dim_names": [names[k] for k in dims],
+            "original": chunks[ok[j]][:, dims].T.tolist(),
+            "reconstructed": decoded[ok[j]][:, dims].T.tolist(),
+        }
+
+    excess = chunk_bound_excess(tok, chunks[ok], decoded[ok])
+    bound = round_trip_bound(tok, h, d)
+    within = None
+    if excess is not None:
+        within = {"bound": bound, "out_of_bound": int(np.sum(excess > 0)),
+                  "out_of_bound_chunks": [int(ok[k]) for k in np.flatnonzero(excess > 0)[:20]]}
+
+    clip = tok.clip_counts(chunks)
+    norm_clip = np.asarray(clip.get("normalization", np.zeros(d)), dtype=np.int64).reshape(-1)
+    code_clip = int(np.asarray(clip.get("code_range", 0)).sum())
+
+    all_ids = np.concatenate([np.asarray(s, dtype=np.int64) for s in ids]) if n else np.zeros(0, np.int64)
+    uniq, counts = np.unique(all_ids, return_counts=True)
+    p = counts / max(1, counts.sum())
+    entropy = float(-(p * np.log2(p)).sum()) if p.size else 0.0
+    vocab_size = int(getattr(tok, "vocab_size", 0) or 0)
+
+    failed = np.flatnonzero(~valid)
+    params = tokenizer_params(tok)
+    naive = h * d
+    mean_len = float(lengths.mean()) if n else 0.0
+    return {
+        "name": name or scheme_label(params),
+        "scheme": tok.scheme,
+        "params": params,
+        "n_chunks": int(n),
+        "tokens": {
+            "naive": int(naive),
+            "mean": mean_len,
+            "p50": _percentile(lengths, 50),
+            "p95": _percentile(lengths, 95),
+            "min": int(lengths.min()) if n else 0,
+            "max": int(lengths.max()) if n else 0,
+            "total": int(lengths.sum()),
+            "compression": float(naive / mean_len) if mean_len else None,
+            "histogram": length_histogram(lengths),
+        },
+        "error": {
+            "normalized": error_stats(err_n, names),
+            "physical": error_stats(err_p, names),
+        },
+        "worst_chunks": worst,
+        "worst_trajectory": trajectory,
+        "bound": within,
+        "clipping": {
+            "normalization": int(norm_clip.sum()),
+            "normalization_per_dim": norm_clip.tolist(),
+            "normalization_share": float(norm_clip.sum() / max(1, n * h * d)),
+            "code_range": code_clip,
+        },
+        "vocab": {
+            "size": vocab_size,
+            "used": int(uniq.size),
+            "share_used": float(uniq.size / vocab_size) if vocab_size else None,
+            "entropy_bits": entropy,
+            "max_entropy_bits": float(math.log2(uniq.size)) if uniq.size > 1 else 0.0,
+        },
+        "decode_failures": {
+            "count": int(failed.size),
+            "chunks": [_frame_ref(frame_ids, int(i)) for i in failed[:20]],
+        },
+        "throughput": {
+            "encode_chunks_per_s": float(n / enc_s) if enc_s > 0 else None,
+            "decode_chunks_per_s": float(n / dec_s) if dec_s > 0 else None,
+        },
+    }

@@ -1,0 +1,129 @@
+"""Sweeps: refit one scheme over a list of settings and trace tokens against error.
+
+A sweep answers "which scale / bin count should I pick?": each setting is fitted
+on the same chunks, scored with :func:`advtok.report.metrics.evaluate`, and the
+cheapest setting that meets a target RMSE (normalized space) is named.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from advtok.errors import AdvtokError
+
+# Which scheme a bare parameter name belongs to.
+DEFAULT_SCHEME = {"scale": "fast", "vocab_size": "fast", "bins": "bins", "vla0_max": "vla0"}
+SCHEMES = ("bins", "fast", "vla0", "textual-fast")
+SWEEPABLE = {
+    "fast": ("scale", "vocab_size"),
+    "textual-fast": ("scale", "vocab_size"),
+    "bins": ("bins",),
+    "vla0": ("vla0_max",),
+}
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """One parsed ``--sweep`` argument: ``scheme``'s ``param`` takes each of ``values``."""
+
+    scheme: str
+    param: str
+    values: tuple
+
+    @property
+    def text(self) -> str:
+        return f"{self.scheme}.{self.param}=" + ",".join(f"{v:g}" if isinstance(v, float) else str(v)
+                                                        for v in self.values)
+
+
+def parse_sweep(text: str) -> SweepSpec:
+    """Parse ``scale=5,10,20`` or ``textual-fast.scale=5,10`` or ``bins=64,256``.
+
+    >>> parse_sweep("scale=5,10.5")
+    SweepSpec(scheme='fast', param='scale', values=(5, 10.5))
+    >>> parse_sweep("bins=64,256").scheme
+    'bins'
+    """
+    if "=" not in text:
+        raise AdvtokError(
+            f"expected a sweep like 'scale=5,10,20' or 'bins=64,256,1024', got {text!r}; "
+            "write PARAM=V1,V2,... (optionally SCHEME.PARAM=...)"
+        )
+    key, _, raw = text.partition("=")
+    key = key.strip()
+    scheme, _, param = key.rpartition(".")
+    if not scheme:
+        if param not in DEFAULT_SCHEME:
+            raise AdvtokError(
+                f"cannot sweep {param!r}: expected one of {', '.join(sorted(DEFAULT_SCHEME))} "
+                "(or SCHEME.PARAM such as textual-fast.scale)"
+            )
+        scheme = DEFAULT_SCHEME[param]
+    if scheme not in SWEEPABLE:
+        raise AdvtokError(f"unknown scheme {scheme!r} in sweep {text!r}; expected one of {', '.join(SCHEMES)}")
+    if param not in SWEEPABLE[scheme]:
+        raise AdvtokError(
+            f"{scheme} has no sweepable parameter {param!r}; it has {', '.join(SWEEPABLE[scheme])}"
+        )
+    values = []
+    for part in raw.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            values.append(int(part))
+        except ValueError:
+            try:
+                values.append(float(part))
+            except ValueError:
+                raise AdvtokError(f"sweep value {part!r} in {text!r} is not a number") from None
+    if not values:
+        raise AdvtokError(f"sweep {text!r} lists no values; write e.g. {param}=5,10,20")
+    if param in ("bins", "vla0_max", "vocab_size"):
+        bad = [v for v in values if not float(v).is_integer() or v < 2]
+        if bad:
+            raise AdvtokError(f"{param} must be whole numbers >= 2, got {bad} in {text!r}")
+        values = [int(v) for v in values]
+    elif any(v <= 0 for v in values):
+        raise AdvtokError(f"{param} must be positive, got {text!r}")
+    return SweepSpec(scheme=scheme, param=param, values=tuple(values))
+
+
+def run_sweep(
+    spec: SweepSpec,
+    chunks: np.ndarray,
+    fit: Callable[..., Any],
+    evaluate: Callable[..., dict],
+) -> dict[str, Any]:
+    """Fit ``spec.scheme`` at each value with ``fit(chunks, scheme=, **{param: v})`` and score it."""
+    points = []
+    for value in spec.values:
+        tok = fit(chunks, scheme=spec.scheme, **{spec.param: value})
+        m = evaluate(tok, chunks)
+        points.append({
+            "value": value,
+            "name": m["name"],
+            "tokens_mean": m["tokens"]["mean"],
+            "tokens_p95": m["tokens"]["p95"],
+            "rmse": m["error"]["normalized"]["rmse"],
+            "max_abs": m["error"]["normalized"]["max_abs"],
+            "rmse_physical_per_dim": m["error"]["physical"]["per_dim"]["rmse"],
+            "decode_failures": m["decode_failures"]["count"],
+        })
+    return {"scheme": spec.scheme, "param": spec.param, "spec": spec.text, "points": points}
+
+
+def cheapest_meeting(candidates: list[dict], target_rmse: float,
+                     tokens_key: str = "tokens_mean", rmse_key: str = "rmse") -> dict | None:
+    """The candidate with the fewest mean tokens whose RMSE is <= target, or None.
+
+    >>> cheapest_meeting([{"tokens_mean": 9, "rmse": .1}, {"tokens_mean": 5, "rmse": .01}], .05)
+    {'tokens_mean': 5, 'rmse': 0.01}
+    """
+    ok = [c for c in candidates if c.get(rmse_key) is not None and c[rmse_key] <= target_rmse]
+    if not ok:
+        return None
+    return min(ok, key=lambda c: (c[tokens_key], c[rmse_key]))

@@ -1,0 +1,141 @@
+"""The report in the terminal: rich tables for people (``--json`` is for scripts)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from rich.console import Console, Group
+from rich.table import Table
+from rich.text import Text
+
+
+def _f(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
+            return f"{v:.{max(1, digits - 1)}e}"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _rate(v) -> str:
+    return "–" if v is None else f"{v:,.0f}"
+
+
+def summary_table(r: dict) -> Table:
+    t = Table(title="Tokens and round-trip error per tokenizer", title_justify="left", show_lines=False)
+    for col, just in (("scheme", "left"), ("H", "right"), ("tok mean", "right"), ("p50", "right"),
+                      ("p95", "right"), ("max", "right"), ("vs H·D", "right"), ("total", "right"),
+                      ("RMSE norm", "right"), ("MAE norm", "right"), ("max|e| norm", "right"),
+                      ("RMSE phys", "right"), ("clipped", "right"), ("out of code", "right"),
+                      ("vocab used", "right"), ("entropy", "right"), ("fail", "right"),
+                      ("enc/s", "right"), ("dec/s", "right")):
+        t.add_column(col, justify=just, no_wrap=True)
+    for s in r["schemes"]:
+        tk, en, ep, v, c = (s["tokens"], s["error"]["normalized"], s["error"]["physical"], s["vocab"],
+                            s["clipping"])
+        fails = s["decode_failures"]["count"]
+        t.add_row(
+            s["name"], str(s["horizon"]), f'{tk["mean"]:.2f}', f'{tk["p50"]:g}', f'{tk["p95"]:g}', str(tk["max"]),
+            f'{_f(tk["compression"], 3)}x', f'{tk["total"]:,}', _f(en["rmse"]), _f(en["mae"]), _f(en["max_abs"]),
+            _f(ep["rmse"]), f'{c["normalization"]:,}', f'{c["code_range"]:,}',
+            "–" if v["share_used"] is None else f'{v["used"]} ({100 * v["share_used"]:.1f}%)',
+            f'{v["entropy_bits"]:.2f}b', Text(str(fails), style="bold red" if fails else ""),
+            _rate(s["throughput"]["encode_chunks_per_s"]), _rate(s["throughput"]["decode_chunks_per_s"]),
+        )
+    return t
+
+
+def per_dim_table(r: dict, max_dims: int = 64) -> Table:
+    t = Table(title="RMSE per action dim (normalized | physical units)", title_justify="left")
+    t.add_column("dim", no_wrap=True)
+    for s in r["schemes"]:
+        t.add_column(s["name"], justify="right", no_wrap=True)
+    for j, name in enumerate(r["dim_names"][:max_dims]):
+        cells = [f'{_f(s["error"]["normalized"]["per_dim"]["rmse"][j], 3)} | '
+                 f'{_f(s["error"]["physical"]["per_dim"]["rmse"][j], 3)}' for s in r["schemes"]]
+        t.add_row(str(name), *cells)
+    return t
+
+
+def worst_table(r: dict) -> Table:
+    t = Table(title="Worst chunks (by normalized RMSE)", title_justify="left")
+    for col in ("scheme", "chunk", "episode", "frame", "RMSE norm", "max|e| phys", "tokens"):
+        t.add_column(col, justify="left" if col == "scheme" else "right", no_wrap=True)
+    for s in r["schemes"]:
+        for w in s["worst_chunks"][:3]:
+            t.add_row(s["name"], str(w["chunk"]), str(w.get("episode_index", "–")), str(w.get("frame_index", "–")),
+                      _f(w["rmse"]), _f(w["max_abs_physical"]), str(w["tokens"]))
+    return t
+
+
+def sweep_table(s: dict) -> Table:
+    t = Table(title=f'Sweep {s["spec"]}', title_justify="left")
+    for col in (s["param"], "tok mean", "p95", "RMSE norm", "max|e| norm", "fail"):
+        t.add_column(col, justify="right", no_wrap=True)
+    for p in s["points"]:
+        t.add_row(str(p["value"]), f'{p["tokens_mean"]:.2f}', f'{p["tokens_p95"]:g}', _f(p["rmse"]),
+                  _f(p["max_abs"]), str(p["decode_failures"]))
+    return t
+
+
+def check_renderables(c: dict) -> list:
+    out = []
+    if c["ok"]:
+        out.append(Text(f'check: all {c["frames_checked"]:,} frames of {c["column"]} decode to their chunk '
+                        "within the bound", style="bold green"))
+        return out
+    out.append(Text(f'check FAILED: {c["frames_failed"]:,} of {c["frames_checked"]:,} frames of {c["column"]} '
+                    "do not decode to their chunk within the bound", style="bold red"))
+    t = Table(title="Frames whose stored tokens are wrong", title_justify="left")
+    for col in ("index", "episode", "frame", "what is wrong"):
+        t.add_column(col, justify="left" if col == "what is wrong" else "right")
+    for f in c["failures"][:20]:
+        t.add_row(str(f.get("index", "–")), str(f.get("episode_index", "–")), str(f.get("frame_index", "–")),
+                  f["reason"])
+    out.append(t)
+    if c["frames_failed"] > 20:
+        out.append(Text(f'... and {c["frames_failed"] - 20} more (see --json)'))
+    return out
+
+
+def render_table(result: dict[str, Any], console: Console | None = None) -> None:
+    """Print the report to ``console`` (stdout by default).
+
+    >>> from rich.console import Console
+    >>> render_table({"source": {}, "schemes": [], "sweeps": [], "target": None, "check": None,
+    ...               "n_chunks": 0, "horizon": 4, "action_dim": 1, "dim_names": ["x"], "notes": []},
+    ...              Console(width=80, file=open("/dev/null", "w")))
+    """
+    console = console or Console()
+    src = result.get("source") or {}
+    head = f'{src.get("name") or src.get("path") or "chunks"}: {result.get("n_chunks", 0):,} chunks, ' \
+           f'H={result.get("horizon")}, D={result.get("action_dim")}'
+    items: list = [Text(head, style="bold")]
+    if result.get("check"):
+        items += check_renderables(result["check"])
+    if result.get("schemes"):
+        items += [summary_table(result), per_dim_table(result), worst_table(result)]
+    for s in result.get("sweeps") or []:
+        items.append(sweep_table(s))
+    t = result.get("target")
+    if t:
+        if t["cheapest_scheme"]:
+            items.append(Text(f'target RMSE {t["rmse"]:g}: cheapest compared tokenizer is {t["cheapest_scheme"]} '
+                              f'({t["cheapest_scheme_tokens_mean"]:.2f} tokens/chunk)', style="green"))
+        else:
+            items.append(Text(f'target RMSE {t["rmse"]:g}: no compared tokenizer meets it', style="yellow"))
+        for s in t["sweeps"]:
+            if s["value"] is not None:
+                items.append(Text(f'target RMSE {t["rmse"]:g}: {s["spec"]} -> cheapest {s["param"]}={s["value"]} '
+                                  f'({s["tokens_mean"]:.2f} tokens/chunk, RMSE {_f(s["rmse"])})', style="green"))
+            else:
+                items.append(Text(f'target RMSE {t["rmse"]:g}: {s["spec"]} -> no setting meets it '
+                                  f'(best RMSE {_f(s["best_rmse"])})', style="yellow"))
+    for n in result.get("notes") or []:
+        items.append(Text(f"note: {n}", style="dim"))
+    console.print(Group(*items))
