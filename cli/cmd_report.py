@@ -1,9 +1,70 @@
-"""Commands of this area; filled in by the area's owner."""
+"""``advtok report``: tokens against round-trip error, side by side, as a table, JSON and HTML."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import List, Optional
+
 import typer
+from rich.console import Console
+
+from advtok.errors import AdvtokError
+
+
+def report(
+    dataset: Path = typer.Argument(..., help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
+    tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", help="Fitted tokenizer folder to score; repeatable."),
+    schemes: Optional[str] = typer.Option(None, "--schemes", "-s", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", "-H", help="Chunk length H in steps (default: the tokenizer's, else 10)."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for vla0 / textual-fast (default qwen2.5)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number as JSON to this file ('-' for stdout)."),
+    html_out: Optional[Path] = typer.Option(None, "--html", help="Write a self-contained HTML page with the pictures to this file."),
+    sweep: Optional[List[str]] = typer.Option(None, "--sweep", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
+    target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE (normalized units) is at most this."),
+    action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column (default: action, or actions where only that exists)."),
+    stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
+) -> None:
+    """Show what each tokenizer costs in tokens and round-trip error on DATASET.
+
+    On a dataset written by 'advtok encode' it also checks that every frame's
+    stored tokens decode to that frame's action chunk, and exits 1 naming any
+    frame that does not.
+
+    Example: advtok report data/so101 --schemes bins,fast --sweep scale=5,10,20 --html report.html
+    """
+    import advtok.report as rep
+
+    toks = [str(t) for t in tokenizer or []]
+    sweeps = list(sweep or [])
+    if str(dataset).endswith(".npy"):
+        import numpy as np
+
+        if not dataset.is_file():
+            raise AdvtokError(f"{dataset}: no such file; expected a .npy array of action chunks (N, H, D).")
+        result = rep.report_chunks(np.load(dataset), tokenizers=toks, schemes=schemes, horizon=horizon,
+                                   vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
+                                   source={"kind": "npy", "path": str(dataset), "name": dataset.name})
+    else:
+        result = rep.report_dataset(dataset, tokenizers=toks, schemes=schemes, horizon=horizon,
+                                    vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
+                                    action_key=action_key, stride=stride)
+
+    to_stdout = json_out is not None and str(json_out) == "-"
+    if to_stdout:
+        typer.echo(rep.to_json(result))
+    else:
+        rep.render_table(result, Console())
+        if json_out is not None:
+            rep.to_json(result, json_out)
+            Console(stderr=True).print(f"wrote {json_out}")
+    if html_out is not None:
+        html_out.write_text(rep.render_html(result), encoding="utf-8")
+        Console(stderr=True).print(f"wrote {html_out}")
+    check = result.get("check")
+    if check is not None and not check["ok"]:
+        raise typer.Exit(code=1)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``advtok report`` to ``app``."""
+    app.command("report")(report)

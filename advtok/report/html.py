@@ -8,11 +8,11 @@ id="advtok-report">``), which browsers never execute.
 from __future__ import annotations
 
 import json
-import math
 from html import escape
 from typing import Any
 
 from advtok.report import svg
+from advtok.report.rows import num
 
 CSS = """
 body{margin:0;background:#f6f6f4;color:#1d1d1d;font:14px/1.45 system-ui,-apple-system,"Segoe UI",Helvetica,Arial,sans-serif}
@@ -30,53 +30,26 @@ figcaption{font-size:12.5px;color:#444;margin-top:4px}
 .ok{background:#e8f5e9;border:1px solid #9ccc9f}.bad{background:#fdecea;border:1px solid #e6a29b}
 .info{background:#eef4fb;border:1px solid #a9c4e3}
 .swatch{display:inline-block;width:10px;height:10px;margin-right:5px;vertical-align:baseline}
+tr.sec td{background:#f3f3f0;font-weight:600;color:#335}
+td.alarm{color:#b00;font-weight:700}
 code{background:#eee;padding:0 3px;border-radius:3px}
 """
 
 
-def _f(v: Any, digits: int = 4) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return str(v)
-        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
-            return f"{v:.{max(1, digits - 1)}e}"
-        return f"{v:.{digits}g}"
-    return escape(str(v))
-
-
-def _rate(v: Any) -> str:
-    return "–" if v is None else f"{v:,.0f}"
-
-
 def _summary_table(r: dict) -> str:
-    head = ("scheme", "H", "tokens mean", "p50", "p95", "max", "vs H·D bins", "total tokens",
-            "RMSE (norm)", "MAE (norm)", "max abs (norm)", "RMSE (phys)", "clipped (norm.)",
-            "outside code range", "vocab used", "entropy bits", "decode failures", "encode/s", "decode/s")
-    rows = []
-    for i, s in enumerate(r["schemes"]):
-        t, en, ep = s["tokens"], s["error"]["normalized"], s["error"]["physical"]
-        v, c = s["vocab"], s["clipping"]
-        share = "–" if v["share_used"] is None else f'{v["used"]} ({100 * v["share_used"]:.1f}%)'
-        fails = s["decode_failures"]["count"]
-        cells = [
-            f'<td class="l"><span class="swatch" style="background:{svg.color(i)}"></span>{escape(s["name"])}</td>',
-            f'<td>{s["horizon"]}</td>', f'<td>{t["mean"]:.2f}</td>', f'<td>{t["p50"]:g}</td>',
-            f'<td>{t["p95"]:g}</td>', f'<td>{t["max"]}</td>',
-            f'<td>{_f(t["compression"], 3)}×</td>', f'<td>{t["total"]:,}</td>',
-            f'<td>{_f(en["rmse"])}</td>', f'<td>{_f(en["mae"])}</td>', f'<td>{_f(en["max_abs"])}</td>',
-            f'<td>{_f(ep["rmse"])}</td>',
-            f'<td>{c["normalization"]:,} ({100 * c["normalization_share"]:.2f}%)</td>',
-            f'<td>{c["code_range"]:,}</td>', f'<td>{share}</td>',
-            f'<td>{v["entropy_bits"]:.2f}</td>',
-            f'<td style="{"color:#b00;font-weight:600" if fails else ""}">{fails}</td>',
-            f'<td>{_rate(s["throughput"]["encode_chunks_per_s"])}</td>',
-            f'<td>{_rate(s["throughput"]["decode_chunks_per_s"])}</td>',
-        ]
-        rows.append("<tr>" + "".join(cells) + "</tr>")
-    ths = "".join(f'<th class="{"l" if i == 0 else ""}">{escape(h)}</th>' for i, h in enumerate(head))
-    return f'<div class="scroll"><table id="summary"><tr>{ths}</tr>{"".join(rows)}</table></div>'
+    from advtok.report.rows import summary_rows
+
+    head = '<tr><th class="l"></th>' + "".join(
+        f'<th><span class="swatch" style="background:{svg.color(i)}"></span>{escape(s["name"])}</th>'
+        for i, s in enumerate(r["schemes"])) + "</tr>"
+    body, last = [], None
+    for section, label, cells, alarms in summary_rows(r):
+        if section != last:
+            body.append(f'<tr class="sec"><td class="l" colspan="{len(cells) + 1}">{escape(section)}</td></tr>')
+            last = section
+        tds = "".join(f'<td class="{"alarm" if a else ""}">{escape(c)}</td>' for c, a in zip(cells, alarms))
+        body.append(f'<tr><td class="l">{escape(label)}</td>{tds}</tr>')
+    return f'<div class="scroll"><table id="summary">{head}{"".join(body)}</table></div>'
 
 
 def _per_dim_table(r: dict) -> str:
@@ -89,8 +62,8 @@ def _per_dim_table(r: dict) -> str:
         cells = [f'<td class="l">{escape(str(n))}</td>']
         for s in schemes:
             en, ep = s["error"]["normalized"]["per_dim"], s["error"]["physical"]["per_dim"]
-            cells += [f'<td>{_f(en["rmse"][j])}</td>', f'<td>{_f(ep["rmse"][j])}</td>',
-                      f'<td>{_f(ep["max_abs"][j])}</td>']
+            cells += [f'<td>{num(en["rmse"][j])}</td>', f'<td>{num(ep["rmse"][j])}</td>',
+                      f'<td>{num(ep["max_abs"][j])}</td>']
         body.append("<tr>" + "".join(cells) + "</tr>")
     return f'<div class="scroll"><table id="per-dim"><tr>{head}</tr>{"".join(body)}</table></div>'
 
@@ -101,8 +74,8 @@ def _worst_table(r: dict) -> str:
         for w in s["worst_chunks"]:
             where = ", ".join(f"{k} {w[k]}" for k in ("episode_index", "frame_index", "index") if k in w)
             rows.append(f'<tr><td class="l">{escape(s["name"])}</td><td>{w["chunk"]}</td>'
-                        f'<td class="l">{escape(where)}</td><td>{_f(w["rmse"])}</td><td>{_f(w["max_abs"])}</td>'
-                        f'<td>{_f(w["max_abs_physical"])}</td><td>{w["tokens"]}</td></tr>')
+                        f'<td class="l">{escape(where)}</td><td>{num(w["rmse"])}</td><td>{num(w["max_abs"])}</td>'
+                        f'<td>{num(w["max_abs_physical"])}</td><td>{w["tokens"]}</td></tr>')
     head = ('<tr><th class="l">scheme</th><th>chunk</th><th class="l">frame</th><th>RMSE (norm)</th>'
             '<th>max abs (norm)</th><th>max abs (phys)</th><th>tokens</th></tr>')
     return f'<div class="scroll"><table id="worst">{head}{"".join(rows)}</table></div>'
@@ -138,9 +111,9 @@ def _target_section(r: dict) -> str:
     for s in t["sweeps"]:
         if s["value"] is not None:
             lines.append(f'Sweep <code>{escape(s["spec"])}</code>: cheapest setting <b>{s["param"]}={s["value"]}</b> '
-                         f'({s["tokens_mean"]:.2f} tokens, RMSE {_f(s["rmse"])}).')
+                         f'({s["tokens_mean"]:.2f} tokens, RMSE {num(s["rmse"])}).')
         else:
-            lines.append(f'Sweep <code>{escape(s["spec"])}</code>: no setting meets it (best RMSE {_f(s["best_rmse"])}).')
+            lines.append(f'Sweep <code>{escape(s["spec"])}</code>: no setting meets it (best RMSE {num(s["best_rmse"])}).')
     return f'<div class="box info" id="target">{"<br>".join(lines)}</div>'
 
 
@@ -236,7 +209,7 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
         parts.append("<h2>Sweeps</h2>")
         for s in result["sweeps"]:
             rows = "".join(f'<tr><td>{p["value"]}</td><td>{p["tokens_mean"]:.2f}</td><td>{p["tokens_p95"]:g}</td>'
-                           f'<td>{_f(p["rmse"])}</td><td>{_f(p["max_abs"])}</td><td>{p["decode_failures"]}</td></tr>'
+                           f'<td>{num(p["rmse"])}</td><td>{num(p["max_abs"])}</td><td>{p["decode_failures"]}</td></tr>'
                            for p in s["points"])
             parts.append(f'<p><code>{escape(s["spec"])}</code></p><table class="sweep"><tr><th>{escape(s["param"])}</th>'
                          f'<th>tokens mean</th><th>p95</th><th>RMSE (norm)</th><th>max abs (norm)</th>'

@@ -182,11 +182,15 @@ def histogram(edges: Sequence[float], counts: Sequence[int], *, title: str, xlab
     """Bars over integer-aligned bins; ``edges`` has one more entry than ``counts``."""
     f = Frame(width, height, left=56, title=title, label=title)
     lo, hi = float(edges[0]), float(edges[-1])
+    if hi - lo < 6:  # a few (or one) lengths: widen the axis so bars do not fill it
+        pad = (6 - (hi - lo)) / 2
+        lo, hi = lo - math.floor(pad), hi + math.ceil(pad)
     xs = Scale(lo, hi, f.x0, f.x1)
     top = max(counts, default=1) or 1
     ticks = nice_ticks(0, top, 4)
     ys = Scale(0, ticks[-1], f.y0, f.y1)
-    xt = [t for t in nice_ticks(lo, hi, 6) if lo <= t <= hi]
+    # Token counts are whole numbers: tick between bars, at integers only.
+    xt = [t for t in nice_ticks(lo, hi, 6) if lo <= t <= hi and float(t).is_integer()]
     f.axes(xs, ys, xticks=xt, yticks=ticks, xlabel=xlabel, ylabel="chunks")
     for i, c in enumerate(counts):
         if c <= 0:

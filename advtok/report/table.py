@@ -2,51 +2,29 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from rich.console import Console, Group
 from rich.table import Table
 from rich.text import Text
 
-
-def _f(v: Any, digits: int = 4) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return str(v)
-        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
-            return f"{v:.{max(1, digits - 1)}e}"
-        return f"{v:.{digits}g}"
-    return str(v)
-
-
-def _rate(v) -> str:
-    return "–" if v is None else f"{v:,.0f}"
+from advtok.report.rows import num
 
 
 def summary_table(r: dict) -> Table:
-    t = Table(title="Tokens and round-trip error per tokenizer", title_justify="left", show_lines=False)
-    for col, just in (("scheme", "left"), ("H", "right"), ("tok mean", "right"), ("p50", "right"),
-                      ("p95", "right"), ("max", "right"), ("vs H·D", "right"), ("total", "right"),
-                      ("RMSE norm", "right"), ("MAE norm", "right"), ("max|e| norm", "right"),
-                      ("RMSE phys", "right"), ("clipped", "right"), ("out of code", "right"),
-                      ("vocab used", "right"), ("entropy", "right"), ("fail", "right"),
-                      ("enc/s", "right"), ("dec/s", "right")):
-        t.add_column(col, justify=just, no_wrap=True)
+    """Metrics down the side, one column per tokenizer."""
+    from advtok.report.rows import summary_rows
+
+    t = Table(title="Tokens and round-trip error per tokenizer", title_justify="left")
+    t.add_column("", no_wrap=True)
     for s in r["schemes"]:
-        tk, en, ep, v, c = (s["tokens"], s["error"]["normalized"], s["error"]["physical"], s["vocab"],
-                            s["clipping"])
-        fails = s["decode_failures"]["count"]
-        t.add_row(
-            s["name"], str(s["horizon"]), f'{tk["mean"]:.2f}', f'{tk["p50"]:g}', f'{tk["p95"]:g}', str(tk["max"]),
-            f'{_f(tk["compression"], 3)}x', f'{tk["total"]:,}', _f(en["rmse"]), _f(en["mae"]), _f(en["max_abs"]),
-            _f(ep["rmse"]), f'{c["normalization"]:,}', f'{c["code_range"]:,}',
-            "–" if v["share_used"] is None else f'{v["used"]} ({100 * v["share_used"]:.1f}%)',
-            f'{v["entropy_bits"]:.2f}b', Text(str(fails), style="bold red" if fails else ""),
-            _rate(s["throughput"]["encode_chunks_per_s"]), _rate(s["throughput"]["decode_chunks_per_s"]),
-        )
+        t.add_column(s["name"], justify="right", overflow="fold")
+    last = None
+    for section, label, cells, alarms in summary_rows(r):
+        if section != last:
+            t.add_row(Text(section, style="bold cyan"), *[""] * len(cells), end_section=False)
+            last = section
+        t.add_row("  " + label, *[Text(c, style="bold red" if a else "") for c, a in zip(cells, alarms)])
     return t
 
 
@@ -56,8 +34,8 @@ def per_dim_table(r: dict, max_dims: int = 64) -> Table:
     for s in r["schemes"]:
         t.add_column(s["name"], justify="right", no_wrap=True)
     for j, name in enumerate(r["dim_names"][:max_dims]):
-        cells = [f'{_f(s["error"]["normalized"]["per_dim"]["rmse"][j], 3)} | '
-                 f'{_f(s["error"]["physical"]["per_dim"]["rmse"][j], 3)}' for s in r["schemes"]]
+        cells = [f'{num(s["error"]["normalized"]["per_dim"]["rmse"][j], 3)} | '
+                 f'{num(s["error"]["physical"]["per_dim"]["rmse"][j], 3)}' for s in r["schemes"]]
         t.add_row(str(name), *cells)
     return t
 
@@ -69,7 +47,7 @@ def worst_table(r: dict) -> Table:
     for s in r["schemes"]:
         for w in s["worst_chunks"][:3]:
             t.add_row(s["name"], str(w["chunk"]), str(w.get("episode_index", "–")), str(w.get("frame_index", "–")),
-                      _f(w["rmse"]), _f(w["max_abs_physical"]), str(w["tokens"]))
+                      num(w["rmse"]), num(w["max_abs_physical"]), str(w["tokens"]))
     return t
 
 
@@ -78,8 +56,8 @@ def sweep_table(s: dict) -> Table:
     for col in (s["param"], "tok mean", "p95", "RMSE norm", "max|e| norm", "fail"):
         t.add_column(col, justify="right", no_wrap=True)
     for p in s["points"]:
-        t.add_row(str(p["value"]), f'{p["tokens_mean"]:.2f}', f'{p["tokens_p95"]:g}', _f(p["rmse"]),
-                  _f(p["max_abs"]), str(p["decode_failures"]))
+        t.add_row(str(p["value"]), f'{p["tokens_mean"]:.2f}', f'{p["tokens_p95"]:g}', num(p["rmse"]),
+                  num(p["max_abs"]), str(p["decode_failures"]))
     return t
 
 
@@ -132,10 +110,10 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
         for s in t["sweeps"]:
             if s["value"] is not None:
                 items.append(Text(f'target RMSE {t["rmse"]:g}: {s["spec"]} -> cheapest {s["param"]}={s["value"]} '
-                                  f'({s["tokens_mean"]:.2f} tokens/chunk, RMSE {_f(s["rmse"])})', style="green"))
+                                  f'({s["tokens_mean"]:.2f} tokens/chunk, RMSE {num(s["rmse"])})', style="green"))
             else:
                 items.append(Text(f'target RMSE {t["rmse"]:g}: {s["spec"]} -> no setting meets it '
-                                  f'(best RMSE {_f(s["best_rmse"])})', style="yellow"))
+                                  f'(best RMSE {num(s["best_rmse"])})', style="yellow"))
     for n in result.get("notes") or []:
         items.append(Text(f"note: {n}", style="dim"))
     console.print(Group(*items))
