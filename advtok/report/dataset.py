@@ -49,18 +49,24 @@ class DatasetChunks:
     """All actions of a dataset in memory, chunked on demand for any horizon.
 
     The datasets a report is run on fit in memory as actions (F, D); chunks
-    (F, H, D) are built per horizon and cached by the caller.
+    (F, H, D) are built per horizon and cached by the caller. ``starts`` and
+    ``stops`` are each row's episode bounds in global row numbers.
     """
 
-    def __init__(self, src, actions: np.ndarray, starts: np.ndarray, stops: np.ndarray,
-                 episode: np.ndarray, frame: np.ndarray):
-        self.src = src
+    def __init__(self, root: Path, info: dict, action_key: str, actions: np.ndarray, starts: np.ndarray,
+                 stops: np.ndarray, episode: np.ndarray, frame: np.ndarray, *, version: str | None = None,
+                 fps: float | None = None, n_episodes: int | None = None, warnings: Sequence[str] = ()):
+        self.root, self.info, self.action_key = Path(root), info, action_key
         self.actions = actions
         self.starts, self.stops = starts, stops
         self.episode, self.frame = episode, frame
+        self.version, self.fps = version, fps
+        self.n_episodes = n_episodes if n_episodes is not None else int(len(np.unique(episode)))
+        self.warnings = list(warnings)
 
     @classmethod
     def read(cls, root: str | Path, action_key: str | None = None) -> "DatasetChunks":
+        """Read every action of a LeRobot dataset through :mod:`advtok.lerobot`."""
         from advtok.lerobot import open_dataset, read_actions
 
         root = Path(root).expanduser()
@@ -68,15 +74,8 @@ class DatasetChunks:
         acts, starts, stops, episode, frame = [], [], [], [], []
         offset = 0
         for f in src.files:
-            a = read_actions(src, f)
-            acts.append(a)
-            s = np.zeros(f.rows, dtype=np.int64)
-            e = np.zeros(f.rows, dtype=np.int64)
-            ep = np.full(f.rows, -1, dtype=np.int64)
-            for run in f.episodes:
-                s[run.start:run.stop] = run.start + offset
-                e[run.start:run.stop] = run.stop + offset
-                ep[run.start:run.stop] = run.index
+            acts.append(read_actions(src, f))
+            s, e, ep = episode_bounds(f.rows, [(r.index, r.start, r.stop) for r in f.episodes], offset)
             starts.append(s)
             stops.append(e)
             episode.append(ep)
@@ -84,12 +83,13 @@ class DatasetChunks:
             offset += f.rows
         if not offset:
             raise DatasetError(f"{src.root}: the dataset has no frames; nothing to report on.")
-        return cls(src, np.concatenate(acts), np.concatenate(starts), np.concatenate(stops),
-                   np.concatenate(episode), np.concatenate(frame))
+        return cls(src.root, src.info, src.action_key, np.concatenate(acts), np.concatenate(starts),
+                   np.concatenate(stops), np.concatenate(episode), np.concatenate(frame),
+                   version=src.version, fps=src.fps, n_episodes=src.total_episodes, warnings=src.warnings)
 
     @property
     def dim_names(self) -> list[str]:
-        return action_names(self.src.info, self.src.action_key, self.actions.shape[1])
+        return action_names(self.info, self.action_key, self.actions.shape[1])
 
     def chunks(self, horizon: int, stride: int = 1) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Chunks (N, H, D) of every ``stride``-th frame, and their frame identities."""
@@ -102,18 +102,34 @@ class DatasetChunks:
         return self.actions[idx], ids
 
     def source(self) -> dict[str, Any]:
-        src = self.src
         return {
             "kind": "lerobot",
-            "path": str(src.root),
-            "name": src.root.name,
-            "version": src.version,
-            "action_key": src.action_key,
+            "path": str(self.root),
+            "name": self.root.name,
+            "version": self.version,
+            "action_key": self.action_key,
             "n_frames": int(len(self.actions)),
-            "n_episodes": int(src.total_episodes),
-            "fps": src.fps,
-            "warnings": list(src.warnings),
+            "n_episodes": int(self.n_episodes),
+            "fps": self.fps,
+            "warnings": list(self.warnings),
         }
+
+
+def episode_bounds(rows: int, runs: Sequence[tuple[int, int, int]], offset: int = 0):
+    """Per-row episode start, stop (global rows) and episode index from ``(episode, start, stop)`` runs.
+
+    >>> s, e, ep = episode_bounds(4, [(7, 0, 3), (8, 3, 4)], offset=10)
+    >>> s.tolist(), e.tolist(), ep.tolist()
+    ([10, 10, 10, 13], [13, 13, 13, 14], [7, 7, 7, 8])
+    """
+    s = np.zeros(rows, dtype=np.int64)
+    e = np.zeros(rows, dtype=np.int64)
+    ep = np.full(rows, -1, dtype=np.int64)
+    for index, start, stop in runs:
+        s[start:stop] = start + offset
+        e[start:stop] = stop + offset
+        ep[start:stop] = index
+    return s, e, ep
 
 
 def report_dataset(
@@ -138,33 +154,27 @@ def report_dataset(
     >>> r = report_dataset("fixtures/tiny-lerobot", schemes="bins,fast")   # doctest: +SKIP
     >>> r["schemes"][1]["tokens"]["mean"]                                  # doctest: +SKIP
     """
-    from advtok.report.check import check_encoded, is_encoded
+    from advtok.report.check import EncodedDataset, is_encoded
     from advtok.report.compare import parse_schemes, report_chunks
 
     root = Path(dataset).expanduser()
-    encoded = is_encoded(root)
-    if check and not encoded:
-        raise AdvtokError(
-            f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
-            "this one has no stored tokens. Run 'advtok encode' first, or drop --check."
-        )
-    check_result = check_encoded(root, action_key=action_key) if encoded and check is not False else None
     scheme_list = parse_schemes(schemes)
-    if encoded and not tokenizers and not scheme_list and not sweeps:
-        result = {
-            "advtok_report": 1, "source": check_result["source"], "horizon": check_result["horizon"],
-            "action_dim": check_result["action_dim"], "dim_names": check_result["dim_names"],
-            "n_chunks": check_result["frames_checked"], "schemes": check_result.pop("scored", []),
-            "sweeps": [], "target": None, "notes": [],
-        }
-        result["check"] = check_result
-        return result
-
-    data = DatasetChunks.read(root, action_key) if not encoded else None
-    if data is None:
-        from advtok.report.check import EncodedDataset
-
-        data = EncodedDataset.open(root, action_key).chunk_source()
+    check_result = None
+    if is_encoded(root):
+        enc = EncodedDataset.open(root, action_key)
+        if check is not False:
+            check_result = enc.check()
+        data = enc.data
+        horizon = horizon or enc.horizon
+        if not tokenizers and not scheme_list and not sweeps:
+            tokenizers = [str(enc.tokenizer_dir)]  # score the tokenizer the tokens were made with
+    else:
+        if check:
+            raise AdvtokError(
+                f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
+                "this one has no stored tokens. Run 'advtok encode' first."
+            )
+        data = DatasetChunks.read(root, action_key)
     result = report_chunks(
         lambda h: data.chunks(h, stride),
         tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
@@ -172,7 +182,5 @@ def report_dataset(
     )
     if stride > 1:
         result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")
-    if check_result is not None:
-        check_result.pop("scored", None)
-        result["check"] = check_result
+    result["check"] = check_result
     return result

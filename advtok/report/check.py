@@ -1,0 +1,245 @@
+"""Check a dataset written by ``advtok encode``: do the stored tokens still match the actions?
+
+Every frame's ``action.tokens`` (first ``action.token_len`` ids) must decode,
+with the tokenizer stored in the dataset, to that frame's action chunk within
+the quantization bound; the ids after ``token_len`` must all be the pad id, and
+``action.pad_steps`` must count the chunk's steps past the episode end. Any
+frame that breaks one of these is named by row, episode and frame index.
+
+The encoded copy carries token columns, which :func:`advtok.lerobot.open_dataset`
+refuses on purpose (to stop encoding an encoded copy), so this module indexes
+the data files itself and reuses :mod:`advtok.lerobot` for everything else.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from advtok.errors import DatasetError, DecodeError
+from advtok.report.dataset import DatasetChunks, action_names, episode_bounds
+from advtok.report.metrics import chunk_bound_excess, round_trip_bound
+
+_EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
+MAX_LISTED = 200  # failures listed in full; the count is always exact
+
+
+def is_encoded(root: str | Path) -> bool:
+    """True for a dataset folder written by ``advtok encode`` (it has ``meta/advtok.json``)."""
+    from advtok.lerobot import ADVTOK_META
+
+    return (Path(root).expanduser() / ADVTOK_META).is_file()
+
+
+class EncodedDataset:
+    """An encoded copy: its actions (as :class:`DatasetChunks`), stored tokens and tokenizer."""
+
+    def __init__(self, root: Path, meta: dict, data: DatasetChunks, tokens: np.ndarray, lengths: np.ndarray,
+                 pad_steps: np.ndarray | None, index: np.ndarray, frame_col: np.ndarray | None):
+        self.root, self.meta, self.data = root, meta, data
+        self.tokens, self.lengths, self.pad_steps = tokens, lengths, pad_steps
+        self.index, self.frame_col = index, frame_col
+
+    @property
+    def horizon(self) -> int:
+        return int(self.meta["horizon"])
+
+    @property
+    def tokenizer_dir(self) -> Path:
+        from advtok.lerobot import TOKENIZER_DIR
+
+        return self.root / (self.meta.get("tokenizer") or TOKENIZER_DIR)
+
+    @classmethod
+    def open(cls, root: str | Path, action_key: str | None = None) -> "EncodedDataset":
+        from advtok.errors import require
+
+        require("pyarrow", "lerobot", "Checking an encoded LeRobot dataset")
+        import pyarrow.parquet as pq
+
+        from advtok.lerobot import ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
+        from advtok.lerobot.reader import actions_from_column
+
+        root = Path(root).expanduser().resolve()
+        meta_path = root / ADVTOK_META
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{meta_path}: not readable JSON ({exc}); re-run 'advtok encode'.") from None
+        for key in ("horizon", "action_dim"):
+            if not isinstance(meta.get(key), int):
+                raise DatasetError(f"{meta_path}: expected an integer {key!r}, got {meta.get(key)!r}; re-run 'advtok encode'.")
+        cols = meta.get("columns") or {}
+        tok_col = cols.get("tokens", TOKENS_COLUMN)
+        len_col = cols.get("token_len", TOKEN_LEN_COLUMN)
+        pad_col = cols.get("pad_steps", PAD_STEPS_COLUMN)
+        key = action_key or meta.get("action_key") or "action"
+        info_path = root / "meta" / "info.json"
+        try:
+            info = json.loads(info_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            info = {}
+        paths = sorted(p for p in (root / "data").rglob("*.parquet") if p.is_file()) if (root / "data").is_dir() else []
+        if not paths:
+            raise DatasetError(f"{root / 'data'}: no parquet data files; expected the files 'advtok encode' wrote.")
+
+        acts, toks, lens, pads, index, frames, starts, stops, episode = ([] for _ in range(9))
+        offset = 0
+        have_pad = have_frame = True
+        for number, path in enumerate(paths):
+            pf = pq.ParquetFile(path)
+            names = pf.schema_arrow.names
+            missing = [c for c in (key, tok_col, len_col) if c not in names]
+            if missing:
+                raise DatasetError(
+                    f"{path}: no column(s) {missing}; expected the action column and the token columns "
+                    f"'advtok encode' writes. Pass --action-key, or re-run 'advtok encode'."
+                )
+            want = [key, tok_col, len_col] + [c for c in (pad_col, "episode_index", "frame_index", "index") if c in names]
+            t = pf.read(columns=want)
+            n = t.num_rows
+            acts.append(actions_from_column(t.column(key), int(meta["action_dim"]), path, key))
+            tk = t.column(tok_col).combine_chunks()
+            width = tk.type.list_size if hasattr(tk.type, "list_size") else None
+            if width is None:
+                raise DatasetError(f"{path}: {tok_col!r} is {tk.type}; expected fixed_size_list<int32>[L].")
+            toks.append(np.asarray(tk.flatten().to_numpy(zero_copy_only=False), dtype=np.int64).reshape(n, width))
+            lens.append(np.asarray(t.column(len_col).to_numpy(), dtype=np.int64))
+            have_pad &= pad_col in names
+            pads.append(np.asarray(t.column(pad_col).to_numpy(), dtype=np.int64) if pad_col in names else None)
+            if "episode_index" in names:
+                ids = np.asarray(t.column("episode_index").to_numpy())
+                cut = np.flatnonzero(ids[1:] != ids[:-1]) + 1
+                bounds = np.concatenate([[0], cut, [n]])
+                runs = [(int(ids[a]), int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+            else:
+                m = _EPISODE_IN_NAME.search(path.name)
+                runs = [(int(m.group(1)) if m else number, 0, n)] if n else []
+            s, e, ep = episode_bounds(n, runs, offset)
+            starts.append(s)
+            stops.append(e)
+            episode.append(ep)
+            index.append(np.asarray(t.column("index").to_numpy(), dtype=np.int64) if "index" in names
+                         else np.arange(n, dtype=np.int64) + offset)
+            have_frame &= "frame_index" in names
+            frames.append(np.asarray(t.column("frame_index").to_numpy(), dtype=np.int64) if "frame_index" in names
+                          else np.arange(n, dtype=np.int64) + offset - s)
+            offset += n
+        widths = {a.shape[1] for a in toks}
+        if len(widths) > 1:
+            raise DatasetError(f"{root}: {tok_col!r} has different lengths {sorted(widths)} across files; re-run 'advtok encode'.")
+        starts_a, stops_a = np.concatenate(starts), np.concatenate(stops)
+        frame_pos = np.arange(offset, dtype=np.int64) - starts_a
+        data = DatasetChunks(root, info, key, np.concatenate(acts), starts_a, stops_a, np.concatenate(episode),
+                             frame_pos, version=info.get("codebase_version"), fps=info.get("fps"))
+        return cls(root, meta, data, np.concatenate(toks), np.concatenate(lens),
+                   np.concatenate(pads) if have_pad else None, np.concatenate(index),
+                   np.concatenate(frames) if have_frame else None)
+
+    def frame_ref(self, i: int) -> dict[str, int]:
+        ref = {"row": int(i), "index": int(self.index[i]), "episode_index": int(self.data.episode[i]),
+               "frame_index": int(self.frame_col[i] if self.frame_col is not None else self.data.frame[i])}
+        return ref
+
+    def check(self, tokenizer=None, batch: int = 4096) -> dict[str, Any]:
+        """Check every frame; returns counts and the failing frames with what is wrong."""
+        import advtok
+
+        tok = tokenizer or advtok.load(self.tokenizer_dir)
+        H, D = self.horizon, self.data.actions.shape[1]
+        pad_id = int(self.meta.get("pad_id", tok.pad_id))
+        n, width = self.tokens.shape
+        bound = round_trip_bound(tok, H, D)
+        from advtok.lerobot import chunk_index
+
+        idx, pad = chunk_index(self.data.starts, self.data.stops, H)
+        failures: list[dict] = []
+        n_failed = 0
+        counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
+
+        def fail(i: int, kind: str, reason: str) -> None:
+            nonlocal n_failed
+            n_failed += 1
+            counts[kind] += 1
+            if len(failures) < MAX_LISTED:
+                failures.append({**self.frame_ref(i), "kind": kind, "reason": reason})
+
+        decode_kwargs = {} if getattr(tok, "horizon", None) else {"horizon": H, "action_dim": D}
+        for a in range(0, n, batch):
+            rows = np.arange(a, min(n, a + batch))
+            chunks = self.data.actions[idx[rows]]
+            lens = self.lengths[rows]
+            good_len = (lens >= 0) & (lens <= width)
+            seqs = [self.tokens[i, : int(lens[k])] if good_len[k] else np.zeros(0, np.int64)
+                    for k, i in enumerate(rows)]
+            decoded, valid = tok.decode(seqs, on_error="mask", **decode_kwargs)
+            decoded = np.asarray(decoded, dtype=np.float64)
+            excess = chunk_bound_excess(tok, chunks, decoded)
+            for k, i in enumerate(rows):
+                i = int(i)
+                if not good_len[k]:
+                    fail(i, "bad_length", f"action.token_len is {int(lens[k])}; expected 0..{width}")
+                    continue
+                tail = self.tokens[i, int(lens[k]):]
+                if tail.size and np.any(tail != pad_id):
+                    j = int(np.flatnonzero(tail != pad_id)[0]) + int(lens[k])
+                    fail(i, "bad_padding", f"id {int(self.tokens[i, j])} at position {j}, past token_len "
+                                           f"{int(lens[k])}; expected the pad id {pad_id} there")
+                    continue
+                if self.pad_steps is not None and int(self.pad_steps[i]) != int(pad[i]):
+                    fail(i, "bad_pad_steps", f"action.pad_steps is {int(self.pad_steps[i])}; the episode end "
+                                             f"gives {int(pad[i])}")
+                    continue
+                if not valid[k]:
+                    fail(i, "decode_failure", "the stored tokens do not decode: " + _decode_reason(
+                        tok, seqs[k], decode_kwargs))
+                    continue
+                if excess is not None and excess[k] > 0:
+                    fail(i, "out_of_bound", _bound_reason(bound, excess[k]))
+        return {
+            "ok": n_failed == 0,
+            "column": str((self.meta.get("columns") or {}).get("tokens", "action.tokens")),
+            "tokenizer": str(self.tokenizer_dir),
+            "scheme": tok.scheme,
+            "horizon": H,
+            "bound": bound,
+            "frames_checked": int(n),
+            "frames_failed": int(n_failed),
+            "counts": counts,
+            "failures": failures,
+        }
+
+
+def _decode_reason(tok, seq, decode_kwargs) -> str:
+    try:
+        tok.decode([seq], **decode_kwargs)
+    except DecodeError as exc:
+        return str(exc.reason or exc)
+    except Exception as exc:  # noqa: BLE001 - the reason is shown, not swallowed
+        return f"{type(exc).__name__}: {exc}"
+    return "decode(on_error='mask') marked it invalid"
+
+
+def _bound_reason(bound: dict, excess: float) -> str:
+    limit = bound["value"]
+    got = limit + excess
+    what = "L2 error of the chunk" if bound["kind"] == "l2" else "largest error of one value"
+    return (f"decodes {got:.4g} away from its actions ({what}, normalized units); the bound is {limit:.4g}. "
+            "The tokens belong to another chunk or were changed.")
+
+
+def check_encoded(root: str | Path, *, action_key: str | None = None, tokenizer=None) -> dict[str, Any]:
+    """Check every frame of a dataset written by ``advtok encode``; see the module doc.
+
+    >>> res = check_encoded("/tmp/so101-tokens")          # doctest: +SKIP
+    >>> res["ok"], res["frames_failed"], res["failures"][:1]   # doctest: +SKIP
+    """
+    enc = EncodedDataset.open(root, action_key)
+    out = enc.check(tokenizer)
+    out["source"] = enc.data.source()
+    out["dim_names"] = action_names(enc.data.info, enc.data.action_key, enc.data.actions.shape[1])
+    return out
