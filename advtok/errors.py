@@ -59,3 +59,7 @@ def require(module: str, extra: str, purpose: str):
             f"{purpose} needs the '{module}' package, which is not installed. "
             f"Install it with: pip install 'advtok[{extra}]'"
         ) from exc
+
+
+class ClipWarning(UserWarning):
+    """Values were clipped on the way in (by normalization or the code range); counts in the text."""

@@ -1,0 +1,422 @@
+"""BPE over integer codes, on HF ``tokenizers``.
+
+Two flavours share one interface (``encode(codes) -> list of ids``,
+``decode(ids, K) -> (codes, valid, reasons)``):
+
+``ByteLevelBPE``
+    The reference FAST processor's tokenizer, bit for bit: codes become
+    characters with ``chr``, a GPT-2 regex splits them into words, every word
+    is UTF-8 encoded and merged byte-level. Encoding here reproduces its ids
+    exactly but runs the regex split as array code and merges each distinct
+    word once per call, which is many times faster than a per-chunk call.
+    Decoding checks what the reference does not: ids out of range, byte
+    sequences that are not UTF-8, and the wrong number of values.
+
+``SymbolBPE``
+    advtok's own BPE. Every code value is one symbol and merges may cross any
+    symbol boundary, so nothing is unreachable, the vocab size is exact and
+    every token decodes to whole symbols.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+
+import numpy as np
+from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+
+from advtok import ragged
+from advtok.errors import AdvtokError
+
+SURROGATES = (0xD800, 0xDFFF)
+
+
+def _bytes_to_unicode() -> dict[int, str]:
+    """GPT-2's reversible byte -> printable character table."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return {b: chr(c) for b, c in zip(bs, cs)}
+
+
+BYTE_TO_CHAR = _bytes_to_unicode()
+CHAR_TO_BYTE = {c: b for b, c in BYTE_TO_CHAR.items()}
+_BYTE_LEVEL = str.maketrans({chr(b): c for b, c in BYTE_TO_CHAR.items()})
+
+# Character classes of the GPT-2 split: letter, number, other, whitespace, and the plain space.
+_L, _N, _O, _W, _P = 0, 1, 2, 3, 4
+_APOSTROPHE = ord("'")
+
+
+def _codes_to_str(codes: np.ndarray) -> str:
+    return codes.astype("<u4").tobytes().decode("utf-32-le")
+
+
+@lru_cache(maxsize=None)
+def _class_block(block: int) -> np.ndarray:
+    """Classes of code points [block*4096, (block+1)*4096), read off the real pre-tokenizer.
+
+    Probing the tokenizers library itself keeps the table faithful to the
+    regex engine that the reference runs; nothing about Unicode is assumed.
+    """
+    pt = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    out = np.empty(4096, dtype=np.int8)
+    for i in range(4096):
+        cp = block * 4096 + i
+        if SURROGATES[0] <= cp <= SURROGATES[1] or cp > 0x10FFFF:
+            out[i] = -1
+            continue
+        c = chr(cp)
+        hits = [len(pt.pre_tokenize_str(p + c)) == 1 for p in ("a", "1", "!", "\t")]
+        if sum(hits) != 1:
+            raise RuntimeError(f"code point {cp:#x} has no single GPT-2 class: {hits}")
+        out[i] = _P if cp == 0x20 else hits.index(True)
+    return out
+
+
+def _classes(codes: np.ndarray) -> np.ndarray:
+    top = int(codes.max(initial=0)) // 4096
+    table = np.concatenate([_class_block(b) for b in range(top + 1)])
+    return table[codes]
+
+
+def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
+    """Boolean (N, K): True where the GPT-2 split starts a word, each row split on its own.
+
+    Mirrors ``'s|'t|'re|'ve|'m|'ll|'d| ?\\p{L}+| ?\\p{N}+| ?[^\\s\\p{L}\\p{N}]+|\\s+(?!\\S)|\\s+``:
+    runs of one class form words; a whitespace run followed by a non-space
+    leaves its last character alone, and that character joins the next word
+    when it is a plain space; a contraction is its own word.
+    """
+    n, k = codes.shape
+    cls = _classes(codes)
+    ws = cls >= _W
+    group = np.where(ws, _W, cls)
+    start = np.ones((n, k), dtype=bool)
+    start[:, 1:] = group[:, 1:] != group[:, :-1]
+    # The last whitespace before a non-whitespace character stands alone ...
+    edge = ws[:, :-1] & ~ws[:, 1:]
+    start[:, :-1] |= edge
+    # ... and a plain space there prefixes the next word.
+    start[:, 1:] &= ~(edge & (cls[:, :-1] == _P))
+    # Contractions, where an apostrophe starts a match.
+    r, c = np.nonzero((codes == _APOSTROPHE) & start)
+    for row, col in zip(r.tolist(), c.tolist()):
+        nxt = codes[row, col + 1 : col + 3].tolist()
+        length = 0
+        if nxt[:1] and chr(nxt[0]) in "stmd":
+            length = 2
+        elif len(nxt) == 2 and chr(nxt[0]) + chr(nxt[1]) in ("re", "ve", "ll"):
+            length = 3
+        if length:
+            start[row, col + 1 : col + length] = False
+            if col + length < k:
+                start[row, col + length] = True
+    return start
+
+
+def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Two independent 64-bit polynomial hashes of each word ``codes_flat[s:e]``, as (M, 2)."""
+    lengths = ends - starts
+    local = np.arange(codes_flat.size, dtype=np.int64) - np.repeat(starts, lengths)
+    vals = codes_flat.astype(np.uint64) + np.uint64(1)
+    out = []
+    with np.errstate(over="ignore"):
+        for base in (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F):
+            powers = np.cumprod(np.full(int(lengths.max()), np.uint64(base), dtype=np.uint64), dtype=np.uint64)
+            h = np.add.reduceat(vals * powers[local], starts)
+            out.append(h ^ lengths.astype(np.uint64))
+    return np.stack(out, axis=1)
+
+
+class ByteLevelBPE:
+    """The reference FAST byte-level BPE, loaded from its ``tokenizer.json``."""
+
+    def __init__(self, tokenizer: Tokenizer):
+        self.tokenizer = tokenizer
+        self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
+        cfg = json.loads(tokenizer.to_str())
+        pre = cfg.get("pre_tokenizer") or {}
+        self._fast = (
+            cfg.get("normalizer") is None
+            and not cfg.get("added_tokens")
+            and pre.get("type") == "ByteLevel"
+            and not pre.get("add_prefix_space", False)
+            and pre.get("use_regex", True)
+            and (cfg.get("model") or {}).get("type") == "BPE"
+        )
+        self._token_bytes = self._decode_table(tokenizer)
+        self.vocab_size = len(self._token_bytes)
+        self._bytes_len = np.array([len(b) for b in self._token_bytes], dtype=np.int64)
+        self._bytes_off = np.cumsum(self._bytes_len) - self._bytes_len
+        self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
+        self._bytes_obj = np.array(self._token_bytes + [b""], dtype=object)
+        # Per token: how many characters start in it, and whether it opens with a continuation byte.
+        self._chars = np.array([sum((c & 0xC0) != 0x80 for c in b) for b in self._token_bytes], dtype=np.int64)
+        self._opens_cont = np.array([bool(b) and (b[0] & 0xC0) == 0x80 for b in self._token_bytes] + [False])
+
+    @staticmethod
+    def _decode_table(tokenizer: Tokenizer) -> list[bytes]:
+        """Bytes of every id, as the ByteLevel decoder produces them."""
+        vocab = tokenizer.get_vocab(with_added_tokens=True)
+        table: list[bytes] = [b""] * (max(vocab.values(), default=-1) + 1)
+        for tok, i in vocab.items():
+            if all(c in CHAR_TO_BYTE for c in tok):
+                table[i] = bytes(CHAR_TO_BYTE[c] for c in tok)
+            else:  # the decoder falls back to the token's own UTF-8 bytes
+                table[i] = tok.encode("utf-8")
+        return table
+
+    # -- training -------------------------------------------------------------------------
+    @classmethod
+    def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "ByteLevelBPE":
+        """Train exactly as the reference trainer does on (N, K) non-negative codes."""
+        tok = Tokenizer(models.BPE())
+        tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+        from tokenizers import decoders, processors
+
+        tok.decoder = decoders.ByteLevel()
+        tok.post_processor = processors.ByteLevel(trim_offsets=False)
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size,
+            min_frequency=2,
+            show_progress=False,
+            special_tokens=[],
+            initial_alphabet=[chr(i) for i in range(alphabet_size)],
+            max_token_length=10000,
+        )
+        tok.train_from_iterator((_codes_to_str(row) for row in codes), trainer=trainer)
+        return cls(tok)
+
+    # -- encoding -------------------------------------------------------------------------
+    def encode(self, codes: np.ndarray) -> list[np.ndarray]:
+        """(N, K) non-negative integer codes -> the reference's ids for each row."""
+        codes = np.asarray(codes, dtype=np.int64)
+        n, k = codes.shape
+        if n == 0:
+            return []
+        bad = (codes >= SURROGATES[0]) & (codes <= SURROGATES[1]) | (codes > 0x10FFFF)
+        if bad.any():
+            row = int(np.argwhere(bad)[0, 0])
+            raise AdvtokError(
+                f"chunk {row} quantizes to code {int(codes[bad][0])}, which has no character (UTF-16 "
+                "surrogate or beyond U+10FFFF); the input is far outside the range the tokenizer was "
+                "fitted on. Normalize the actions the way they were normalized for fitting."
+            )
+        if not self._fast:
+            return [np.asarray(self.tokenizer.encode(_codes_to_str(r)).ids, dtype=np.int32) for r in codes]
+        starts2d = gpt2_word_starts(codes)
+        flat = codes.reshape(-1)
+        starts = np.flatnonzero(starts2d.reshape(-1))
+        ends = np.append(starts[1:], flat.size)
+        keys = _hash_words(flat, starts, ends)
+        _, first, inverse = np.unique(keys[:, 0], return_index=True, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        if not np.array_equal(keys[first[inverse], 1], keys[:, 1]):  # pragma: no cover - 2**-64 odds
+            return [np.asarray(self.tokenizer.encode(_codes_to_str(r)).ids, dtype=np.int32) for r in codes]
+        tok_flat, tok_off, tok_len = self._merge_words(flat, starts[first], ends[first])
+        ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
+        per_row = np.bincount(starts // k, weights=lens, minlength=n).astype(np.int64)
+        return ragged.split(ids.astype(np.int32), per_row)
+
+    def _merge_words(self, flat, starts, ends):
+        model = self.tokenizer.model
+        lengths = ends - starts
+        pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
+        text = _codes_to_str(flat[pos])
+        bounds = np.concatenate([[0], np.cumsum(lengths)]).tolist()
+        pieces = []
+        for s, e in zip(bounds[:-1], bounds[1:]):
+            word = text[s:e].encode("utf-8").decode("latin-1").translate(_BYTE_LEVEL)
+            pieces.append([t.id for t in model.tokenize(word)])
+        tok_len = np.array([len(p) for p in pieces], dtype=np.int64)
+        tok_off = np.cumsum(tok_len) - tok_len
+        tok_flat = np.fromiter((i for p in pieces for i in p), dtype=np.int64, count=int(tok_len.sum()))
+        return tok_flat, tok_off, tok_len
+
+    # -- decoding -------------------------------------------------------------------------
+    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
+        """Ragged ids -> (codes (N, K) int64, valid (N,), reasons); invalid rows hold zeros.
+
+        All rows are decoded at once: token bytes are gathered into one buffer
+        and UTF-8 decoded in a single call. A row is valid when its ids are in
+        range, its bytes are well-formed UTF-8 on their own, and it yields
+        exactly K values.
+        """
+        n = len(lengths)
+        row_of = np.repeat(np.arange(n), lengths)
+        in_range = (flat >= 0) & (flat < self.vocab_size)
+        valid = np.bincount(row_of[~in_range], minlength=n) == 0
+        fast = self._decode_wellformed(np.where(in_range, flat, self.vocab_size), lengths, row_of, valid, k)
+        if fast is not None:
+            return fast
+        codes = np.zeros((n, k), dtype=np.int64)
+        safe = np.where(in_range, flat, 0)
+        data, blen = ragged.gather(self._bytes_flat, self._bytes_off, self._bytes_len, safe)
+        row_bytes = np.bincount(row_of, weights=blen, minlength=n).astype(np.int64)
+        text = data.astype(np.uint8).tobytes().decode("utf-8", errors="surrogateescape")
+        cps = np.frombuffer(text.encode("utf-32-le", errors="surrogatepass"), dtype="<u4").astype(np.int64)
+        width = np.select([cps < 0x80, cps < 0x800, (cps >= 0xDC80) & (cps <= 0xDCFF), cps < 0x10000], [1, 2, 1, 3], 4)
+        char_at = np.concatenate([[0], np.cumsum(width)])  # byte offset where each char starts
+        row_start = np.concatenate([[0], np.cumsum(row_bytes)])
+        first = np.searchsorted(char_at, row_start)  # first char of each row, if aligned
+        aligned = char_at[np.minimum(first, len(char_at) - 1)] == row_start
+        count = np.diff(first)
+        escaped = np.concatenate([[0], np.cumsum((cps >= 0xDC80) & (cps <= 0xDCFF))])
+        clean = escaped[first[1:]] == escaped[first[:-1]]
+        valid &= aligned[:-1] & aligned[1:] & clean & (count == k)
+        rows = np.flatnonzero(valid)
+        if rows.size:
+            idx = first[rows][:, None] + np.arange(k)
+            codes[rows] = cps[idx]
+        reasons: list[str | None] = [None] * n
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
+        for i in np.flatnonzero(~valid).tolist():
+            reasons[i] = self._why_invalid(flat[offsets[i] : offsets[i + 1]], k)
+        return codes, valid, reasons
+
+    def _decode_wellformed(self, safe, lengths, row_of, valid, k):
+        """The common case, in one UTF-8 call: the whole buffer is well-formed.
+
+        Returns None when it is not, and the caller takes the general path.
+        """
+        n = len(lengths)
+        joined = b"".join(self._bytes_obj[safe])
+        try:
+            text = joined.decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+        chars = np.bincount(row_of, weights=self._chars[np.minimum(safe, self.vocab_size - 1)] * (safe < self.vocab_size),
+                            minlength=n).astype(np.int64)
+        starts = np.cumsum(lengths) - lengths
+        nonempty = lengths > 0
+        opens_cont = np.zeros(n, dtype=bool)
+        opens_cont[nonempty] = self._opens_cont[safe[starts[nonempty]]]
+        valid = valid & ~opens_cont & (chars == k)
+        # A row whose last character runs into the next row makes that next row open with a
+        # continuation byte, which is caught above; the row itself then has too few characters.
+        cps = np.frombuffer(text.encode("utf-32-le"), dtype="<u4").astype(np.int64)
+        if valid.all():
+            codes = cps.reshape(n, k)
+        else:
+            codes = np.zeros((n, k), dtype=np.int64)
+            rows = np.flatnonzero(valid)
+            cstart = np.cumsum(chars) - chars
+            if rows.size:
+                codes[rows] = cps[cstart[rows][:, None] + np.arange(k)]
+        reasons: list[str | None] = [None] * n
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
+        for i in np.flatnonzero(~valid).tolist():
+            reasons[i] = self._why_invalid(safe[offsets[i] : offsets[i + 1]], k)
+        return codes, valid, reasons
+
+    def _why_invalid(self, ids: np.ndarray, k: int) -> str:
+        pieces = []
+        for t in ids.tolist():
+            if t < 0 or t >= self.vocab_size:
+                return f"id {t} is outside the vocabulary 0..{self.vocab_size - 1}"
+            pieces.append(self._token_bytes[t])
+        try:
+            text = b"".join(pieces).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            return f"the tokens' bytes are not valid UTF-8 at byte {exc.start} (a multi-byte value was cut)"
+        return f"decodes to {len(text)} values, expected {k}"
+
+    def to_str(self) -> str:
+        return self.tokenizer.to_str()
+
+
+class SymbolBPE:
+    """advtok's BPE: one symbol per code value, merges across any boundary.
+
+    Symbols are characters ``BASE + v`` for v in [0, alphabet), all in the
+    Basic Multilingual Plane's CJK block, far from surrogates.
+    """
+
+    BASE = 0x4E00
+    MAX_ALPHABET = 0xD800 - 0x4E00
+
+    def __init__(self, tokenizer: Tokenizer, alphabet_size: int):
+        self.tokenizer = tokenizer
+        self.alphabet_size = int(alphabet_size)
+        self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
+        vocab = tokenizer.get_vocab(with_added_tokens=True)
+        pieces: list[list[int]] = [[] for _ in range(self.vocab_size)]
+        for tok, i in vocab.items():
+            pieces[i] = [ord(c) - self.BASE for c in tok]
+        self._len = np.array([len(p) for p in pieces], dtype=np.int64)
+        self._off = np.cumsum(self._len) - self._len
+        self._flat = np.fromiter((v for p in pieces for v in p), dtype=np.int64, count=int(self._len.sum()))
+
+    @classmethod
+    def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
+        if alphabet_size > cls.MAX_ALPHABET:
+            raise AdvtokError(f"the code range needs {alphabet_size} symbols, more than the {cls.MAX_ALPHABET} "
+                              "advtok's BPE supports; lower the scale")
+        if vocab_size < alphabet_size:
+            raise AdvtokError(
+                f"vocab_size {vocab_size} is smaller than the code alphabet ({alphabet_size} symbols for this "
+                f"scale and horizon); use vocab_size >= {alphabet_size} or a smaller scale"
+            )
+        tok = Tokenizer(models.BPE())
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size,
+            min_frequency=2,
+            show_progress=False,
+            special_tokens=[],
+            initial_alphabet=[chr(cls.BASE + i) for i in range(alphabet_size)],
+            limit_alphabet=alphabet_size,
+            max_token_length=None,
+        )
+        tok.train_from_iterator((cls._row_str(r) for r in np.asarray(codes, dtype=np.int64)), trainer=trainer)
+        # Symbols the data never showed are still part of the alphabet: make sure each has an id.
+        missing = [chr(cls.BASE + i) for i in range(alphabet_size) if chr(cls.BASE + i) not in tok.get_vocab()]
+        if missing:
+            raise AdvtokError("internal: BPE training dropped alphabet symbols")  # pragma: no cover
+        return cls(tok, alphabet_size)
+
+    @classmethod
+    def _row_str(cls, row: np.ndarray) -> str:
+        return _codes_to_str(row + cls.BASE)
+
+    def encode(self, codes: np.ndarray) -> list[np.ndarray]:
+        codes = np.asarray(codes, dtype=np.int64)
+        if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
+            raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
+        strs = [self._row_str(r) for r in codes]
+        return [np.asarray(e.ids, dtype=np.int32) for e in self.tokenizer.encode_batch(strs)]
+
+    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
+        """Ragged ids -> (codes (N, K), valid (N,), reasons); every token is whole symbols."""
+        n = len(lengths)
+        row_of = np.repeat(np.arange(n), lengths)
+        bad = (flat < 0) | (flat >= self.vocab_size)
+        safe = np.where(bad, 0, flat)
+        vals, vlen = ragged.gather(self._flat, self._off, self._len, safe)
+        count = np.bincount(row_of, weights=vlen, minlength=n).astype(np.int64)
+        valid = (np.bincount(row_of[bad], minlength=n) == 0) & (count == k)
+        codes = np.zeros((n, k), dtype=np.int64)
+        if valid.all():
+            codes[:] = vals.reshape(n, k)
+        else:
+            start = np.cumsum(count) - count
+            rows = np.flatnonzero(valid)
+            if rows.size:
+                codes[rows] = vals[start[rows][:, None] + np.arange(k)]
+        reasons: list[str | None] = [None] * n
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
+        for i in np.flatnonzero(~valid).tolist():
+            seq = flat[offsets[i] : offsets[i + 1]]
+            out = seq[(seq < 0) | (seq >= self.vocab_size)]
+            reasons[i] = (f"id {int(out[0])} is outside the vocabulary 0..{self.vocab_size - 1}" if out.size
+                          else f"decodes to {int(count[i])} values, expected {k}")
+        return codes, valid, reasons
+
+    def to_str(self) -> str:
+        return self.tokenizer.to_str()

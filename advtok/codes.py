@@ -1,0 +1,183 @@
+"""The four action codes, each between normalized chunks and id sequences.
+
+A code sees chunks already normalized to [-1, 1], shape (N, H, D), and knows
+nothing of raw units; ``advtok.tokenizer.Tokenizer`` adds normalization.
+Every code has the same three calls:
+
+    encode(x)                        -> list of N int32 id arrays
+    decode(flat, lengths, H, D)      -> (x (N, H, D) float64, valid (N,), reasons)
+    clipped(x)                       -> how many values the code range clipped
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from advtok.bpe import ByteLevelBPE, SymbolBPE
+from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
+from advtok.vlm import IntegerText
+
+
+def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
+    """Map code id i onto ``tail_end - 1 - i``, the tail of a VLM vocabulary (its own inverse)."""
+    return ids if tail_end is None else (tail_end - 1 - ids).astype(ids.dtype)
+
+
+@dataclass(frozen=True, eq=False)
+class FastCode:
+    """FAST: DCT along time, ``round(coef * scale)``, frequency-major flatten, BPE.
+
+    ``compat`` reproduces the reference processor: values below ``min_token``
+    clip to it and there is no upper clip. Otherwise codes are clipped to the
+    alphabet on both sides (and counted); with normalized input the alphabet
+    covers every possible coefficient, so nothing is clipped.
+    """
+
+    bpe: "ByteLevelBPE | SymbolBPE"
+    scale: float
+    min_token: int
+    alphabet_size: int
+    compat: bool
+    tail_end: int | None = None
+
+    @property
+    def vocab_size(self) -> int:
+        return self.bpe.vocab_size
+
+    def _quantized(self, x: np.ndarray) -> np.ndarray:
+        n, h, d = x.shape
+        coef = Pipeline((DCT(), Quantize(self.scale), FrequencyMajor(h, d))).forward(x)
+        return coef.astype(np.int64) - self.min_token
+
+    def clipped(self, x: np.ndarray) -> int:
+        v = self._quantized(x)
+        if self.compat:
+            return int((v < 0).sum())
+        return int(((v < 0) | (v >= self.alphabet_size)).sum())
+
+    def encode(self, x: np.ndarray) -> list[np.ndarray]:
+        v = self._quantized(x)
+        v = np.maximum(v, 0) if self.compat else np.clip(v, 0, self.alphabet_size - 1)
+        return [_tail(ids, self.tail_end) for ids in self.bpe.encode(v)]
+
+    def decode(self, flat, lengths, h: int, d: int):
+        codes, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d)
+        coef = FrequencyMajor(h, d).inverse(codes + self.min_token)
+        x = Pipeline((DCT(), Quantize(self.scale))).inverse(coef)
+        return x, valid, reasons
+
+
+@dataclass(frozen=True, eq=False)
+class BinsCode:
+    """Action Bins: one id per scalar, timestep-major, decoded to bin centers."""
+
+    bins: int
+    tail_end: int | None = None
+
+    @property
+    def vocab_size(self) -> int:
+        return self.bins
+
+    def clipped(self, x: np.ndarray) -> int:
+        return 0  # normalization already clipped to [-1, 1]; the bins cover it
+
+    def encode(self, x: np.ndarray) -> list[np.ndarray]:
+        ids = UniformBins(self.bins).forward(x.reshape(x.shape[0], -1)).astype(np.int32)
+        return list(_tail(ids, self.tail_end))
+
+    def decode(self, flat, lengths, h: int, d: int):
+        k = h * d
+        n = len(lengths)
+        ids = _tail(flat, self.tail_end)
+        row_of = np.repeat(np.arange(n), lengths)
+        out_of_range = np.bincount(row_of, weights=(ids < 0) | (ids >= self.bins), minlength=n) > 0
+        valid = (lengths == k) & ~out_of_range
+        x = np.zeros((n, k))
+        rows = np.flatnonzero(valid)
+        starts = np.cumsum(lengths) - lengths
+        if rows.size:
+            x[rows] = UniformBins(self.bins).inverse(ids[starts[rows][:, None] + np.arange(k)])
+        reasons = [None] * n
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
+        for i in np.flatnonzero(~valid).tolist():
+            seq = ids[bounds[i] : bounds[i + 1]]
+            bad = seq[(seq < 0) | (seq >= self.bins)]
+            reasons[i] = (f"id {int(_tail(bad[:1], self.tail_end)[0])} is not a bin (bins are 0..{self.bins - 1}"
+                          f"{'' if self.tail_end is None else ' before the vocabulary-tail mapping'})"
+                          if bad.size else f"has {seq.size} ids, expected {k} (H={h} x D={d})")
+        return x.reshape(n, h, d), valid, reasons
+
+
+@dataclass(frozen=True, eq=False)
+class Vla0Code:
+    """VLA-0: integers 0..B as text, timestep-major, one separator between values."""
+
+    text: IntegerText
+
+    @property
+    def b(self) -> int:
+        return self.text.max_value
+
+    @property
+    def vocab_size(self) -> int:
+        return self.text.vlm.vocab_size
+
+    def clipped(self, x: np.ndarray) -> int:
+        return 0
+
+    def encode(self, x: np.ndarray) -> list[np.ndarray]:
+        ints = Integers(self.b).forward(x.reshape(x.shape[0], -1))
+        return self.text.encode(list(ints))
+
+    def decode(self, flat, lengths, h: int, d: int):
+        k = h * d
+        n = len(lengths)
+        x = np.zeros((n, k))
+        valid = np.zeros(n, dtype=bool)
+        reasons: list[str | None] = [None] * n
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
+        parsed = self.text.decode([flat[bounds[i] : bounds[i + 1]] for i in range(n)])
+        for i, vals in enumerate(parsed):
+            if isinstance(vals, str):
+                reasons[i] = vals
+            elif vals.size != k:
+                reasons[i] = f"has {vals.size} integers, expected {k} (H={h} x D={d})"
+            else:
+                x[i] = Integers(self.b).inverse(vals)
+                valid[i] = True
+        return x.reshape(n, h, d), valid, reasons
+
+
+@dataclass(frozen=True, eq=False)
+class TextualFastCode:
+    """Textual FAST: FAST ids written as decimal text, read by the VLM's own tokenizer."""
+
+    fast: FastCode
+    text: IntegerText
+
+    @property
+    def vocab_size(self) -> int:
+        return self.text.vlm.vocab_size
+
+    def clipped(self, x: np.ndarray) -> int:
+        return self.fast.clipped(x)
+
+    def encode(self, x: np.ndarray) -> list[np.ndarray]:
+        return self.text.encode(self.fast.encode(x))
+
+    def decode(self, flat, lengths, h: int, d: int):
+        n = len(lengths)
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
+        parsed = self.text.decode([flat[bounds[i] : bounds[i + 1]] for i in range(n)])
+        ok = np.array([not isinstance(p, str) for p in parsed], dtype=bool)
+        fast_seqs = [p if isinstance(p, np.ndarray) else np.zeros(0, dtype=np.int64) for p in parsed]
+        from advtok import ragged
+
+        f_flat, f_len = ragged.concat(fast_seqs)
+        x, valid, reasons = self.fast.decode(f_flat, f_len, h, d)
+        for i, p in enumerate(parsed):
+            if isinstance(p, str):
+                reasons[i] = p
+        return x, valid & ok, reasons

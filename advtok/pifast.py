@@ -1,0 +1,102 @@
+"""The reference pi-FAST processor's folder layouts: reading them, and writing one.
+
+Two layouts exist. transformers 4.x saves flat: ``processor_config.json``
+(action_dim, min_token, scale, time_horizon, vocab_size) next to
+``tokenizer.json``. transformers 5.x keeps the tokenizer under
+``bpe_tokenizer/`` and may drop action_dim/time_horizon. Both load; missing
+H or D must then be passed to ``decode``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from tokenizers import Tokenizer as HFTokenizer
+
+from advtok.bpe import ByteLevelBPE
+from advtok.codes import FastCode
+from advtok.errors import AdvtokError, ArtifactError
+
+CONFIG = "processor_config.json"
+
+
+def _tokenizer_file(path: Path) -> Path:
+    for candidate in (path / "tokenizer.json", path / "bpe_tokenizer" / "tokenizer.json"):
+        if candidate.is_file():
+            return candidate
+    raise ArtifactError(f"{path} has {CONFIG} but no tokenizer.json (looked in the folder and in bpe_tokenizer/)")
+
+
+def load_reference(path) -> "Tokenizer":
+    """A reference processor folder as a compat-mode ``fast`` Tokenizer without normalization."""
+    from advtok.tokenizer import Tokenizer
+
+    path = Path(path)
+    try:
+        cfg = json.loads((path / CONFIG).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{path / CONFIG} is not readable JSON ({exc})") from exc
+    missing = [k for k in ("min_token", "scale") if cfg.get(k) is None]
+    if missing:
+        raise ArtifactError(f"{path / CONFIG} lacks {', '.join(missing)}; it is not a FAST processor config")
+    tfile = _tokenizer_file(path)
+    try:
+        hf = HFTokenizer.from_file(str(tfile))
+    except Exception as exc:
+        raise ArtifactError(f"{tfile} is not a readable tokenizers file ({exc})") from exc
+    bpe = ByteLevelBPE(hf)
+    h, d = cfg.get("time_horizon"), cfg.get("action_dim")
+    scale, min_token = float(cfg["scale"]), int(cfg["min_token"])
+    code = FastCode(bpe, scale, min_token, int(cfg.get("vocab_size") or bpe.vocab_size), True)
+    params = {"scale": scale, "vocab_size": cfg.get("vocab_size"), "min_token": min_token,
+              "alphabet_size": code.alphabet_size, "tail_end": None}
+    return Tokenizer("fast", code, horizon=int(h) if h else None, action_dim=int(d) if d else None,
+                     normalizer=None, params=params, compat="pi-fast")
+
+
+def export_reference(tok, out, overwrite: bool = False) -> Path:
+    """Write a compat FAST tokenizer in the reference flat layout (processor_config.json + tokenizer.json).
+
+    The reference processor has no normalization step: whoever loads the
+    folder must feed it chunks normalized as this tokenizer normalizes them.
+    """
+    from advtok.codes import TextualFastCode
+
+    code = tok.code.fast if isinstance(tok.code, TextualFastCode) else tok.code
+    if not isinstance(code, FastCode):
+        raise AdvtokError(f"only FAST tokenizers export to the pi-fast layout; this one is {tok.scheme!r}")
+    if not code.compat:
+        raise AdvtokError("this FAST tokenizer uses advtok's own BPE, which the reference processor cannot read; "
+                          "fit it with compat='pi-fast' to export it")
+    if code.tail_end is not None:
+        raise AdvtokError("the reference layout has no vocabulary-tail mapping; fit without tail_end to export")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ArtifactError(f"{out} already exists; choose a new path or pass overwrite=True")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        cfg = {
+            "action_dim": tok.action_dim,
+            "min_token": code.min_token,
+            "processor_class": "UniversalActionProcessor",
+            "scale": code.scale,
+            "time_horizon": tok.horizon,
+            "vocab_size": tok.params.get("vocab_size") or code.vocab_size,
+        }
+        (tmp / CONFIG).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        (tmp / "tokenizer.json").write_text(code.bpe.to_str(), encoding="utf-8")
+        if tok.normalizer is not None:
+            # Not read by the reference; kept so that a person knows how to normalize.
+            (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

@@ -1,0 +1,54 @@
+"""Vectorized helpers for ragged integer sequences (a flat array plus lengths)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def gather(table_flat: np.ndarray, table_off: np.ndarray, table_len: np.ndarray, keys: np.ndarray):
+    """Concatenate ``table[k]`` for every k in ``keys``; returns (flat, lengths).
+
+    ``table[k]`` is ``table_flat[table_off[k] : table_off[k] + table_len[k]]``.
+
+    >>> flat, lens = gather(np.array([7, 8, 9]), np.array([0, 1]), np.array([1, 2]), np.array([1, 0, 1]))
+    >>> flat.tolist(), lens.tolist()
+    ([8, 9, 7, 8, 9], [2, 1, 2])
+    """
+    lens = table_len[keys]
+    total = int(lens.sum())
+    if total == 0:
+        return table_flat[:0], lens
+    starts = np.cumsum(lens) - lens
+    pos = np.arange(total, dtype=np.int64) - np.repeat(starts - table_off[keys], lens)
+    return table_flat[pos], lens
+
+
+def split(flat: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
+    """Cut ``flat`` into consecutive pieces of the given lengths."""
+    bounds = np.concatenate([[0], np.cumsum(lengths)]).tolist()
+    return [flat[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def concat(seqs) -> tuple[np.ndarray, np.ndarray]:
+    """Flatten a list of 1-D sequences into (flat int64, lengths)."""
+    arrs = [np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]
+    lengths = np.fromiter((a.size for a in arrs), dtype=np.int64, count=len(arrs))
+    flat = np.concatenate(arrs) if arrs else np.zeros(0, dtype=np.int64)
+    return flat, lengths
+
+
+def pad(seqs: list[np.ndarray], pad_id: int, length: int | None = None, side: str = "right"):
+    """Stack sequences into (N, L) int32 padded with ``pad_id``; returns (ids, lengths)."""
+    flat, lengths = concat(seqs)
+    L = int(lengths.max(initial=0)) if length is None else int(length)
+    if len(lengths) and lengths.max() > L:
+        from advtok.errors import AdvtokError
+
+        raise AdvtokError(f"a sequence has {int(lengths.max())} tokens, more than the requested length {L}; "
+                          "raise the length or leave it unset to pad to the longest")
+    out = np.full((len(lengths), L), pad_id, dtype=np.int32)
+    row = np.repeat(np.arange(len(lengths)), lengths)
+    within = np.arange(flat.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    col = within if side == "right" else within + np.repeat(L - lengths, lengths)
+    out[row, col] = flat
+    return out, lengths.astype(np.int32)

@@ -1,0 +1,259 @@
+"""Array stages: small frozen objects with a forward map and its inverse.
+
+Shapes, named once:
+    N  chunks in a batch
+    H  time steps per chunk (horizon)
+    D  action dimensions
+    K  = H * D, scalars per chunk
+
+A ``Pipeline`` runs its stages forward to encode and derives decoding by
+running the inverses in reverse; nobody writes a decode chain by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+import numpy as np
+from scipy import fft
+
+from advtok.errors import AdvtokError
+
+NORMALIZATIONS = ("quantile", "minmax", "meanstd")
+MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
+
+
+class Stage(Protocol):
+    def forward(self, x: np.ndarray) -> np.ndarray: ...
+
+    def inverse(self, y: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """Stages applied in order; ``inverse`` runs their inverses backwards.
+
+    >>> p = Pipeline((Scale(2.0), Scale(5.0)))
+    >>> float(p.inverse(p.forward(np.array(3.0))))
+    3.0
+    """
+
+    stages: tuple
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        for stage in self.stages:
+            x = stage.forward(x)
+        return x
+
+    def inverse(self, y: np.ndarray) -> np.ndarray:
+        for stage in reversed(self.stages):
+            y = stage.inverse(y)
+        return y
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Multiply by a constant; a toy stage used in examples."""
+
+    factor: float
+
+    def forward(self, x):
+        return x * self.factor
+
+    def inverse(self, y):
+        return y / self.factor
+
+
+@dataclass(frozen=True, eq=False)
+class Normalizer:
+    """Per-dimension affine map of raw actions onto [-1, 1], fitted from data.
+
+    ``low`` and ``high`` are the raw values that map to -1 and +1. A dimension
+    with ``low == high`` is constant: it maps to 0 and decodes to ``low``.
+    Values that land outside [-1, 1] are clipped; ``clip_counts`` counts them.
+
+    >>> n = Normalizer.fit(np.array([[0.0, 5.0], [10.0, 5.0]]), mode="minmax")
+    >>> n.normalize(np.array([[5.0, 5.0]])).tolist()
+    [[0.0, 0.0]]
+    >>> n.denormalize(np.array([[1.0, 0.0]])).tolist()
+    [[10.0, 5.0]]
+    """
+
+    mode: str
+    low: np.ndarray
+    high: np.ndarray
+    names: tuple | None = field(default=None)
+
+    @classmethod
+    def fit(cls, frames: np.ndarray, mode: str = "quantile", names: Sequence[str] | None = None) -> "Normalizer":
+        """Fit from raw frames of shape (F, D) or chunks (N, H, D)."""
+        if mode not in NORMALIZATIONS:
+            raise AdvtokError(
+                f"unknown normalization {mode!r}: expected one of {', '.join(NORMALIZATIONS)}, "
+                "or None for chunks already in [-1, 1]"
+            )
+        x = np.asarray(frames, dtype=np.float64)
+        if x.ndim < 2 or x.shape[0] == 0:
+            raise AdvtokError(
+                f"normalization needs frames of shape (F, D) or chunks (N, H, D); got shape {x.shape}"
+            )
+        x = x.reshape(-1, x.shape[-1])
+        check_finite(x, what="frames")
+        if mode == "quantile":
+            low, high = np.quantile(x, [0.01, 0.99], axis=0)
+        elif mode == "minmax":
+            low, high = x.min(axis=0), x.max(axis=0)
+        else:
+            mean, std = x.mean(axis=0), x.std(axis=0)
+            low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
+        return cls(mode, low, high, tuple(names) if names is not None else None)
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.low.shape[0])
+
+    @property
+    def constant(self) -> np.ndarray:
+        """True for dimensions whose fitted range is empty."""
+        span = self.high - self.low
+        return span <= 1e-12 * np.maximum(1.0, np.maximum(np.abs(self.low), np.abs(self.high)))
+
+    def _affine(self):
+        const = self.constant
+        half = np.where(const, 1.0, (self.high - self.low) / 2.0)
+        mid = np.where(const, self.low, (self.high + self.low) / 2.0)
+        return mid, half, const
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        """Raw (..., D) to [-1, 1], clipped; constant dims become 0."""
+        mid, half, const = self._affine()
+        y = np.clip((np.asarray(x, dtype=np.float64) - mid) / half, -1.0, 1.0)
+        return np.where(const, 0.0, y)
+
+    def denormalize(self, y: np.ndarray) -> np.ndarray:
+        """[-1, 1] back to raw units; constant dims restore their constant."""
+        mid, half, _ = self._affine()
+        return np.asarray(y, dtype=np.float64) * half + mid
+
+    def clip_counts(self, x: np.ndarray) -> np.ndarray:
+        """How many values per dim normalization clips (or flattens, for constant dims)."""
+        mid, half, const = self._affine()
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.action_dim)
+        z = (x - mid) / half
+        outside = np.where(const, np.abs(x - self.low) > 1e-9 * np.maximum(1.0, np.abs(self.low)), np.abs(z) > 1.0 + 1e-12)
+        return outside.sum(axis=0)
+
+    forward = normalize
+    inverse = denormalize
+
+    def to_json(self) -> dict:
+        out = {"mode": self.mode, "low": self.low.tolist(), "high": self.high.tolist()}
+        if self.names is not None:
+            out["names"] = list(self.names)
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Normalizer":
+        names = d.get("names")
+        return cls(d["mode"], np.asarray(d["low"], dtype=np.float64), np.asarray(d["high"], dtype=np.float64),
+                   tuple(names) if names is not None else None)
+
+
+@dataclass(frozen=True)
+class Identity:
+    """The 'no normalization' stage: chunks are already in [-1, 1]."""
+
+    def forward(self, x):
+        return x
+
+    def inverse(self, y):
+        return y
+
+
+@dataclass(frozen=True)
+class DCT:
+    """DCT-II with orthonormal scaling along the time axis of (N, H, D) chunks.
+
+    Float32 input stays float32, as in the reference processor, so that
+    compatibility mode rounds exactly as it does.
+    """
+
+    def forward(self, x):
+        return fft.dct(x, axis=-2, norm="ortho")
+
+    def inverse(self, y):
+        return fft.idct(y, axis=-2, norm="ortho")
+
+
+@dataclass(frozen=True)
+class Quantize:
+    """``round(coef * scale)`` (half to even) and back by dividing."""
+
+    scale: float
+
+    def forward(self, x):
+        return np.around(x * self.scale)
+
+    def inverse(self, y):
+        return np.asarray(y) / self.scale
+
+
+@dataclass(frozen=True)
+class FrequencyMajor:
+    """Flatten (N, H, D) row-major: every dim's DC coefficient first, then frequency 1, ...
+
+    The paper calls this column-first order. ``inverse`` needs H and D, which
+    are part of the stage, never remembered from a previous call.
+    """
+
+    horizon: int
+    action_dim: int
+
+    def forward(self, x):
+        return x.reshape(x.shape[0], -1)
+
+    def inverse(self, y):
+        return np.asarray(y).reshape(-1, self.horizon, self.action_dim)
+
+
+@dataclass(frozen=True)
+class UniformBins:
+    """[-1, 1] into ``n`` equal bins, decoded to bin centers (error <= 1/n)."""
+
+    n: int
+
+    def forward(self, x):
+        idx = np.floor((np.asarray(x, dtype=np.float64) + 1.0) * (self.n / 2.0))
+        return np.clip(idx, 0, self.n - 1).astype(np.int64)
+
+    def inverse(self, y):
+        return -1.0 + (np.asarray(y, dtype=np.float64) + 0.5) * (2.0 / self.n)
+
+
+@dataclass(frozen=True)
+class Integers:
+    """[-1, 1] onto integers 0..B by rounding (VLA-0's code; error <= 1/B)."""
+
+    b: int
+
+    def forward(self, x):
+        return np.rint((np.asarray(x, dtype=np.float64) + 1.0) * (self.b / 2.0)).astype(np.int64)
+
+    def inverse(self, y):
+        return np.asarray(y, dtype=np.float64) * (2.0 / self.b) - 1.0
+
+
+def check_finite(x: np.ndarray, what: str = "chunks") -> None:
+    """Raise naming the first chunk and dim holding NaN or inf."""
+    bad = ~np.isfinite(x)
+    if bad.any():
+        from advtok.errors import NonFiniteError
+
+        pos = np.argwhere(bad)[0]
+        value = x[tuple(pos)]
+        where = f"chunk {pos[0]}, dim {pos[-1]}" if x.ndim == 3 else f"row {pos[0]}, dim {pos[-1]}"
+        raise NonFiniteError(
+            f"{what} must be finite; found {value} at {where} ({int(bad.sum())} non-finite values in all). "
+            "Drop or repair those frames before tokenizing."
+        )

@@ -1,0 +1,485 @@
+"""``Tokenizer``: normalization plus one action code, fitted once and applied many times.
+
+A tokenizer holds only its fitted config. Encoding and decoding change no
+state; H and D come from the config (or are passed to ``decode`` for
+reference folders that record none).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from tokenizers import Tokenizer as HFTokenizer
+
+from advtok import ragged
+from advtok.bpe import ByteLevelBPE, SymbolBPE
+from advtok.codes import BinsCode, FastCode, TextualFastCode, Vla0Code
+from advtok.errors import AdvtokError, ArtifactError, ClipWarning, DecodeError, ShapeError
+from advtok.stages import DCT, Normalizer, Quantize, check_finite
+from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
+
+SCHEMES = ("bins", "fast", "vla0", "textual-fast")
+COMPATS = (None, "pi-fast")
+FORMAT = "advtok-tokenizer"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+BPE_FILE = "bpe.json"
+_DEFAULT = object()
+
+
+def _version() -> str:
+    from advtok import __version__
+
+    return __version__
+
+
+class Tokenizer:
+    """A fitted action tokenizer for one scheme.
+
+    >>> import numpy as np, advtok
+    >>> chunks = np.random.default_rng(0).normal(size=(64, 8, 3)).cumsum(axis=1)
+    >>> tok = advtok.fit(chunks, scheme="bins", bins=256)
+    >>> ids = tok.encode(chunks[:2])
+    >>> [len(s) for s in ids]
+    [24, 24]
+    >>> bool(np.abs(tok.decode(ids) - chunks[:2]).max() < 0.1)
+    True
+    """
+
+    def __init__(self, scheme: str, code, *, horizon: int | None, action_dim: int | None,
+                 normalizer: Normalizer | None, params: dict, vlm: VLMTokenizer | None = None,
+                 compat: str | None = None):
+        self.scheme = scheme
+        self.code = code
+        self.horizon = horizon
+        self.action_dim = action_dim
+        self.normalizer = normalizer
+        self.params = dict(params)
+        self.vlm = vlm
+        self.compat = compat
+
+    def __repr__(self) -> str:
+        bits = [f"scheme={self.scheme!r}", f"horizon={self.horizon}", f"action_dim={self.action_dim}"]
+        if self.compat:
+            bits.append(f"compat={self.compat!r}")
+        bits.append(f"normalization={self.normalizer.mode if self.normalizer else None!r}")
+        if self.vlm is not None:
+            bits.append(f"vlm={self.vlm.name!r}")
+        return f"Tokenizer({', '.join(bits)})"
+
+    # -- properties ---------------------------------------------------------------------
+    @property
+    def vocab_size(self) -> int:
+        """Size of the id space the ids live in (the VLM's for text schemes)."""
+        tail = self.params.get("tail_end")
+        return int(tail) if tail else int(self.code.vocab_size)
+
+    @property
+    def pad_id(self) -> int:
+        """An id to pad with: the VLM's end-of-text for text schemes, else one past the code ids."""
+        if self.vlm is not None:
+            return int(self.vlm.eos_id if self.vlm.eos_id is not None else 0)
+        tail = self.params.get("tail_end")
+        n = int(self.code.vocab_size)
+        return int(tail) - 1 - n if tail else n
+
+    @property
+    def bound(self) -> dict:
+        """The round-trip bound of this code in normalized ([-1, 1]) units, for unclipped input."""
+        if self.scheme in ("fast", "textual-fast"):
+            k = (self.horizon or 0) * (self.action_dim or 0)
+            return {"kind": "l2_per_chunk", "value": 0.5 * math.sqrt(k) / self.params["scale"] if k else None}
+        if self.scheme == "bins":
+            return {"kind": "max_abs", "value": 1.0 / self.params["bins"]}
+        return {"kind": "max_abs", "value": 1.0 / self.params["vla0_max"]}
+
+    # -- normalization -----------------------------------------------------------------
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        """Raw (..., D) actions to the code's [-1, 1] space (identity without normalization)."""
+        return self.normalizer.normalize(x) if self.normalizer is not None else np.asarray(x)
+
+    def denormalize(self, y: np.ndarray) -> np.ndarray:
+        return self.normalizer.denormalize(y) if self.normalizer is not None else np.asarray(y, dtype=np.float64)
+
+    # -- encode --------------------------------------------------------------------------
+    def _check_chunks(self, chunks) -> np.ndarray:
+        try:
+            x = np.asarray(chunks)
+        except Exception as exc:
+            raise ShapeError(f"chunks must be a numeric array (N, H, D) or (H, D); got {type(chunks).__name__}") from exc
+        if x.dtype == object or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+            raise ShapeError(f"chunks must be a numeric array (N, H, D) or (H, D); got dtype {x.dtype}")
+        if x.ndim == 2:
+            x = x[None]
+        if x.ndim != 3:
+            raise ShapeError(f"chunks must have shape (N, H, D) or (H, D); got shape {x.shape}")
+        n, h, d = x.shape
+        if self.action_dim is not None and d != self.action_dim:
+            raise ShapeError(f"this tokenizer was fitted on action_dim D={self.action_dim}; got chunks of shape "
+                             f"{x.shape} (D={d}). Use a tokenizer fitted on this robot's actions")
+        if self.horizon is not None and h != self.horizon:
+            raise ShapeError(f"this tokenizer was fitted on horizon H={self.horizon}; got chunks of shape {x.shape} "
+                             f"(H={h}). Cut chunks of {self.horizon} steps, or fit a tokenizer for H={h}")
+        if h == 0 or d == 0:
+            raise ShapeError(f"chunks must have at least one step and one dim; got shape {x.shape}")
+        check_finite(x)
+        if np.issubdtype(x.dtype, np.integer):
+            x = x.astype(np.float64)
+        return x
+
+    def _normalized(self, x: np.ndarray) -> np.ndarray:
+        if self.normalizer is None:
+            return x  # the reference keeps the input dtype (float32 stays float32)
+        return self.normalizer.normalize(x)
+
+    def clip_counts(self, chunks) -> dict:
+        """How many values encoding these chunks would clip: per dim by normalization, and by the code range."""
+        x = self._check_chunks(chunks)
+        by_norm = (self.normalizer.clip_counts(x) if self.normalizer is not None
+                   else np.zeros(x.shape[-1], dtype=np.int64))
+        return {"normalization": by_norm, "code_range": self.code.clipped(self._normalized(x))}
+
+    def encode(self, chunks) -> list[np.ndarray]:
+        """Raw chunks (N, H, D) or (H, D) -> a list of N 1-D int32 id arrays.
+
+        Values clipped by normalization or by the code range are counted and
+        reported with a ``ClipWarning``; nothing is clipped silently.
+        """
+        x = self._check_chunks(chunks)
+        if self.normalizer is not None:
+            counts = self.normalizer.clip_counts(x)
+            if counts.any():
+                dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
+                warnings.warn(ClipWarning(
+                    f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
+                    "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=2)
+        z = self._normalized(x)
+        out = self.code.clipped(z)
+        if out:
+            warnings.warn(ClipWarning(f"{out} quantized values fell outside the code range and were clipped to it; "
+                                      "the input is outside the range the tokenizer was fitted on"), stacklevel=2)
+        return self.code.encode(z)
+
+    def encode_padded(self, chunks, pad_id: int | None = None, length: int | None = None, side: str = "right"):
+        """Encode and pad to (N, L) int32; returns (ids, lengths). L is the longest unless given."""
+        if side not in ("left", "right"):
+            raise AdvtokError(f"side must be 'left' or 'right'; got {side!r}")
+        return ragged.pad(self.encode(chunks), self.pad_id if pad_id is None else pad_id, length, side)
+
+    # -- decode --------------------------------------------------------------------------
+    def decode(self, ids, *, horizon: int | None = None, action_dim: int | None = None,
+               on_error: str = "raise", lengths=None):
+        """Id sequences -> float64 (N, H, D) raw actions.
+
+        ``ids`` is a list of sequences, or a padded (N, L) array with ``lengths``.
+        An invalid code raises ``DecodeError`` naming the chunk and the reason;
+        ``on_error="mask"`` returns ``(actions, valid)`` with NaN rows instead.
+        """
+        if on_error not in ("raise", "mask"):
+            raise AdvtokError(f"on_error must be 'raise' or 'mask'; got {on_error!r}")
+        h = horizon if horizon is not None else self.horizon
+        d = action_dim if action_dim is not None else self.action_dim
+        if h is None or d is None:
+            raise AdvtokError("this tokenizer records no horizon/action_dim (H/D); pass them: "
+                              "decode(ids, horizon=H, action_dim=D)")
+        if self.normalizer is not None and d != self.normalizer.action_dim:
+            raise ShapeError(f"action_dim={d} does not match the fitted normalization's D={self.normalizer.action_dim}")
+        flat, lens = _as_ragged(ids, lengths)
+        x, valid, reasons = self.code.decode(flat, lens, int(h), int(d))
+        x = self.denormalize(x)
+        if on_error == "raise" and not valid.all():
+            i = int(np.flatnonzero(~valid)[0])
+            more = int((~valid).sum()) - 1
+            raise DecodeError(
+                f"chunk {i} is not a valid {self.scheme} code: {reasons[i]}"
+                + (f" ({more} more invalid chunks)" if more else "")
+                + "; pass on_error='mask' to get NaN rows and a validity mask instead",
+                index=i, reason=reasons[i])
+        if on_error == "mask":
+            x[~valid] = np.nan
+            return x, valid
+        return x
+
+    # -- variants and persistence --------------------------------------------------------
+    def as_scheme(self, scheme: str, vlm_tokenizer=None, separator: str = " ") -> "Tokenizer":
+        """The same fitted FAST code under another scheme: ``fast`` <-> ``textual-fast``."""
+        if scheme == self.scheme:
+            return self
+        fast = self.code.fast if isinstance(self.code, TextualFastCode) else self.code
+        if not isinstance(fast, FastCode) or scheme not in ("fast", "textual-fast"):
+            raise AdvtokError(f"a {self.scheme} tokenizer cannot serve as {scheme}; only fast and textual-fast share "
+                              "a fitted code. Fit a new tokenizer for that scheme")
+        params = dict(self.params)
+        if scheme == "fast":
+            params.pop("separator", None)
+            return Tokenizer("fast", fast, horizon=self.horizon, action_dim=self.action_dim,
+                             normalizer=self.normalizer, params=params, compat=self.compat)
+        if fast.tail_end is not None:
+            raise AdvtokError("textual-fast writes FAST ids as text; a tokenizer with tail_end cannot be used for it")
+        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
+        params["separator"] = separator
+        text = IntegerText(vlm, separator, fast.vocab_size - 1)
+        return Tokenizer("textual-fast", TextualFastCode(fast, text), horizon=self.horizon,
+                         action_dim=self.action_dim, normalizer=self.normalizer, params=params, vlm=vlm,
+                         compat=self.compat)
+
+    def save(self, path, overwrite: bool = False) -> Path:
+        """Write a directory with ``manifest.json`` (and ``bpe.json`` for FAST codes), atomically."""
+        path = Path(path)
+        if path.exists() and not overwrite:
+            raise ArtifactError(f"{path} already exists; choose a new path or pass overwrite=True")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            files = {}
+            fast = _fast_of(self.code)
+            if fast is not None:
+                data = fast.bpe.to_str().encode("utf-8")
+                (tmp / BPE_FILE).write_bytes(data)
+                files[BPE_FILE] = hashlib.sha256(data).hexdigest()
+            manifest = {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "advtok_version": _version(),
+                "scheme": self.scheme,
+                "compat": self.compat,
+                "horizon": self.horizon,
+                "action_dim": self.action_dim,
+                "params": self.params,
+                "normalization": self.normalizer.to_json() if self.normalizer is not None else None,
+                "vlm": self.vlm.spec() if self.vlm is not None else None,
+                "files": files,
+            }
+            (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+            if path.exists():
+                shutil.rmtree(path)
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return path
+
+
+def _fast_of(code) -> FastCode | None:
+    if isinstance(code, FastCode):
+        return code
+    if isinstance(code, TextualFastCode):
+        return code.fast
+    return None
+
+
+def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
+    """Sequences (or a padded array with lengths) -> (flat int64, lengths)."""
+    if lengths is not None:
+        arr = np.asarray(ids)
+        lens = np.asarray(lengths, dtype=np.int64).reshape(-1)
+        if arr.ndim != 2 or arr.shape[0] != lens.size or (lens < 0).any() or (lens > arr.shape[1]).any():
+            raise ShapeError(f"padded ids must be (N, L) with N lengths in 0..L; got ids {arr.shape} and "
+                             f"{lens.size} lengths")
+        mask = np.arange(arr.shape[1]) < lens[:, None]
+        return arr[mask].astype(np.int64), lens
+    if isinstance(ids, np.ndarray) and ids.ndim == 1 and np.issubdtype(ids.dtype, np.integer):
+        ids = [ids]
+    elif isinstance(ids, np.ndarray) and ids.ndim == 2:
+        ids = list(ids)
+    elif isinstance(ids, (list, tuple)) and ids and all(isinstance(t, (int, np.integer)) for t in ids):
+        ids = [ids]
+    if not isinstance(ids, (list, tuple)):
+        raise ShapeError(f"ids must be a list of id sequences; got {type(ids).__name__}")
+    try:
+        flat, lens = ragged.concat(ids)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise DecodeError(f"ids must be sequences of integers ({exc})", reason="not integers") from exc
+    if flat.size and not np.issubdtype(flat.dtype, np.integer):
+        raise DecodeError("ids must be integers", reason="not integers")
+    return flat, lens
+
+
+# -- fit ------------------------------------------------------------------------------------
+def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 10.0, vocab_size: int = 1024,
+        bins: int = 256, vla0_max: int = 1000, vlm_tokenizer=None, compat: str | None = None,
+        separator: str = " ", tail_end: int | None = None, names: Sequence[str] | None = None) -> Tokenizer:
+    """Fit a tokenizer on raw action chunks (N, H, D).
+
+    ``normalization`` is "quantile" (q01/q99, the default), "minmax",
+    "meanstd", None (chunks already in [-1, 1]) or a fitted ``Normalizer``.
+    VLA-0 defaults to "minmax"; ``compat="pi-fast"`` defaults to None like the
+    reference trainer, and reproduces its tokens exactly.
+
+    >>> import numpy as np, advtok
+    >>> x = np.random.default_rng(1).uniform(-1, 1, size=(200, 10, 2)).cumsum(axis=1) / 10
+    >>> tok = advtok.fit(x, scheme="fast", compat="pi-fast", vocab_size=300)
+    >>> tok.decode(tok.encode(x[:3])).shape
+    (3, 10, 2)
+    """
+    if scheme not in SCHEMES:
+        raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")
+    if compat not in COMPATS:
+        raise AdvtokError(f"unknown compat {compat!r}: expected None (advtok's own BPE) or 'pi-fast'")
+    if compat and scheme not in ("fast", "textual-fast"):
+        raise AdvtokError(f"compat={compat!r} applies to the fast and textual-fast schemes, not {scheme!r}")
+    x = np.asarray(chunks)
+    if x.ndim != 3 or x.shape[0] == 0 or 0 in x.shape:
+        raise ShapeError(f"fit needs raw action chunks of shape (N, H, D) with N >= 1; got shape {x.shape}")
+    if not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+        raise ShapeError(f"fit needs a numeric array; got dtype {x.dtype}")
+    check_finite(x)
+    n, h, d = x.shape
+    if normalization is _DEFAULT:
+        normalization = None if compat else ("minmax" if scheme == "vla0" else "quantile")
+    if isinstance(normalization, Normalizer):
+        normalizer = normalization
+        if normalizer.action_dim != d:
+            raise ShapeError(f"the given Normalizer has D={normalizer.action_dim}; chunks have D={d}")
+    elif normalization is None:
+        normalizer = None
+    else:
+        normalizer = Normalizer.fit(x, mode=normalization, names=names)
+    if normalizer is None and not np.issubdtype(x.dtype, np.floating):
+        x = x.astype(np.float64)
+    z = normalizer.normalize(x) if normalizer is not None else x
+    params: dict = {}
+    vlm = None
+    if scheme in ("fast", "textual-fast"):
+        scale = _positive(scale, "scale")
+        vocab_size = _positive_int(vocab_size, "vocab_size")
+        if scheme == "textual-fast" and tail_end is not None:
+            raise AdvtokError("tail_end maps ids onto a VLM vocabulary tail; textual-fast writes ids as text instead")
+        code = _fit_fast(z, scale, vocab_size, compat, tail_end)
+        params.update(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
+                      alphabet_size=code.alphabet_size, tail_end=tail_end)
+    elif scheme == "bins":
+        code = BinsCode(_positive_int(bins, "bins"), tail_end)
+        params.update(bins=code.bins, tail_end=tail_end)
+    else:
+        b = _positive_int(vla0_max, "vla0_max")
+        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
+        code = Vla0Code(IntegerText(vlm, separator, b))
+        params.update(vla0_max=b, separator=separator)
+    tok = Tokenizer("fast" if scheme == "textual-fast" else scheme, code, horizon=h, action_dim=d,
+                    normalizer=normalizer, params=params, vlm=vlm, compat=compat)
+    if scheme == "textual-fast":
+        tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm_tokenizer, separator=separator)
+    return tok
+
+
+def _positive(v, name) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        f = float("nan")
+    if not f > 0 or not math.isfinite(f):
+        raise AdvtokError(f"{name} must be a positive number; got {v!r}")
+    return f
+
+
+def _positive_int(v, name) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise AdvtokError(f"{name} must be a positive integer; got {v!r}")
+    return int(v)
+
+
+def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, tail_end: int | None) -> FastCode:
+    coef = Quantize(scale).forward(DCT().forward(z)).reshape(z.shape[0], -1)
+    lo, hi = int(coef.min()), int(coef.max())
+    if compat:
+        # The reference trainer: alphabet = the fitted range, byte-level BPE over chr(v - min).
+        if hi - lo > vocab_size:
+            raise AdvtokError(f"the DCT codes span {hi - lo + 1} values ({lo}..{hi}), more than vocab_size "
+                              f"{vocab_size}; normalize the chunks to [-1, 1], lower the scale or raise vocab_size")
+        bpe = ByteLevelBPE.train((coef - lo).astype(np.int64), vocab_size, hi - lo + 1)
+        return FastCode(bpe, scale, lo, hi - lo + 1, True, tail_end)
+    # advtok: in [-1, 1] no orthonormal DCT coefficient exceeds sqrt(H), so this alphabet covers
+    # every input; a wider fitted range (unnormalized input) widens it.
+    bound = int(math.ceil(math.sqrt(z.shape[1]) * scale))
+    r = max(bound, -lo, hi)
+    bpe = SymbolBPE.train((coef + r).astype(np.int64), vocab_size, 2 * r + 1)
+    return FastCode(bpe, scale, -r, 2 * r + 1, False, tail_end)
+
+
+# -- load -----------------------------------------------------------------------------------
+def load(path, vlm_tokenizer=None) -> Tokenizer:
+    """Load an advtok artifact directory or a reference pi-FAST processor directory.
+
+    Reference folders (``processor_config.json`` + ``tokenizer.json``, or the
+    ``bpe_tokenizer/`` layout) carry no normalization: their input is chunks
+    already in [-1, 1].
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise ArtifactError(f"{path} is not a directory; expected an advtok tokenizer folder (with {MANIFEST}) "
+                            "or a pi-FAST processor folder (with processor_config.json)")
+    if (path / MANIFEST).is_file():
+        return _load_artifact(path, vlm_tokenizer)
+    if (path / "processor_config.json").is_file():
+        from advtok.pifast import load_reference
+
+        return load_reference(path)
+    raise ArtifactError(f"{path} holds neither {MANIFEST} (an advtok tokenizer) nor processor_config.json "
+                        "(a pi-FAST processor); point at the folder that `save` or the reference wrote")
+
+
+def _read_json(p: Path) -> dict:
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{p} is not readable JSON ({exc}); the tokenizer folder is damaged") from exc
+
+
+def _load_artifact(path: Path, vlm_tokenizer=None) -> Tokenizer:
+    m = _read_json(path / MANIFEST)
+    if m.get("format") != FORMAT:
+        raise ArtifactError(f"{path / MANIFEST} is not an advtok manifest (format={m.get('format')!r})")
+    version = m.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise ArtifactError(f"{path} uses manifest format {version!r}; this advtok reads up to {FORMAT_VERSION}. "
+                            "Upgrade advtok to load it")
+    for name, digest in (m.get("files") or {}).items():
+        f = path / name
+        if not f.is_file():
+            raise ArtifactError(f"{path} lacks {name}, which its manifest lists; the folder is incomplete")
+        if hashlib.sha256(f.read_bytes()).hexdigest() != digest:
+            raise ArtifactError(f"{f} does not match the hash in its manifest; the file was changed or damaged")
+    scheme, params = m["scheme"], m.get("params") or {}
+    normalizer = Normalizer.from_json(m["normalization"]) if m.get("normalization") else None
+    compat = m.get("compat")
+    h, d = m.get("horizon"), m.get("action_dim")
+    vlm = None
+    if m.get("vlm"):
+        vlm = _resolve_vlm(m["vlm"], vlm_tokenizer)
+    if scheme in ("fast", "textual-fast"):
+        hf = HFTokenizer.from_file(str(path / BPE_FILE))
+        bpe = ByteLevelBPE(hf) if compat else SymbolBPE(hf, params["alphabet_size"])
+        code = FastCode(bpe, float(params["scale"]), int(params["min_token"]), int(params["alphabet_size"]),
+                        bool(compat), params.get("tail_end"))
+        tok = Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=normalizer,
+                        params={k: v for k, v in params.items() if k != "separator"}, compat=compat)
+        if scheme == "textual-fast":
+            tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm, separator=params.get("separator", " "))
+        return tok
+    if scheme == "bins":
+        return Tokenizer("bins", BinsCode(int(params["bins"]), params.get("tail_end")), horizon=h, action_dim=d,
+                         normalizer=normalizer, params=params)
+    if scheme == "vla0":
+        code = Vla0Code(IntegerText(vlm, params.get("separator", " "), int(params["vla0_max"])))
+        return Tokenizer("vla0", code, horizon=h, action_dim=d, normalizer=normalizer, params=params, vlm=vlm)
+    raise ArtifactError(f"{path / MANIFEST} names an unknown scheme {scheme!r}")
+
+
+def _resolve_vlm(spec: dict, override=None) -> VLMTokenizer:
+    vlm = load_vlm_tokenizer(override if override is not None else spec["name"])
+    if vlm.sha256 != spec.get("sha256"):
+        raise ArtifactError(
+            f"the VLM tokenizer {vlm.name!r} (sha256 {vlm.sha256[:12]}) is not the one this tokenizer was fitted "
+            f"with ({spec['name']!r}, sha256 {str(spec.get('sha256'))[:12]}); token ids would not mean the same. "
+            "Pass vlm_tokenizer= the original tokenizer")
+    return vlm
