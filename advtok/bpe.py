@@ -197,10 +197,14 @@ class ByteLevelBPE:
     # -- encoding -------------------------------------------------------------------------
     def encode(self, codes: np.ndarray) -> list[np.ndarray]:
         """(N, K) non-negative integer codes -> the reference's ids for each row."""
+        return ragged.split(*self.encode_flat(codes))
+
+    def encode_flat(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``encode``, as one flat int32 array plus per-row lengths."""
         codes = np.asarray(codes, dtype=np.int64)
         n, k = codes.shape
         if n == 0:
-            return []
+            return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64)
         bad = (codes >= SURROGATES[0]) & (codes <= SURROGATES[1]) | (codes > 0x10FFFF)
         if bad.any():
             row = int(np.argwhere(bad)[0, 0])
@@ -210,7 +214,7 @@ class ByteLevelBPE:
                 "fitted on. Normalize the actions the way they were normalized for fitting."
             )
         if not self._fast:
-            return [np.asarray(self.tokenizer.encode(_codes_to_str(r)).ids, dtype=np.int32) for r in codes]
+            return self._encode_slow(codes)
         starts2d = gpt2_word_starts(codes)
         flat = codes.reshape(-1)
         starts = np.flatnonzero(starts2d.reshape(-1))
@@ -219,11 +223,14 @@ class ByteLevelBPE:
         _, first, inverse = np.unique(keys[:, 0], return_index=True, return_inverse=True)
         inverse = inverse.reshape(-1)
         if not np.array_equal(keys[first[inverse], 1], keys[:, 1]):  # pragma: no cover - 2**-64 odds
-            return [np.asarray(self.tokenizer.encode(_codes_to_str(r)).ids, dtype=np.int32) for r in codes]
+            return self._encode_slow(codes)
         tok_flat, tok_off, tok_len = self._merge_words(flat, starts[first], ends[first])
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
         per_row = np.bincount(starts // k, weights=lens, minlength=n).astype(np.int64)
-        return ragged.split(ids.astype(np.int32), per_row)
+        return ids.astype(np.int32), per_row
+
+    def _encode_slow(self, codes):
+        return ragged.concat([self.tokenizer.encode(_codes_to_str(r)).ids for r in codes])
 
     def _merge_words(self, flat, starts, ends):
         model = self.tokenizer.model

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from advtok import ragged
 from advtok.bpe import ByteLevelBPE, SymbolBPE
+from advtok.errors import AdvtokError
 from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
 from advtok.vlm import IntegerText
 
@@ -59,8 +61,22 @@ class FastCode:
 
     def encode(self, x: np.ndarray) -> list[np.ndarray]:
         v = self._quantized(x)
-        v = np.maximum(v, 0) if self.compat else np.clip(v, 0, self.alphabet_size - 1)
-        return [_tail(ids, self.tail_end) for ids in self.bpe.encode(v)]
+        if not self.compat:
+            return [_tail(ids, self.tail_end) for ids in self.bpe.encode(np.clip(v, 0, self.alphabet_size - 1))]
+        v = np.maximum(v, 0)
+        flat, lengths = self.bpe.encode_flat(v)
+        # The reference vocabulary may lack the bytes of a value never seen in fitting, and its
+        # BPE then drops that value without a word. Check every row decodes back to its codes.
+        back, valid, _ = self.bpe.decode(flat.astype(np.int64), lengths, v.shape[1])
+        lost = ~valid | (back != v).any(axis=1)
+        if lost.any():
+            i = int(np.flatnonzero(lost)[0])
+            raise AdvtokError(
+                f"chunk {i} holds DCT codes this tokenizer's vocabulary cannot represent ({int(lost.sum())} chunks "
+                f"in all; its rounded coefficients span {int(v[i].min()) + self.min_token}..{int(v[i].max()) + self.min_token})"
+                ". The input is outside what the tokenizer was fitted on: normalize it as the fitting data was, "
+                "or refit on data like it")
+        return [_tail(ids, self.tail_end) for ids in ragged.split(flat, lengths)]
 
     def decode(self, flat, lengths, h: int, d: int):
         codes, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d)
@@ -173,8 +189,6 @@ class TextualFastCode:
         parsed = self.text.decode([flat[bounds[i] : bounds[i + 1]] for i in range(n)])
         ok = np.array([not isinstance(p, str) for p in parsed], dtype=bool)
         fast_seqs = [p if isinstance(p, np.ndarray) else np.zeros(0, dtype=np.int64) for p in parsed]
-        from advtok import ragged
-
         f_flat, f_len = ragged.concat(fast_seqs)
         x, valid, reasons = self.fast.decode(f_flat, f_len, h, d)
         for i, p in enumerate(parsed):

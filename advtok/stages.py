@@ -133,8 +133,8 @@ class Normalizer:
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
         """[-1, 1] back to raw units; constant dims restore their constant."""
-        mid, half, _ = self._affine()
-        return np.asarray(y, dtype=np.float64) * half + mid
+        mid, half, const = self._affine()
+        return np.where(const, self.low, np.asarray(y, dtype=np.float64) * half + mid)
 
     def clip_counts(self, x: np.ndarray) -> np.ndarray:
         """How many values per dim normalization clips (or flattens, for constant dims)."""
