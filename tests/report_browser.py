@@ -55,7 +55,8 @@ class Browser:
         flags = " ".join(CHROMIUM_FLAGS)
         shell = (f'exec "$0" {flags} --user-data-dir="$1" --window-size={width},{height} '
                  f'3<&{cmd_r} 4>&{res_w}')
-        argv = ["sh", "-c", shell, binary, self.profile]
+        # bash, not sh: dash cannot redirect from file descriptors above 9.
+        argv = [shutil.which("bash") or "bash", "-c", shell, binary, self.profile]
         self.isolated = _can_unshare_net()
         if self.isolated:
             argv = ["unshare", "-n"] + argv

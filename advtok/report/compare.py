@@ -77,9 +77,9 @@ def report_chunks(
 
     >>> import numpy as np
     >>> x = np.cumsum(np.random.default_rng(0).normal(size=(200, 10, 3)), axis=1)
-    >>> r = report_chunks(x, schemes="bins,fast", sweeps=["bins=64,256"], target_rmse=0.01)
+    >>> r = report_chunks(x, schemes="bins,fast", sweeps=["bins=16,64,256"], target_rmse=0.01)
     >>> [s["scheme"] for s in r["schemes"]], r["target"]["sweeps"][0]["value"]
-    (['bins', 'fast'], 256)
+    (['bins', 'fast'], 64)
     """
     import advtok
 

@@ -53,19 +53,21 @@ def _summary_table(r: dict) -> str:
 
 
 def _per_dim_table(r: dict) -> str:
+    """Three small dims-by-tokenizer tables: RMSE normalized, RMSE physical, max abs physical."""
     names = r["dim_names"]
     schemes = r["schemes"]
-    head = '<th class="l">dim</th>' + "".join(
-        f'<th>{escape(s["name"])}<br>RMSE norm</th><th>RMSE phys</th><th>max abs phys</th>' for s in schemes)
-    body = []
-    for j, n in enumerate(names):
-        cells = [f'<td class="l">{escape(str(n))}</td>']
-        for s in schemes:
-            en, ep = s["error"]["normalized"]["per_dim"], s["error"]["physical"]["per_dim"]
-            cells += [f'<td>{num(en["rmse"][j])}</td>', f'<td>{num(ep["rmse"][j])}</td>',
-                      f'<td>{num(ep["max_abs"][j])}</td>']
-        body.append("<tr>" + "".join(cells) + "</tr>")
-    return f'<div class="scroll"><table id="per-dim"><tr>{head}</tr>{"".join(body)}</table></div>'
+    out = []
+    for space, stat, title in (("normalized", "rmse", "RMSE, normalized units"),
+                               ("physical", "rmse", "RMSE, physical units"),
+                               ("physical", "max_abs", "max abs error, physical units")):
+        head = f'<th class="l">{escape(title)}</th>' + "".join(f'<th>{escape(s["name"])}</th>' for s in schemes)
+        body = []
+        for j, n in enumerate(names):
+            cells = "".join(f'<td>{num(s["error"][space]["per_dim"][stat][j])}</td>' for s in schemes)
+            body.append(f'<tr><td class="l">{escape(str(n))}</td>{cells}</tr>')
+        out.append(f'<div class="scroll"><table class="per-dim" data-space="{space}" data-stat="{stat}">'
+                   f'<tr>{head}</tr>{"".join(body)}</table></div>')
+    return "".join(out)
 
 
 def _worst_table(r: dict) -> str:
@@ -141,11 +143,15 @@ def _figures(r: dict) -> list[str]:
             h = len(tr["original"][0]) if tr["original"] else 0
             xs = list(range(h))
             panels = [svg.lines(xs, [("original", o, False, 7), ("reconstructed", rec, True, i)],
-                                title=f'{s["name"]}: {n}', xlabel="step", ylabel="action (units)")
+                                title=str(n), xlabel="step", ylabel="raw value")
                       for n, o, rec in zip(tr["dim_names"], tr["original"], tr["reconstructed"])]
-            rows.append(f'<div class="grid">{"".join(panels)}</div>'
-                        f'<div class="meta">{escape(s["name"])}: worst chunk {tr["chunk"]}, '
-                        f'its {len(panels)} worst dims</div>')
+            worst = s["worst_chunks"][0] if s["worst_chunks"] else {}
+            where = ", ".join(f'{k.replace("_index", "")} {worst[k]}' for k in ("episode_index", "frame_index")
+                              if k in worst)
+            rows.append(f'<div class="meta"><span class="swatch" style="background:{svg.color(i)}"></span>'
+                        f'<b>{escape(s["name"])}</b>: worst chunk {tr["chunk"]}'
+                        f'{" (" + escape(where) + ")" if where else ""}, its {len(panels)} worst dims</div>'
+                        f'<div class="grid">{"".join(panels)}</div>')
         out.append(_figure("worst-trajectories", "".join(rows),
                            "Original (solid black) against reconstructed (dashed) trajectory in physical "
                            "units for the dims with the largest error in each tokenizer's worst chunk."))

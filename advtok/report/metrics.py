@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any, Sequence
 
 import numpy as np
+
+from advtok.errors import ClipWarning
 
 # Tolerance added to the quantization bounds: decode runs through float64 DCTs
 # and denormalization, which are exact only to a few ulps.
@@ -28,25 +31,32 @@ BOUND_TOL = 1e-6
 
 
 def tokenizer_params(tok) -> dict[str, Any]:
-    """The knobs that distinguish one fitted tokenizer from another, for labels.
+    """The knobs that distinguish one fitted tokenizer from another, for labels and JSON.
 
-    Reads whatever of the usual attribute names the tokenizer carries; missing
-    ones are left out rather than guessed.
+    ``vocab_size`` is the id space the ids live in (the VLM's for text schemes);
+    FAST's own BPE vocabulary setting is ``bpe_vocab_size``.
     """
     out: dict[str, Any] = {"scheme": tok.scheme}
-    for name in ("scale", "bins", "vla0_max", "vocab_size", "min_token"):
-        value = _attr(tok, name)
-        if value is not None:
-            out[name] = value
+    params = getattr(tok, "params", None)
+    if isinstance(params, dict):
+        for name, value in params.items():
+            if isinstance(value, (np.integer, np.floating)):
+                value = value.item()
+            if value is None or isinstance(value, (bool, int, float, str)):
+                out["bpe_vocab_size" if name == "vocab_size" else name] = value
+    for name in ("scale", "bins", "vla0_max"):
+        if name not in out:
+            value = _attr(tok, name)
+            if value is not None:
+                out[name] = value
+    out["vocab_size"] = int(getattr(tok, "vocab_size", 0) or 0)
     norm = getattr(tok, "normalizer", None)
-    if norm is not None:
-        mode = getattr(norm, "mode", None)
-        out["normalization"] = str(mode) if mode is not None else "fitted"
-    else:
-        out["normalization"] = None
+    out["normalization"] = None if norm is None else str(getattr(norm, "mode", "fitted"))
     vlm = getattr(tok, "vlm", None)
     if vlm is not None:
         out["vlm_tokenizer"] = getattr(vlm, "name", None)
+    if getattr(tok, "compat", None):
+        out["compat"] = tok.compat
     return out
 
 
@@ -96,6 +106,10 @@ def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any] | Non
     >>> round_trip_bound(T(), 16, 6)["kind"]
     'l2'
     """
+    own = getattr(tok, "bound", None)
+    if isinstance(own, dict) and own.get("value") and (tok.horizon, tok.action_dim) in (
+            (horizon, action_dim), (None, None)) and own.get("kind") in ("l2_per_chunk", "l2", "max_abs"):
+        return {"kind": "max_abs" if own["kind"] == "max_abs" else "l2", "value": float(own["value"])}
     scheme = tok.scheme
     if scheme in ("fast", "textual-fast"):
         scale = _attr(tok, "scale")
@@ -180,6 +194,29 @@ def _frame_ref(frame_ids, i: int) -> dict[str, Any]:
     return ref
 
 
+def _distinct_worst(ranked: np.ndarray, ok: np.ndarray, frame_ids, horizon: int, n: int) -> list[int]:
+    """The first ``n`` of ``ranked`` whose chunks do not overlap an already chosen one.
+
+    Neighbouring frames share most of their chunk, so without this the list
+    would show one bad moment five times over.
+    """
+    if n <= 0:
+        return []
+    if not frame_ids or "episode_index" not in frame_ids:
+        return [int(j) for j in ranked[:n]]
+    row = frame_ids.get("row", np.arange(len(frame_ids["episode_index"])))
+    chosen: list[int] = []
+    for j in ranked:
+        i = ok[j]
+        ep, r = frame_ids["episode_index"][i], row[i]
+        if any(frame_ids["episode_index"][ok[c]] == ep and abs(row[ok[c]] - r) < horizon for c in chosen):
+            continue
+        chosen.append(int(j))
+        if len(chosen) == n:
+            break
+    return chosen
+
+
 def evaluate(
     tok,
     chunks: np.ndarray,
@@ -211,9 +248,12 @@ def evaluate(
     if len(names) != d:
         names = [f"dim_{j}" for j in range(d)]
 
-    t0 = time.perf_counter()
-    ids = tok.encode(chunks)
-    enc_s = time.perf_counter() - t0
+    with warnings.catch_warnings():
+        # Clipping is counted below (clip_counts) and shown in the report; the warning would repeat it.
+        warnings.simplefilter("ignore", ClipWarning)
+        t0 = time.perf_counter()
+        ids = tok.encode(chunks)
+        enc_s = time.perf_counter() - t0
     lengths = np.array([len(s) for s in ids], dtype=np.int64)
 
     decode_kwargs = {}
@@ -232,7 +272,7 @@ def evaluate(
 
     # Worst chunks by normalized RMSE: that is what compares across dims.
     per_chunk = np.sqrt(np.mean(err_n.reshape(len(ok), -1) ** 2, axis=1)) if len(ok) else np.zeros(0)
-    order = np.argsort(-per_chunk, kind="stable")[:n_worst]
+    order = _distinct_worst(np.argsort(-per_chunk, kind="stable"), ok, frame_ids, h, n_worst)
     worst = []
     for j in order:
         i = int(ok[j])

@@ -24,14 +24,40 @@ def fmt(v: float) -> str:
     """Compact number for ticks and tooltips.
 
     >>> fmt(0.000123), fmt(12.0), fmt(1500.0)
-    ('0.000123', '12', '1.5e+03')
+    ('0.000123', '12', '1,500')
     """
     if v == 0:
         return "0"
     a = abs(v)
-    if a >= 1000 or a < 1e-4:
-        return f"{v:.2g}" if a >= 1000 else f"{v:.1e}"
+    if a >= 1e6 or a < 1e-4:
+        return f"{v:.2g}" if a >= 1e6 else f"{v:.1e}"
+    if a >= 1000:
+        return f"{v:,.0f}" if float(v).is_integer() else f"{v:,.1f}"
     return f"{v:.3g}"
+
+
+def tick_labels(ticks: Sequence[float]) -> list[str]:
+    """Tick texts with just enough decimals to tell neighbouring ticks apart.
+
+    >>> tick_labels([99.8, 99.9, 100.0])
+    ['99.8', '99.9', '100']
+    >>> tick_labels([68.76, 68.78, 68.8])
+    ['68.76', '68.78', '68.8']
+    """
+    if len(ticks) < 2:
+        return [fmt(t) for t in ticks]
+    step = min(abs(b - a) for a, b in zip(ticks, ticks[1:])) or 1.0
+    span = max(abs(t) for t in ticks)
+    if span >= 1e6 or span < 1e-3:
+        return [fmt(t) for t in ticks]
+    decimals = max(0, -math.floor(math.log10(step) + 1e-9))
+    out = []
+    for t in ticks:
+        text = f"{t:,.{decimals}f}"
+        if "." in text:
+            text = text.rstrip("0").rstrip(".")
+        out.append("0" if text in ("-0", "") else text)
+    return out
 
 
 def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
@@ -101,11 +127,12 @@ class Frame:
     def axes(self, xs: Scale | None, ys: Scale, *, xticks=None, yticks=None,
              xlabel: str = "", ylabel: str = "", xtick_labels=None) -> None:
         p = self.parts
-        for t in yticks or []:
+        ylabels = [fmt(t) for t in yticks or []] if ys.log else tick_labels(yticks or [])
+        for t, text in zip(yticks or [], ylabels):
             y = ys(t)
             p.append(f'<line x1="{self.x0}" x2="{self.x1}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e5e5e5"/>')
             p.append(f'<text x="{self.x0 - 6}" y="{y + 4:.1f}" text-anchor="end" font-size="11" '
-                     f'fill="#444">{escape(fmt(t))}</text>')
+                     f'fill="#444">{escape(text)}</text>')
         if xs is not None:
             for i, t in enumerate(xticks or []):
                 x = xs(t)
@@ -253,8 +280,8 @@ def curve(series: Sequence[tuple[str, Sequence[tuple[float, float, str]]]], *, t
         y = ys(hline)
         f.parts.append(f'<line class="target" x1="{f.x0}" x2="{f.x1}" y1="{y:.1f}" y2="{y:.1f}" '
                        f'stroke="#b00" stroke-dasharray="6 4"/>')
-        f.parts.append(f'<text x="{f.x1 - 4}" y="{y - 5:.1f}" text-anchor="end" font-size="11" fill="#b00">'
-                       f'target {fmt(hline)}</text>')
+        f.parts.append(f'<text x="{f.x0 + 6}" y="{y + 14:.1f}" font-size="11" fill="#b00">'
+                       f'target RMSE {fmt(hline)}</text>')
     for si, (name, pts) in enumerate(series):
         ok = [(a, b, lab) for a, b, lab in pts if a is not None and b is not None and b > 0]
         if len(ok) > 1:
