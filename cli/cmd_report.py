@@ -62,7 +62,14 @@ def report(
         Console(stderr=True).print(f"wrote {html_out}")
     check = result.get("check")
     if check is not None and not check["ok"]:
-        raise typer.Exit(code=1)
+        from advtok.report.check import StoredTokensError
+
+        first = check["failures"][0]
+        raise StoredTokensError(
+            f"{check['frames_failed']} of {check['frames_checked']} frames of {dataset} hold tokens that do not "
+            f"match their actions (first: index {first.get('index')}, episode {first.get('episode_index')}, "
+            f"frame {first.get('frame_index')}: {first['kind']}); re-run 'advtok encode' on the source dataset"
+        )
 
 
 def register(app: typer.Typer) -> None:

@@ -28,6 +28,10 @@ _EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
 MAX_LISTED = 200  # failures listed in full; the count is always exact
 
 
+class StoredTokensError(DatasetError):
+    """An encoded dataset's stored tokens do not match its actions (raised by the CLI after the report)."""
+
+
 def is_encoded(root: str | Path) -> bool:
     """True for a dataset folder written by ``advtok encode`` (it has ``meta/advtok.json``)."""
     from advtok.lerobot import ADVTOK_META

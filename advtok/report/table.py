@@ -29,7 +29,7 @@ def summary_table(r: dict) -> Table:
 
 
 def per_dim_table(r: dict, max_dims: int = 64) -> Table:
-    t = Table(title="RMSE per action dim (normalized | physical units)", title_justify="left")
+    t = Table(title="RMSE per dim: normalized | physical", title_justify="left")
     t.add_column("dim", no_wrap=True)
     for s in r["schemes"]:
         t.add_column(s["name"], justify="right", no_wrap=True)
@@ -94,8 +94,6 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
     head = f'{src.get("name") or src.get("path") or "chunks"}: {result.get("n_chunks", 0):,} chunks, ' \
            f'H={result.get("horizon")}, D={result.get("action_dim")}'
     items: list = [Text(head, style="bold")]
-    if result.get("check"):
-        items += check_renderables(result["check"])
     if result.get("schemes"):
         items += [summary_table(result), per_dim_table(result), worst_table(result)]
     for s in result.get("sweeps") or []:
@@ -116,4 +114,6 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
                                   f'(best RMSE {num(s["best_rmse"])})', style="yellow"))
     for n in result.get("notes") or []:
         items.append(Text(f"note: {n}", style="dim"))
+    if result.get("check"):  # last, so the bad frames sit right above the exit message
+        items += check_renderables(result["check"])
     console.print(Group(*items))
