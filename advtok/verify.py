@@ -444,10 +444,53 @@ def _is_torch(x) -> bool:
     return torch is not None and isinstance(x, torch.Tensor)
 
 
+_BLOCK = 16  # rows of V logits per step: a block stays in cache between max, exp and sum
+
+
+def _logprobs_numpy(arr: np.ndarray, rows, cols, targets) -> np.ndarray:
+    """log softmax(arr[r, c])[t] for each (r, c, t), float64, in cache-sized blocks.
+
+    Each block is shifted by its max and exponentiated in place in the logits'
+    own precision (float32 stays float32, which numpy's exp vectorises), and
+    summed in float64.
+    """
+    out = np.empty(len(rows), dtype=np.float64)
+    work = arr.dtype if arr.dtype in (np.float32, np.float64) else np.float32
+    for i in range(0, len(rows), _BLOCK):
+        r, c, t = rows[i : i + _BLOCK], cols[i : i + _BLOCK], targets[i : i + _BLOCK]
+        y = arr[r, c].astype(work, copy=False)  # advanced indexing copies: ours to overwrite
+        mx = y.max(axis=-1, keepdims=True)
+        picked = y[np.arange(len(t)), t].astype(np.float64) - mx[:, 0]
+        y -= mx
+        np.exp(y, out=y)
+        out[i : i + _BLOCK] = picked - np.log(y.sum(axis=-1, dtype=np.float64))
+    return out
+
+
+def _logprobs_torch(logits, rows, cols, targets) -> np.ndarray:
+    import torch
+
+    with torch.no_grad():
+        if logits.device.type == "cpu" and logits.dtype in (torch.float32, torch.float64):
+            return _logprobs_numpy(logits.detach().numpy(), rows, cols, targets)
+        dev = logits.device
+        out = []
+        for i in range(0, len(rows), _BLOCK):
+            r = torch.as_tensor(rows[i : i + _BLOCK], device=dev)
+            c = torch.as_tensor(cols[i : i + _BLOCK], device=dev)
+            t = torch.as_tensor(targets[i : i + _BLOCK], device=dev)
+            y = logits[r, c]
+            if y.dtype not in (torch.float32, torch.float64):
+                y = y.float()  # half precision: reduce in float32
+            lse = torch.logsumexp(y, dim=-1).double()
+            out.append((y.gather(1, t[:, None])[:, 0].double() - lse).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0)
+
+
 def _nll_sums(logits, rows, pred_cols, targets, M: int) -> np.ndarray:
     """Sum over (rows, pred_cols) positions of -log softmax(logits[r, c])[target], per row.
 
-    Only the K needed positions are gathered, so the log-softmax costs K*V, not M*L*V.
+    Only the K needed positions are read, so the log-softmax costs K*V, not M*L*V.
     """
     V = int(logits.shape[-1])
     if targets.size and int(targets.max()) >= V:
@@ -457,26 +500,13 @@ def _nll_sums(logits, rows, pred_cols, targets, M: int) -> np.ndarray:
             f"tokenizer.vocab_size, or an id_map that lands inside it."
         )
     if _is_torch(logits):
-        import torch
-
-        with torch.no_grad():
-            dev = logits.device
-            r = torch.as_tensor(rows, device=dev)
-            c = torch.as_tensor(pred_cols, device=dev)
-            picked = logits[r, c].to(torch.float64)  # (K, V)
-            lse = torch.logsumexp(picked, dim=-1)
-            tgt = torch.as_tensor(targets, device=dev)[:, None]
-            lp = (picked.gather(1, tgt)[:, 0] - lse).cpu().numpy()
+        lp = _logprobs_torch(logits, rows, pred_cols, targets)
     else:
-        arr = np.asarray(logits)
-        picked = arr[rows, pred_cols].astype(np.float64, copy=False)  # (K, V)
-        mx = picked.max(axis=-1, keepdims=True)
-        lse = (mx + np.log(np.exp(picked - mx).sum(axis=-1, keepdims=True)))[:, 0]
-        lp = picked[np.arange(len(targets)), targets] - lse
+        lp = _logprobs_numpy(np.asarray(logits), rows, pred_cols, targets)
     return np.bincount(rows, weights=-lp, minlength=M)
 
 
-def scores(logits, batch: VerifyBatch) -> np.ndarray:
+def scores(logits, batch: VerifyBatch, *, log: bool = False) -> np.ndarray:
     """Perplexity-style score C per candidate, float64 (M,); lower is better.
 
     ``logits`` (M, L, V) come from one forward pass over ``batch`` (numpy or
@@ -484,7 +514,9 @@ def scores(logits, batch: VerifyBatch) -> np.ndarray:
     ``batch.loss_mask`` tokens count: ``C = exp(mean of -log p(t))``. Logits of
     only the last ``n >= batch.logits_to_keep`` positions (transformers'
     ``logits_to_keep``) are accepted too. Non-finite logits give NaN, which
-    ``select`` ranks last.
+    ``select`` ranks last. ``log=True`` returns ``log C`` (the mean negative
+    log-likelihood, what a causal LM's loss reports), which ranks the same and
+    never overflows (C is inf once the mean NLL passes ~709).
 
     >>> import numpy as np, advtok
     >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
@@ -506,7 +538,15 @@ def scores(logits, batch: VerifyBatch) -> np.ndarray:
     rows, cols = batch._loss_rows, batch._loss_cols
     targets = batch.input_ids[rows, cols]
     nll = _nll_sums(logits, rows, cols - 1 - offset, targets, M)
-    return np.exp(nll / batch.lengths)
+    return _finish(nll, batch, log)
+
+
+def _finish(nll_sums: np.ndarray, batch: VerifyBatch, log: bool) -> np.ndarray:
+    mean = nll_sums / batch.lengths
+    if log:
+        return mean
+    with np.errstate(over="ignore"):
+        return np.exp(mean)
 
 
 def select(scores, k: int = 1, *, batch: VerifyBatch | None = None) -> int:
@@ -564,7 +604,7 @@ def _repeat_cache(cache, M: int):
     return tuple(tuple(t.repeat_interleave(M, dim=0) for t in layer) for layer in cache)
 
 
-def shared_prefix_scores(model, batch: VerifyBatch) -> np.ndarray:
+def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.ndarray:
     """The same scores as ``scores(model(**batch.model_inputs()).logits, batch)``,
     running the shared prompt only once.
 
@@ -622,4 +662,4 @@ def shared_prefix_scores(model, batch: VerifyBatch) -> np.ndarray:
             k0 = np.arange(int(at0.sum()))
             part = _nll_sums(stacked, k0, np.zeros_like(k0), targets[at0], len(k0))
             nll += np.bincount(rows[at0], weights=part, minlength=M)
-    return np.exp(nll / batch.lengths)
+    return _finish(nll, batch, log)
