@@ -20,7 +20,7 @@ def report(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number as JSON to this file ('-' for stdout)."),
     html_out: Optional[Path] = typer.Option(None, "--html", help="Write a self-contained HTML page with the pictures to this file."),
     sweep: Optional[List[str]] = typer.Option(None, "--sweep", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
-    target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE (normalized units) is at most this."),
+    target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE is at most this (scaled: 1.0 = half a dim's q01..q99 range)."),
     action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column (default: action, or actions where only that exists)."),
     stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
 ) -> None:

@@ -19,6 +19,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 DATA = SHARED / "data"
 DATASETS = sorted(p.name for p in DATA.iterdir() if (p / "meta" / "info.json").is_file()) if DATA.is_dir() else []
 H = 10
+BIG = 10_000  # datasets with more frames are scored on every 2nd frame (--stride 2) to keep the suite quick
 
 pytestmark = pytest.mark.skipif(not DATASETS, reason=f"no shared datasets at {DATA}")
 
@@ -54,7 +55,7 @@ def raw_chunks(root: Path, horizon: int):
 
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
-    """fast and bins tokenizers fitted on each dataset (every 2nd frame, to keep the suite quick)."""
+    """fast and bins tokenizers fitted on each dataset (on every 2nd frame's chunk, which is quicker)."""
     import advtok
 
     out = {}
@@ -76,8 +77,12 @@ def independent(tok, chunks):
     err_phys = dec - chunks
     ref = np.clip(np.asarray(tok.normalize(chunks), dtype=np.float64), -1, 1)
     err_norm = np.asarray(tok.normalize(dec), dtype=np.float64) - ref
+    flat = chunks.reshape(-1, chunks.shape[2])
+    half = (np.quantile(flat, 0.99, axis=0) - np.quantile(flat, 0.01, axis=0)) / 2
+    half[half <= 0] = 1.0
     return {
         "lengths": lengths,
+        "rmse_scaled_dim": np.sqrt(np.mean((err_phys / half) ** 2, axis=(0, 1))),
         "rmse_phys_dim": np.sqrt(np.mean(err_phys ** 2, axis=(0, 1))),
         "rmse_norm_dim": np.sqrt(np.mean(err_norm ** 2, axis=(0, 1))),
         "rmse_norm": float(np.sqrt(np.mean(err_norm ** 2))),
@@ -92,9 +97,11 @@ def test_json_numbers_match_an_independent_computation(name, fitted, tmp_path):
     from advtok.cli.app import main
 
     chunks, key, names, dirs = fitted[name]
+    stride = 2 if len(chunks) > BIG else 1
+    chunks = chunks[::stride]
     out = tmp_path / "report.json"
     rc = main(["report", str(DATA / name), "-t", str(dirs["fast"]), "-t", str(dirs["bins"]),
-               "--horizon", str(H), "--json", str(out)])
+               "--horizon", str(H), "--stride", str(stride), "--json", str(out)])
     assert rc == 0
     report = json.loads(out.read_text())
 
@@ -123,7 +130,8 @@ def test_json_numbers_match_an_independent_computation(name, fitted, tmp_path):
         np.testing.assert_allclose(e["physical"]["per_dim"]["max_abs"], want["max_abs_phys_dim"], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(e["normalized"]["per_dim"]["rmse"], want["rmse_norm_dim"], rtol=1e-9, atol=1e-12)
         assert e["normalized"]["rmse"] == pytest.approx(want["rmse_norm"], rel=1e-9, abs=1e-12)
+        np.testing.assert_allclose(e["scaled"]["per_dim"]["rmse"], want["rmse_scaled_dim"], rtol=1e-9, atol=1e-12)
         assert got["decode_failures"]["count"] == 0
         # The worst chunk really is the worst one, and is named by its frame.
         w = got["worst_chunks"][0]
-        assert w["episode_index"] >= 0 and w["frame_index"] >= 0 and w["row"] == w["chunk"]
+        assert w["episode_index"] >= 0 and w["frame_index"] >= 0 and w["row"] == w["chunk"] * stride

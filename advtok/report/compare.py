@@ -13,7 +13,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from advtok.errors import AdvtokError
-from advtok.report.metrics import evaluate
+from advtok.report.metrics import data_scale, evaluate
 from advtok.report.sweep import SCHEMES, SweepSpec, cheapest_meeting, parse_sweep, run_sweep
 
 REPORT_FORMAT = 1
@@ -95,7 +95,7 @@ def report_chunks(
             "(or a --sweep)"
         )
     if target_rmse is not None and not target_rmse > 0:
-        raise AdvtokError(f"--target-rmse must be a positive number (normalized units), got {target_rmse}")
+        raise AdvtokError(f"--target-rmse must be a positive number (scaled RMSE, e.g. 0.01), got {target_rmse}")
 
     cache: dict[int, tuple[np.ndarray, dict | None]] = {}
 
@@ -128,6 +128,9 @@ def report_chunks(
         default_h = 10  # lerobot-train-tokenizer's default action horizon
 
     fit = _fitter(vlm_tokenizer, normalization)
+    # One reference scale for every tokenizer, so their scaled errors compare.
+    scale_ref = data_scale(chunks_for(default_h)[0])
+    half = scale_ref["half_range"]
     results = []
     notes = []
     for tok, src in zip(toks, tok_sources):
@@ -138,14 +141,14 @@ def report_chunks(
                 f"tokenizer {src} expects action_dim {tok.action_dim} but the data has {x.shape[2]} dims; "
                 "pick the matching --action-key or tokenizer"
             )
-        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst)
+        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half)
         m.update({"horizon": int(x.shape[1]), "source": src, "fitted_here": False})
         results.append(m)
     if scheme_list:
         x, ids = chunks_for(default_h)
         for scheme in scheme_list:
             tok = fit(x, scheme)
-            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst)
+            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half)
             m.update({"horizon": int(x.shape[1]), "source": "fitted here", "fitted_here": True})
             results.append(m)
         notes.append("Tokenizers fitted here were trained on the same chunks they are scored on "
@@ -154,14 +157,14 @@ def report_chunks(
     sweep_results = []
     if specs:
         x, _ = chunks_for(default_h)
-        ev = lambda tok, c: evaluate(tok, c, dim_names=dim_names, n_worst=0)  # noqa: E731
+        ev = lambda tok, c: evaluate(tok, c, dim_names=dim_names, n_worst=0, half_range=half)  # noqa: E731
         for spec in specs:
             sweep_results.append(run_sweep(spec, x, fit, ev))
 
     target = None
     if target_rmse is not None:
         cands = [{"name": m["name"], "tokens_mean": m["tokens"]["mean"],
-                  "rmse": m["error"]["normalized"]["rmse"]}
+                  "rmse": m["error"]["scaled"]["rmse"]}
                  for m in results if m["decode_failures"]["count"] == 0]
         best = cheapest_meeting(cands, target_rmse)
         per_sweep = []
@@ -175,7 +178,7 @@ def report_chunks(
                 "rmse": hit["rmse"] if hit else None,
                 "best_rmse": min((p["rmse"] for p in s["points"] if p["rmse"] is not None), default=None),
             })
-        target = {"rmse": float(target_rmse), "space": "normalized",
+        target = {"rmse": float(target_rmse), "space": "scaled",
                   "cheapest_scheme": best["name"] if best else None,
                   "cheapest_scheme_tokens_mean": best["tokens_mean"] if best else None,
                   "sweeps": per_sweep}
@@ -196,6 +199,8 @@ def report_chunks(
         "action_dim": int(d),
         "dim_names": list(names),
         "n_chunks": int(first["n_chunks"]) if first else int(chunks_for(default_h)[0].shape[0]),
+        "scale_reference": {"what": "per-dim q01/q99 of the scored chunks; scaled error = physical error / "
+                                    "half_range", **scale_ref},
         "schemes": results,
         "sweeps": sweep_results,
         "target": target,

@@ -53,11 +53,12 @@ def _summary_table(r: dict) -> str:
 
 
 def _per_dim_table(r: dict) -> str:
-    """Three small dims-by-tokenizer tables: RMSE normalized, RMSE physical, max abs physical."""
+    """Small dims-by-tokenizer tables: RMSE scaled, normalized and physical, max abs physical."""
     names = r["dim_names"]
     schemes = r["schemes"]
     out = []
-    for space, stat, title in (("normalized", "rmse", "RMSE, normalized units"),
+    for space, stat, title in (("scaled", "rmse", "RMSE, scaled"),
+                               ("normalized", "rmse", "RMSE, tokenizer's normalized units"),
                                ("physical", "rmse", "RMSE, physical units"),
                                ("physical", "max_abs", "max abs error, physical units")):
         head = f'<th class="l">{escape(title)}</th>' + "".join(f'<th>{escape(s["name"])}</th>' for s in schemes)
@@ -78,8 +79,8 @@ def _worst_table(r: dict) -> str:
             rows.append(f'<tr><td class="l">{escape(s["name"])}</td><td>{w["chunk"]}</td>'
                         f'<td class="l">{escape(where)}</td><td>{num(w["rmse"])}</td><td>{num(w["max_abs"])}</td>'
                         f'<td>{num(w["max_abs_physical"])}</td><td>{w["tokens"]}</td></tr>')
-    head = ('<tr><th class="l">scheme</th><th>chunk</th><th class="l">frame</th><th>RMSE (norm)</th>'
-            '<th>max abs (norm)</th><th>max abs (phys)</th><th>tokens</th></tr>')
+    head = ('<tr><th class="l">scheme</th><th>chunk</th><th class="l">frame</th><th>RMSE (scaled)</th>'
+            '<th>max abs (scaled)</th><th>max abs (phys)</th><th>tokens</th></tr>')
     return f'<div class="scroll"><table id="worst">{head}{"".join(rows)}</table></div>'
 
 
@@ -124,11 +125,11 @@ def _figures(r: dict) -> list[str]:
     schemes = r["schemes"]
     names = [str(n) for n in r["dim_names"]]
     if schemes:
-        series = [(s["name"], s["error"]["normalized"]["per_dim"]["rmse"]) for s in schemes]
+        series = [(s["name"], s["error"]["scaled"]["per_dim"]["rmse"]) for s in schemes]
         out.append(_figure("error-per-dim", svg.grouped_bars(
-            names, series, ylabel="RMSE (normalized units)", title="Round-trip RMSE per action dim"),
-            "Round-trip RMSE per action dim in normalized space ([-1, 1] per dim), one bar per tokenizer. "
-            "Physical-unit errors are in the table below."))
+            names, series, ylabel="RMSE (scaled)", title="Round-trip RMSE per action dim"),
+            "Round-trip RMSE per action dim, one bar per tokenizer, scaled by half of each dim's 1st-99th "
+            "percentile range (1.0 = half the dim's range). Physical-unit errors are in the tables below."))
         hists = [svg.histogram(s["tokens"]["histogram"]["edges"], s["tokens"]["histogram"]["counts"],
                                title=s["name"], xlabel="tokens per chunk", fill=svg.color(i))
                  for i, s in enumerate(schemes)]
@@ -164,14 +165,14 @@ def _figures(r: dict) -> list[str]:
             if s["value"] is not None:
                 hi.append((s["tokens_mean"], s["rmse"]))
         out.append(_figure("sweep", svg.curve(series, title="Tokens against error", xlabel="mean tokens per chunk",
-                                              ylabel="RMSE (normalized, log)", hline=target, highlight=hi),
+                                              ylabel="RMSE (scaled, log)", hline=target, highlight=hi),
                            "Each sweep refits its scheme at every setting; lower left is better. "
                            + ("The dashed line is the target RMSE; the ringed point is the cheapest setting "
                               "meeting it." if target else "")))
     elif schemes:
-        series = [(s["name"], [(s["tokens"]["mean"], s["error"]["normalized"]["rmse"], "")]) for s in schemes]
+        series = [(s["name"], [(s["tokens"]["mean"], s["error"]["scaled"]["rmse"], "")]) for s in schemes]
         out.append(_figure("sweep", svg.curve(series, title="Tokens against error", xlabel="mean tokens per chunk",
-                                              ylabel="RMSE (normalized, log)", hline=target),
+                                              ylabel="RMSE (scaled, log)", hline=target),
                            "The compared tokenizers as points (run with --sweep scale=5,10,20,50 to trace a curve)."))
     return out
 
@@ -215,14 +216,19 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
         parts.append("<h2>Sweeps</h2>")
         for s in result["sweeps"]:
             rows = "".join(f'<tr><td>{p["value"]}</td><td>{p["tokens_mean"]:.2f}</td><td>{p["tokens_p95"]:g}</td>'
-                           f'<td>{num(p["rmse"])}</td><td>{num(p["max_abs"])}</td><td>{p["decode_failures"]}</td></tr>'
+                           f'<td>{num(p["rmse"])}</td><td>{num(p["max_abs"])}</td>'
+                           f'<td>{num(p.get("rmse_normalized"))}</td><td>{p["decode_failures"]}</td></tr>'
                            for p in s["points"])
             parts.append(f'<p><code>{escape(s["spec"])}</code></p><table class="sweep"><tr><th>{escape(s["param"])}</th>'
-                         f'<th>tokens mean</th><th>p95</th><th>RMSE (norm)</th><th>max abs (norm)</th>'
-                         f'<th>decode failures</th></tr>{rows}</table>')
+                         f'<th>tokens mean</th><th>p95</th><th>RMSE (scaled)</th><th>max abs (scaled)</th>'
+                         f'<th>RMSE (normalized)</th><th>decode failures</th></tr>{rows}</table>')
     notes = list(result.get("notes") or [])
-    notes.append("Normalized error compares against the original clipped to [-1, 1] as the encoder sees it; "
-                 "physical error compares against the raw actions, so clipping shows up there.")
+    notes.append("Scaled error is the physical error divided by half of each dim's 1st-99th percentile range "
+                 "of the scored data, the same scale for every tokenizer; clipping counts as error. The sweep, "
+                 "the worst chunks and the target RMSE use it.")
+    notes.append("Normalized error is in each tokenizer's own [-1, 1] space against the original clipped as the "
+                 "encoder sees it, where the quantization bound holds; vla0 normalizes by min/max, the others "
+                 "by quantiles, so compare schemes on the scaled error instead.")
     parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{escape(n)}</li>" for n in notes) + "</ul>")
     data = json.dumps(result, allow_nan=False, default=_json_default).replace("</", "<\\/")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"

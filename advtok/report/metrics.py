@@ -12,6 +12,10 @@ Error is measured twice:
   across robots.
 * **physical**: in the dataset's units (radians, servo ticks, ...), against the
   unclipped original, so clipping by the normalizer shows up as error here.
+* **scaled**: the physical error divided by half of each dim's 1st..99th
+  percentile range of the scored data (:func:`data_scale`). It is the same for
+  every tokenizer scored on the same chunks, so it is the one to compare
+  schemes, dims and sweep settings with; clipping counts as error.
 """
 
 from __future__ import annotations
@@ -149,6 +153,22 @@ def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarr
     return stat - (bound["value"] + BOUND_TOL)
 
 
+def data_scale(chunks: np.ndarray) -> dict[str, list[float]]:
+    """Per-dim reference scale of the scored data: q01, q99 and half their distance.
+
+    A dim whose q01 == q99 (constant) gets a half range of 1, i.e. its scaled
+    error is in raw units.
+
+    >>> data_scale(np.array([[[0.0, 5.0], [2.0, 5.0]]]))["half_range"]
+    [0.98, 1.0]
+    """
+    flat = np.asarray(chunks, dtype=np.float64).reshape(-1, np.shape(chunks)[-1])
+    q01, q99 = np.quantile(flat, 0.01, axis=0), np.quantile(flat, 0.99, axis=0)
+    half = (q99 - q01) / 2.0
+    half = np.where(half > 0, half, 1.0)
+    return {"q01": q01.tolist(), "q99": q99.tolist(), "half_range": half.tolist()}
+
+
 def error_stats(err: np.ndarray, dim_names: Sequence[str]) -> dict[str, Any]:
     """RMSE, MAE and max abs error overall and per dim of an error array ``(N, H, D)``."""
     d = err.shape[-1]
@@ -226,8 +246,12 @@ def evaluate(
     n_worst: int = 5,
     n_traj_dims: int = 3,
     name: str | None = None,
+    half_range: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Encode and decode ``chunks`` with ``tok`` and measure what the round trip costs.
+
+    ``half_range`` (D,) is the scale of the ``scaled`` error space; by default
+    :func:`data_scale` of ``chunks``. Pass the same one to compare tokenizers.
 
     ``frame_ids`` maps names such as ``index``, ``episode_index``, ``frame_index``
     to arrays of length N, so the worst chunks can be named by frame.
@@ -269,9 +293,11 @@ def evaluate(
     ref_n = normalized_reference(tok, chunks[ok])
     err_n = np.asarray(tok.normalize(decoded[ok]), dtype=np.float64) - ref_n
     err_p = decoded[ok] - chunks[ok]
+    half = np.asarray(half_range if half_range is not None else data_scale(chunks)["half_range"], dtype=np.float64)
+    err_s = err_p / half
 
-    # Worst chunks by normalized RMSE: that is what compares across dims.
-    per_chunk = np.sqrt(np.mean(err_n.reshape(len(ok), -1) ** 2, axis=1)) if len(ok) else np.zeros(0)
+    # Worst chunks by scaled RMSE: comparable across dims, and clipping counts.
+    per_chunk = np.sqrt(np.mean(err_s.reshape(len(ok), -1) ** 2, axis=1)) if len(ok) else np.zeros(0)
     order = _distinct_worst(np.argsort(-per_chunk, kind="stable"), ok, frame_ids, h, n_worst)
     worst = []
     for j in order:
@@ -279,7 +305,8 @@ def evaluate(
         ref = _frame_ref(frame_ids, i)
         ref.update({
             "rmse": float(per_chunk[j]),
-            "max_abs": float(np.abs(err_n[j]).max()),
+            "max_abs": float(np.abs(err_s[j]).max()),
+            "rmse_normalized": float(np.sqrt(np.mean(err_n[j] ** 2))),
             "max_abs_physical": float(np.abs(err_p[j]).max()),
             "tokens": int(lengths[i]),
         })
@@ -288,7 +315,7 @@ def evaluate(
     trajectory = None
     if len(order):
         j = int(order[0])
-        dim_err = np.sqrt(np.mean(err_n[j] ** 2, axis=0))
+        dim_err = np.sqrt(np.mean(err_s[j] ** 2, axis=0))
         dims = [int(k) for k in np.argsort(-dim_err, kind="stable")[:n_traj_dims]]
         trajectory = {
             "chunk": int(ok[j]),
@@ -336,6 +363,7 @@ def evaluate(
             "histogram": length_histogram(lengths),
         },
         "error": {
+            "scaled": {**error_stats(err_s, names), "half_range": half.tolist()},
             "normalized": error_stats(err_n, names),
             "physical": error_stats(err_p, names),
         },

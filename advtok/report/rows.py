@@ -46,11 +46,15 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
     add("tokens", "p50 / p95 / max", [f'{t["p50"]:g} / {t["p95"]:g} / {t["max"]}' for t in tk])
     add("tokens", "vs H·D naive bins", [f'{num(t["compression"], 3)}× (H·D = {t["naive"]})' for t in tk])
     add("tokens", "total tokens", [f'{t["total"]:,}' for t in tk])
+    es = [s["error"]["scaled"] for s in S]
     en = [s["error"]["normalized"] for s in S]
     ep = [s["error"]["physical"] for s in S]
-    add("error (normalized)", "RMSE", [num(e["rmse"]) for e in en])
-    add("error (normalized)", "MAE", [num(e["mae"]) for e in en])
-    add("error (normalized)", "max abs", [num(e["max_abs"]) for e in en])
+    sec = "error (scaled to the data's q01..q99 half range)"
+    add(sec, "RMSE", [num(e["rmse"]) for e in es])
+    add(sec, "MAE", [num(e["mae"]) for e in es])
+    add(sec, "max abs", [num(e["max_abs"]) for e in es])
+    add("error (each tokenizer's normalized space)", "RMSE", [num(e["rmse"]) for e in en])
+    add("error (each tokenizer's normalized space)", "max abs", [num(e["max_abs"]) for e in en])
     bounds = []
     alarms = []
     for s in S:
@@ -63,7 +67,7 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
         rule = f"L2 ≤ {limit}" if b["bound"]["kind"] == "l2" else f"each ≤ {limit}"
         bounds.append(f'{b["out_of_bound"]} ({rule})')
         alarms.append(b["out_of_bound"] > 0)
-    add("error (normalized)", "chunks over the bound", bounds, alarms)
+    add("error (each tokenizer's normalized space)", "chunks over the bound", bounds, alarms)
     add("error (physical units)", "RMSE", [num(e["rmse"]) for e in ep])
     add("error (physical units)", "MAE", [num(e["mae"]) for e in ep])
     add("error (physical units)", "max abs", [num(e["max_abs"]) for e in ep])

@@ -2,7 +2,8 @@
 
 A sweep answers "which scale / bin count should I pick?": each setting is fitted
 on the same chunks, scored with :func:`advtok.report.metrics.evaluate`, and the
-cheapest setting that meets a target RMSE (normalized space) is named.
+cheapest setting that meets a target RMSE (scaled error space, see
+:mod:`advtok.report.metrics`) is named.
 """
 
 from __future__ import annotations
@@ -108,8 +109,9 @@ def run_sweep(
             "name": m["name"],
             "tokens_mean": m["tokens"]["mean"],
             "tokens_p95": m["tokens"]["p95"],
-            "rmse": m["error"]["normalized"]["rmse"],
-            "max_abs": m["error"]["normalized"]["max_abs"],
+            "rmse": m["error"]["scaled"]["rmse"],
+            "max_abs": m["error"]["scaled"]["max_abs"],
+            "rmse_normalized": m["error"]["normalized"]["rmse"],
             "rmse_physical_per_dim": m["error"]["physical"]["per_dim"]["rmse"],
             "decode_failures": m["decode_failures"]["count"],
         })

@@ -29,20 +29,20 @@ def summary_table(r: dict) -> Table:
 
 
 def per_dim_table(r: dict, max_dims: int = 64) -> Table:
-    t = Table(title="RMSE per dim: normalized | physical", title_justify="left")
+    t = Table(title="RMSE per dim: scaled | physical", title_justify="left")
     t.add_column("dim", no_wrap=True)
     for s in r["schemes"]:
         t.add_column(s["name"], justify="right", no_wrap=True)
     for j, name in enumerate(r["dim_names"][:max_dims]):
-        cells = [f'{num(s["error"]["normalized"]["per_dim"]["rmse"][j], 3)} | '
+        cells = [f'{num(s["error"]["scaled"]["per_dim"]["rmse"][j], 3)} | '
                  f'{num(s["error"]["physical"]["per_dim"]["rmse"][j], 3)}' for s in r["schemes"]]
         t.add_row(str(name), *cells)
     return t
 
 
 def worst_table(r: dict) -> Table:
-    t = Table(title="Worst chunks (by normalized RMSE)", title_justify="left")
-    for col in ("scheme", "chunk", "episode", "frame", "RMSE norm", "max|e| phys", "tokens"):
+    t = Table(title="Worst chunks (by scaled RMSE)", title_justify="left")
+    for col in ("scheme", "chunk", "episode", "frame", "RMSE scaled", "max|e| phys", "tokens"):
         t.add_column(col, justify="left" if col == "scheme" else "right", no_wrap=True)
     for s in r["schemes"]:
         for w in s["worst_chunks"][:3]:
@@ -53,11 +53,11 @@ def worst_table(r: dict) -> Table:
 
 def sweep_table(s: dict) -> Table:
     t = Table(title=f'Sweep {s["spec"]}', title_justify="left")
-    for col in (s["param"], "tok mean", "p95", "RMSE norm", "max|e| norm", "fail"):
+    for col in (s["param"], "tok mean", "p95", "RMSE scaled", "max|e| scaled", "RMSE norm", "fail"):
         t.add_column(col, justify="right", no_wrap=True)
     for p in s["points"]:
         t.add_row(str(p["value"]), f'{p["tokens_mean"]:.2f}', f'{p["tokens_p95"]:g}', num(p["rmse"]),
-                  num(p["max_abs"]), str(p["decode_failures"]))
+                  num(p["max_abs"]), num(p.get("rmse_normalized")), str(p["decode_failures"]))
     return t
 
 
