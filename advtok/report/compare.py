@@ -53,6 +53,23 @@ def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]
     return fit
 
 
+def _unique_names(results: list[dict]) -> None:
+    """Two tokenizers with the same label (say, two fast scale-10 folders) get their folder name added."""
+    from pathlib import Path
+
+    seen: dict[str, int] = {}
+    for m in results:
+        seen[m["name"]] = seen.get(m["name"], 0) + 1
+    for m in results:
+        if seen[m["name"]] > 1:
+            tag = Path(m["source"]).name if not m.get("fitted_here") else "fitted here"
+            m["name"] = f'{m["name"]} · {tag}'
+    names = [m["name"] for m in results]
+    for i, m in enumerate(results):  # still equal (same folder name twice): number them
+        if names.count(m["name"]) > 1:
+            m["name"] = f'{m["name"]} #{names[:i + 1].count(names[i])}'
+
+
 def report_chunks(
     chunks: np.ndarray | Callable[[int], tuple[np.ndarray, dict | None]],
     *,
@@ -153,6 +170,8 @@ def report_chunks(
             results.append(m)
         notes.append("Tokenizers fitted here were trained on the same chunks they are scored on "
                      "(in-sample); token counts on unseen data can be somewhat higher.")
+
+    _unique_names(results)
 
     sweep_results = []
     if specs:

@@ -32,6 +32,7 @@ figcaption{font-size:12.5px;color:#444;margin-top:4px}
 .swatch{display:inline-block;width:10px;height:10px;margin-right:5px;vertical-align:baseline}
 tr.sec td{background:#f3f3f0;font-weight:600;color:#335}
 td.alarm{color:#b00;font-weight:700}
+#check-failures td.l{white-space:normal;max-width:640px}
 code{background:#eee;padding:0 3px;border-radius:3px}
 """
 
@@ -95,9 +96,11 @@ def _check_section(c: dict) -> str:
                f'<code>{escape(c["column"])}</code> do not decode to their action chunk within the bound.</div>')
     rows = "".join(
         f'<tr><td>{f.get("index", "")}</td><td>{f.get("episode_index", "")}</td><td>{f.get("frame_index", "")}</td>'
-        f'<td class="l">{escape(f["reason"])}</td></tr>' for f in c["failures"][:50])
+        f'<td>{escape(f["kind"])}</td><td class="l">{escape(f["reason"])}</td></tr>' for f in c["failures"][:50])
+    more = c["frames_failed"] - min(50, len(c["failures"]))
     table = ("" if not rows else '<table id="check-failures"><tr><th>index</th><th>episode</th><th>frame</th>'
-             f'<th class="l">what is wrong</th></tr>{rows}</table>')
+             f'<th>kind</th><th class="l">what is wrong</th></tr>{rows}</table>'
+             + (f'<p class="meta">… and {more:,} more frames (all are counted in the JSON).</p>' if more > 0 else ""))
     return f'<h2>Stored tokens check</h2>{box}{table}'
 
 

@@ -87,7 +87,8 @@ def scheme_label(params: dict[str, Any]) -> str:
     """A short human name such as ``fast (scale 10)`` or ``bins (256)``."""
     scheme = params.get("scheme", "?")
     if scheme in ("fast", "textual-fast") and "scale" in params:
-        return f"{scheme} (scale {_num(params['scale'])})"
+        compat = f", {params['compat']}" if params.get("compat") else ""
+        return f"{scheme} (scale {_num(params['scale'])}{compat})"
     if scheme == "bins" and "bins" in params:
         return f"bins ({params['bins']})"
     if scheme == "vla0" and "vla0_max" in params:
