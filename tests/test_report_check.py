@@ -1,8 +1,10 @@
-"""``advtok report OUT`` on an encoded dataset checks every frame's stored tokens.
+"""``advtok report OUT`` on a dataset written by ``advtok encode`` checks every frame's stored tokens.
 
 A clean ``advtok encode`` output passes; overwriting one frame's tokens (with
 another frame's valid tokens, or with ids no tokenizer makes) is caught, and the
-report names exactly that frame.
+report names exactly that frame. Two datasets: a single-file v3.0 one, and a
+v2.1 one with 25 files and no ``index`` column (frames are then named by their
+global row).
 """
 
 from __future__ import annotations
@@ -15,63 +17,76 @@ import numpy as np
 import pytest
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
-DATASET = SHARED / "data" / "so101-record-test"
+DATA = SHARED / "data"
+DATASETS = ["so101-record-test", "so101-bimanual-cloth"]
 
-pytestmark = pytest.mark.skipif(not DATASET.is_dir(), reason=f"no shared dataset at {DATASET}")
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"no shared datasets at {DATA}")
 
 
-@pytest.fixture(scope="module")
-def encoded(tmp_path_factory):
-    """so101-record-test encoded with a FAST tokenizer fitted on it (H=10)."""
+def has_command(name: str) -> bool:
+    from advtok.cli.app import app
+
+    return any((c.name or getattr(c.callback, "__name__", "")) == name for c in app.registered_commands)
+
+
+@pytest.fixture(scope="module", params=DATASETS)
+def encoded(request, tmp_path_factory):
+    """The dataset encoded by the ``advtok encode`` command with a FAST tokenizer fitted on it (H=10)."""
     import advtok
-    import advtok.lerobot as alr
-    from advtok.lerobot import open_dataset, read_actions
+    from advtok.cli.app import main
+    from advtok.report.dataset import DatasetChunks
 
-    encode_dataset = getattr(alr, "encode_dataset", None)
-    if encode_dataset is None:
-        pytest.skip("advtok.lerobot.encode_dataset (advtok encode) is not available")
-    from advtok.lerobot.chunks import chunk_index, frame_bounds
-
-    src = open_dataset(DATASET)
-    actions = read_actions(src, src.files[0])
-    start, stop = frame_bounds([(e.start, e.stop) for e in src.files[0].episodes], len(actions))
-    idx, _ = chunk_index(start, stop, 10)
-    d = tmp_path_factory.mktemp("check")
-    advtok.fit(actions[idx], scheme="fast").save(d / "tok")
-    out = d / "so101-tokens"
-    encode_dataset(DATASET, str(d / "tok"), out)
+    if not has_command("encode"):
+        pytest.skip("the 'advtok encode' command is not available")
+    src = DATA / request.param
+    chunks, _ = DatasetChunks.read(src).chunks(10)
+    d = tmp_path_factory.mktemp(f"check-{request.param}")
+    advtok.fit(chunks, scheme="fast").save(d / "tok")
+    out = d / "tokens"
+    assert main(["encode", str(src), "-t", str(d / "tok"), "-o", str(out), "--json"]) == 0
     return out
 
 
-def data_file(root: Path) -> Path:
-    files = sorted((root / "data").rglob("*.parquet"))
-    assert len(files) == 1
-    return files[0]
+def data_files(root: Path) -> list[Path]:
+    return sorted((root / "data").rglob("*.parquet"))
 
 
-def overwrite_frame(root: Path, row: int, ids: np.ndarray) -> dict:
-    """Replace one row's action.tokens / action.token_len in place; return that row's frame identity."""
+def read(path: Path, columns=None):
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path, columns=columns)
+
+
+def overwrite_frame(root: Path, path: Path, row: int, ids: np.ndarray) -> None:
+    """Replace one row's action.tokens / action.token_len in place, padding with the stored pad id."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = data_file(root)
-    table = pq.read_table(path)
+    table = read(path)
     tokens = np.array(table.column("action.tokens").to_pylist(), dtype=np.int32)
     lens = np.array(table.column("action.token_len").to_pylist(), dtype=np.int32)
     pad = json.loads((root / "meta" / "advtok.json").read_text())["pad_id"]
     tokens[row] = pad
     tokens[row, : len(ids)] = ids
     lens[row] = len(ids)
-    width = tokens.shape[1]
     cols = {
-        "action.tokens": pa.FixedSizeListArray.from_arrays(pa.array(tokens.reshape(-1), pa.int32()), width),
+        "action.tokens": pa.FixedSizeListArray.from_arrays(pa.array(tokens.reshape(-1), pa.int32()), tokens.shape[1]),
         "action.token_len": pa.array(lens, pa.int32()),
     }
     for name, arr in cols.items():
         i = table.schema.get_field_index(name)
         table = table.set_column(i, table.schema.field(name), arr)
     pq.write_table(table, path)
-    return {k: table.column(k)[row].as_py() for k in ("index", "episode_index", "frame_index")}
+
+
+def frame_identity(root: Path, path: Path, row: int) -> dict:
+    """What the report must call this frame: index (or global row), episode_index, frame_index."""
+    files = data_files(root)
+    before = sum(read(f, ["episode_index"]).num_rows for f in files[: files.index(path)])
+    t = read(path)
+    index = t.column("index")[row].as_py() if "index" in t.column_names else before + row
+    return {"row": before + row, "index": index, "episode_index": t.column("episode_index")[row].as_py(),
+            "frame_index": t.column("frame_index")[row].as_py()}
 
 
 def run_report(root: Path, tmp_path: Path):
@@ -87,34 +102,35 @@ def test_clean_encode_output_passes(encoded, tmp_path):
     assert rc == 0
     check = report["check"]
     assert check["ok"] and check["frames_failed"] == 0
-    assert check["frames_checked"] == report["source"]["n_frames"] == 1492
+    assert check["frames_checked"] == report["source"]["n_frames"] == sum(read(f).num_rows for f in data_files(encoded))
     # With nothing else asked for, the stored tokenizer is scored too.
     assert [s["scheme"] for s in report["schemes"]] == ["fast"]
     assert report["schemes"][0]["decode_failures"]["count"] == 0
 
 
 def test_another_frames_tokens_are_caught_and_named(encoded, tmp_path):
-    import pyarrow.parquet as pq
-
     root = tmp_path / "corrupt"
     shutil.copytree(encoded, root)
-    table = pq.read_table(data_file(root), columns=["action.tokens", "action.token_len", "episode_index"])
-    tokens = table.column("action.tokens").to_pylist()
-    lens = table.column("action.token_len").to_pylist()
-    episodes = np.array(table.column("episode_index").to_pylist())
-    victim = int(np.flatnonzero(episodes == episodes.max())[40])  # a frame inside the last episode
-    donor = 40  # a frame of the first episode: a different arm pose
-    frame = overwrite_frame(root, victim, np.array(tokens[donor][: lens[donor]]))
+    files = data_files(root)
+    victim_file = files[len(files) // 2]
+    victim_row = min(40, read(victim_file).num_rows - 1)
+    # The donor: the frame of the first file whose action is farthest from the victim's.
+    acts = np.array(read(files[0], ["action"]).column("action").to_pylist(), dtype=np.float64)
+    target = np.array(read(victim_file, ["action"]).column("action")[victim_row].as_py(), dtype=np.float64)
+    spread = acts.std(axis=0) + 1e-9
+    donor = int(np.argmax(np.abs((acts - target) / spread).max(axis=1)))
+    t = read(files[0], ["action.tokens", "action.token_len"])
+    ids = np.array(t.column("action.tokens")[donor].as_py()[: t.column("action.token_len")[donor].as_py()])
+    overwrite_frame(root, victim_file, victim_row, ids)
+    want = frame_identity(root, victim_file, victim_row)
 
     rc, report = run_report(root, tmp_path)
     assert rc == 1
     check = report["check"]
     assert not check["ok"] and check["frames_failed"] == 1
     bad = check["failures"][0]
-    assert bad["kind"] == "out_of_bound"
-    assert (bad["index"], bad["episode_index"], bad["frame_index"]) == (
-        frame["index"], frame["episode_index"], frame["frame_index"])
-    assert bad["row"] == victim
+    assert bad["kind"] == "out_of_bound", bad
+    assert {k: bad[k] for k in want} == want
 
 
 def test_ids_no_tokenizer_makes_are_a_named_decode_failure(encoded, tmp_path, capsys):
@@ -124,16 +140,20 @@ def test_ids_no_tokenizer_makes_are_a_named_decode_failure(encoded, tmp_path, ca
     root = tmp_path / "garbage"
     shutil.copytree(encoded, root)
     tok = advtok.load(root / "meta" / "advtok_tokenizer")
-    frame = overwrite_frame(root, 7, np.array([tok.vocab_size + 5, tok.vocab_size + 9], dtype=np.int32))
+    victim_file = data_files(root)[-1]
+    overwrite_frame(root, victim_file, 7, np.array([tok.vocab_size + 5, tok.vocab_size + 9], dtype=np.int32))
+    want = frame_identity(root, victim_file, 7)
 
     capsys.readouterr()
     rc = main(["report", str(root)])
     out, err = capsys.readouterr()
     assert rc == 1
-    assert "1 of 1,492 frames" in out
+    n = sum(read(f).num_rows for f in data_files(root))
+    assert f"1 of {n:,} frames" in out
     # One red line names the frame; the table above it says what is wrong.
-    assert f"index {frame['index']}, episode {frame['episode_index']}, frame {frame['frame_index']}" in err
-    assert "decode_failure" in err and "the stored tokens do not decode" in out.replace("\n", " ")
+    assert f"index {want['index']}, episode {want['episode_index']}, frame {want['frame_index']}" in err
+    assert "decode_failure" in err and "the stored tokens do not decode" in out
     rc, report = run_report(root, tmp_path)
     bad = report["check"]["failures"]
-    assert len(bad) == 1 and bad[0]["kind"] == "decode_failure" and bad[0]["index"] == frame["index"]
+    assert len(bad) == 1 and bad[0]["kind"] == "decode_failure"
+    assert {k: bad[0][k] for k in want} == want
