@@ -1,9 +1,159 @@
-"""Commands of this area; filled in by the area's owner."""
+"""LeRobot dataset commands: ``advtok fit-bpe`` and ``advtok encode``.
+
+Each parses its options, calls one function of ``advtok.lerobot`` and renders
+the result: a short rich summary for people, ``--json`` for scripts. Library
+errors (a bad dataset, a bad tokenizer) reach ``cli/app.py`` as
+``DatasetError`` and print as one red line with exit code 1.
+"""
 
 from __future__ import annotations
 
+import json
+import warnings
+from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+console = Console(stderr=True)
+out_console = Console()
+
+
+class Scheme(str, Enum):
+    fast = "fast"
+    textual_fast = "textual-fast"
+    bins = "bins"
+    vla0 = "vla0"
+
+
+STAGES = {"read": "reading actions", "fit": "fitting the code", "evaluate": "round trip",
+          "tokenize": "tokenizing files", "write": "writing files", "copy": "copying other files"}
+
+
+@contextmanager
+def _progress(enabled: bool):
+    """A callback for the library's ``progress=``: one rich bar per stage."""
+    if not enabled:
+        yield None
+        return
+    with Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=False) as bar:
+        tasks: dict[str, int] = {}
+
+        def update(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(STAGES.get(stage, stage), total=max(total, 1))
+            bar.update(tasks[stage], completed=done, total=max(total, 1))
+
+        yield update
+
+
+@contextmanager
+def _dataset_warnings(show: bool):
+    """The reader's metadata warnings become yellow lines (the library keeps them in the result too)."""
+    from advtok.lerobot import DatasetWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DatasetWarning)
+        yield
+    if show:
+        for w in caught:
+            if issubclass(w.category, DatasetWarning):
+                console.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+
+
+def fit_bpe(
+    dataset: Path = typer.Argument(..., help="LeRobot dataset folder (holding meta/info.json and data/)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the tokenizer artifact to."),
+    scheme: Scheme = typer.Option(Scheme.fast, "--scheme", help="Action code to fit."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length H in steps [default: 10]."),
+    horizon_seconds: Optional[float] = typer.Option(None, "--horizon-seconds", help="Chunk length in seconds (uses the dataset's fps)."),
+    vocab_size: int = typer.Option(1024, "--vocab-size", help="BPE vocabulary size (fast, textual-fast)."),
+    scale: float = typer.Option(10.0, "--scale", help="DCT coefficient scale (fast, textual-fast)."),
+    bins: int = typer.Option(256, "--bins", help="Number of bins (bins)."),
+    vla0_max: int = typer.Option(1000, "--vla0-max", help="Largest integer B (vla0)."),
+    normalization: str = typer.Option("auto", "--normalization", help="quantile | minmax | meanstd | none; auto = minmax for vla0, quantile otherwise."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes: qwen2.5, a tokenizer.json path or a hub name."),
+    compat: Optional[str] = typer.Option(None, "--compat", help="pi-fast: train exactly like the reference FAST trainer."),
+    action_key: str = typer.Option("action", "--action-key", help="The dataset's action column."),
+    stride: int = typer.Option(1, "--stride", help="Use every stride-th full window for fitting."),
+    max_chunks: int = typer.Option(200_000, "--max-chunks", help="Fit on at most this many windows (an even random sample)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """Fit a tokenizer on a LeRobot dataset's actions and save it."""
+    from advtok.lerobot import fit_dataset
+
+    with _dataset_warnings(not as_json), _progress(not as_json) as progress:
+        result = fit_dataset(
+            dataset, out, scheme=scheme.value, horizon=horizon, horizon_seconds=horizon_seconds,
+            normalization=normalization, scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max,
+            vlm_tokenizer=vlm_tokenizer, compat=compat, action_key=action_key, stride=stride,
+            max_chunks=max_chunks, overwrite=overwrite, progress=progress,
+        )
+    if as_json:
+        out_console.print_json(json.dumps(result.to_json()))
+        return
+    t = Table(title=f"advtok fit-bpe: {result.scheme}, H={result.horizon}, D={result.action_dim}", show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    tpc = result.tokens_per_chunk
+    t.add_row("dataset", f"{result.dataset} ({result.frames} frames, {result.episodes} episodes)")
+    t.add_row("fitted on", f"{result.chunks_fitted} of {result.windows_available} full windows, normalization {result.normalization}")
+    t.add_row("tokens per chunk", f"mean {tpc['mean']:.1f}, median {tpc['median']:.0f}, max {tpc['max']}")
+    rt = result.roundtrip
+    t.add_row("round-trip error", f"max {rt['max_abs_error']:.4g} raw, {rt['max_abs_error_normalized']:.4g} normalized")
+    cl = result.clipped
+    clipped = "nothing" if not (cl["normalization_total"] or cl["code_range"]) else (
+        f"{cl['normalization_total']} of {cl['values']} values at the normalization range, {cl['code_range']} at the code range")
+    t.add_row("clipped", clipped)
+    t.add_row("vocab / pad id", f"{result.vocab_size} / {result.pad_id}")
+    t.add_row("saved", result.tokenizer_dir)
+    out_console.print(t)
+
+
+def encode(
+    dataset: Path = typer.Argument(..., help="LeRobot dataset folder to read (never modified)."),
+    tokenizer: Path = typer.Option(..., "--tokenizer", "-t", help="Tokenizer folder from advtok fit-bpe."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for the new dataset with token columns."),
+    scheme: Optional[Scheme] = typer.Option(None, "--scheme", help="Render the artifact's code as another scheme where it allows that (fast <-> textual-fast)."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes."),
+    action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column [default: the one the tokenizer was fitted on]."),
+    workers: int = typer.Option(1, "--workers", "-w", help="Processes over data files."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out dataset."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """Write a copy of a LeRobot dataset with action.tokens, action.token_len and action.pad_steps columns."""
+    from advtok.lerobot import encode_dataset
+
+    with _dataset_warnings(not as_json), _progress(not as_json) as progress:
+        result = encode_dataset(
+            dataset, tokenizer, out, scheme=scheme.value if scheme else None, vlm_tokenizer=vlm_tokenizer,
+            action_key=action_key, workers=workers, overwrite=overwrite, progress=progress,
+        )
+    if as_json:
+        out_console.print_json(json.dumps(result.to_json()))
+        return
+    t = Table(title=f"advtok encode: {result.scheme}, H={result.horizon}", show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    t.add_row("dataset", f"{result.dataset} ({result.codebase_version}, {result.frames} frames, {result.files} files)")
+    t.add_row("tokens per frame", f"mean {result.tokens_per_frame['mean']:.1f}, padded to L={result.token_length} with id {result.pad_id}")
+    t.add_row("frames past episode end", str(result.padded_frames))
+    cl = result.clipped
+    t.add_row("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
+              f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range")
+    t.add_row("speed", f"{result.frames_per_second:,.0f} frames/s ({result.seconds:.1f} s)")
+    t.add_row("written", result.out)
+    out_console.print(t)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``fit-bpe`` and ``encode`` to ``app``."""
+    app.command("fit-bpe")(fit_bpe)
+    app.command("encode")(encode)

@@ -16,7 +16,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 DATA = SHARED / "data"
 FIXTURE = REPO / "fixtures" / "tiny-lerobot"
 SCHEMES = ("fast", "textual-fast", "bins", "vla0")
-HORIZON = 10
+HORIZON = 5  # ADV's shortest chunk; keeps the vla0 text (H*D numbers per frame) cheap to decode
 FIT_CHUNKS = 3000  # keeps the whole suite fast; fitting quality is not what these tests check
 
 

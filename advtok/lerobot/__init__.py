@@ -38,3 +38,8 @@ __all__ = [
     "open_dataset",
     "read_actions",
 ]
+
+from advtok.lerobot.fit import FitResult, fit_dataset  # noqa: E402
+from advtok.lerobot.writer import EncodeResult, encode_dataset, tokenize_file, write_file  # noqa: E402
+
+__all__ += ["EncodeResult", "FitResult", "encode_dataset", "fit_dataset", "tokenize_file", "write_file"]

@@ -1,0 +1,217 @@
+"""Fit a tokenizer on a LeRobot dataset: ``advtok fit-bpe`` as a library call.
+
+>>> result = fit_dataset("fixtures/tiny-lerobot", "/tmp/tiny-tok", horizon=10)   # doctest: +SKIP
+>>> result.tokens_per_chunk["mean"] > 0                                         # doctest: +SKIP
+True
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from advtok.errors import DatasetError
+from advtok.lerobot.chunks import full_window_starts, horizon_steps
+from advtok.lerobot.reader import open_dataset, read_actions
+from advtok.lerobot.stats import NORMALIZATIONS, frame_normalizer, scheme_default_normalization
+
+# Written next to the tokenizer's own files; encode reads the action key from it.
+FIT_INFO = "advtok_dataset_fit.json"
+EVAL_CHUNKS = 4096  # round-trip and length statistics use at most this many fitted chunks
+
+Progress = Callable[[str, int, int], None]  # (stage, done, total)
+
+
+@dataclass
+class FitResult:
+    """What ``fit_dataset`` did; ``to_json()`` is what ``advtok fit-bpe --json`` prints."""
+
+    tokenizer_dir: str
+    dataset: str
+    scheme: str
+    horizon: int
+    action_dim: int
+    action_key: str
+    normalization: str | None
+    frames: int
+    episodes: int
+    windows_available: int
+    chunks_fitted: int
+    vocab_size: int
+    pad_id: int
+    tokens_per_chunk: dict
+    roundtrip: dict
+    clipped: dict
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _noop(stage: str, done: int, total: int) -> None:
+    pass
+
+
+def fit_dataset(
+    dataset: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    scheme: str = "fast",
+    horizon: int | None = None,
+    horizon_seconds: float | None = None,
+    normalization: str | None = "auto",
+    scale: float = 10.0,
+    vocab_size: int = 1024,
+    bins: int = 256,
+    vla0_max: int = 1000,
+    vlm_tokenizer: str | None = None,
+    compat: str | None = None,
+    action_key: str = "action",
+    stride: int = 1,
+    max_chunks: int | None = 200_000,
+    seed: int = 0,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> FitResult:
+    """Fit normalization and code on a dataset's full action windows and save the artifact.
+
+    Normalization statistics come from all frames (not lerobot's averaged
+    per-episode quantiles); the code is fitted on full H-step windows only,
+    every ``stride``-th start, at most ``max_chunks`` of them (an even random
+    sample, fixed by ``seed``).
+    """
+    import advtok
+
+    progress = progress or _noop
+    out = Path(out).expanduser().resolve()
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise DatasetError(f"{out}: already exists and is not empty; choose another --out or pass --overwrite.")
+    src = open_dataset(dataset, action_key=action_key)
+    H = horizon_steps(horizon, horizon_seconds, src.fps)
+    if normalization == "auto":
+        normalization = scheme_default_normalization(scheme)
+    if normalization in ("none", "None", ""):
+        normalization = None
+    if normalization is not None and normalization not in NORMALIZATIONS:
+        raise DatasetError(f"--normalization {normalization!r} is not known; expected one of {list(NORMALIZATIONS)} or none.")
+    if max_chunks is not None and max_chunks < 1:
+        raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
+
+    starts_per_file = [full_window_starts([(e.start, e.stop) for e in f.episodes], H, stride) for f in src.files]
+    available = int(sum(len(s) for s in starts_per_file))
+    if available == 0:
+        longest = max((e.length for f in src.files for e in f.episodes), default=0)
+        raise DatasetError(
+            f"{src.root}: no episode has {H} frames (the longest has {longest}); fitting needs full windows. "
+            "Pass a smaller --horizon."
+        )
+    keep = None
+    if max_chunks is not None and available > max_chunks:
+        keep = np.sort(np.random.default_rng(seed).choice(available, size=max_chunks, replace=False))
+
+    frames_parts, chunk_parts, offset = [], [], 0
+    for number, (data_file, starts) in enumerate(zip(src.files, starts_per_file)):
+        actions = read_actions(src, data_file)
+        frames_parts.append(actions.astype(np.float32) if _exact_in_f32(actions) else actions)
+        if keep is not None:
+            lo, hi = np.searchsorted(keep, [offset, offset + len(starts)])
+            starts = starts[keep[lo:hi] - offset]
+        offset += len(starts_per_file[number])
+        if len(starts):
+            chunk_parts.append(actions[starts[:, None] + np.arange(H)[None, :]])
+        progress("read", number + 1, len(src.files))
+    frames = np.concatenate(frames_parts).astype(np.float64)
+    chunks = np.concatenate(chunk_parts)
+    del frames_parts, chunk_parts
+
+    names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
+    names = names if isinstance(names, list) and len(names) == src.action_dim else None
+    normalizer = frame_normalizer(frames, normalization, names)
+    del frames
+
+    progress("fit", 0, 1)
+    kwargs = dict(scheme=scheme, normalization=normalizer, vlm_tokenizer=vlm_tokenizer, compat=compat)
+    if scheme in ("fast", "textual-fast"):
+        kwargs.update(scale=scale, vocab_size=vocab_size)
+    elif scheme == "bins":
+        kwargs.update(bins=bins)
+    elif scheme == "vla0":
+        kwargs.update(vla0_max=vla0_max)
+    tok = advtok.fit(chunks, **kwargs)
+    progress("fit", 1, 1)
+
+    sample = chunks
+    if len(chunks) > EVAL_CHUNKS:
+        sample = chunks[np.sort(np.random.default_rng(seed + 1).choice(len(chunks), EVAL_CHUNKS, replace=False))]
+    with warnings.catch_warnings():  # clipping is counted below and reported, not warned per call
+        warnings.simplefilter("ignore")
+        ids = tok.encode(sample)
+    lengths = np.array([len(x) for x in ids])
+    decoded = tok.decode(ids)
+    err_raw = np.abs(decoded - sample)
+    err_norm = np.abs(tok.normalize(decoded) - tok.normalize(np.clip(sample, *_norm_range(tok, sample))))
+    clips = tok.clip_counts(chunks)
+    progress("evaluate", 1, 1)
+
+    tmp = out.parent / f".{out.name}.advtok-partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        tok.save(tmp)
+        (tmp / FIT_INFO).write_text(json.dumps({
+            "dataset": str(src.root), "codebase_version": src.version, "action_key": action_key,
+            "horizon": H, "fps": src.fps, "stride": stride, "max_chunks": max_chunks,
+            "chunks_fitted": int(len(chunks)), "windows_available": available, "normalization": normalization,
+        }, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    norm_clips = np.asarray(clips.get("normalization", np.zeros(src.action_dim)), dtype=np.int64)
+    return FitResult(
+        tokenizer_dir=str(out), dataset=str(src.root), scheme=tok.scheme, horizon=H,
+        action_dim=src.action_dim, action_key=action_key, normalization=normalization,
+        frames=src.total_frames, episodes=src.total_episodes, windows_available=available,
+        chunks_fitted=int(len(chunks)), vocab_size=int(tok.vocab_size), pad_id=int(tok.pad_id),
+        tokens_per_chunk={
+            "mean": float(lengths.mean()), "median": float(np.median(lengths)),
+            "min": int(lengths.min()), "max": int(lengths.max()), "evaluated_chunks": int(len(sample)),
+        },
+        roundtrip={
+            "max_abs_error": float(err_raw.max()), "mean_abs_error": float(err_raw.mean()),
+            "max_abs_error_normalized": float(np.nanmax(err_norm)),
+            "max_abs_error_per_dim": err_raw.max(axis=(0, 1)).tolist(),
+        },
+        clipped={
+            "normalization_per_dim": norm_clips.tolist(),
+            "normalization_total": int(norm_clips.sum()),
+            "code_range": int(clips.get("code_range", 0)),
+            "values": int(chunks.size),
+        },
+        warnings=list(src.warnings),
+    )
+
+
+def _exact_in_f32(x: np.ndarray) -> bool:
+    # Frames read from float32 columns are exact in float32: keep them small while collecting.
+    return bool(np.array_equal(x.astype(np.float32).astype(np.float64), x))
+
+
+def _norm_range(tok, sample):
+    """Bounds to clip raw values to before comparing in normalized space (clipping is reported apart)."""
+    n = tok.normalizer
+    if n is None:
+        return -np.inf, np.inf
+    lo = n.denormalize(np.full(sample.shape[-1], -1.0))
+    hi = n.denormalize(np.full(sample.shape[-1], 1.0))
+    return np.minimum(lo, hi), np.maximum(lo, hi)

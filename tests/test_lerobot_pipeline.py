@@ -1,0 +1,98 @@
+"""fit-bpe + encode on every real dataset and scheme: token columns decode back to each frame's chunk."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+pa = pytest.importorskip("pyarrow", reason="the lerobot extra (pyarrow) is not installed")
+import pyarrow.parquet as pq  # noqa: E402
+
+import advtok  # noqa: E402
+from _lerobot_common import (  # noqa: E402
+    DATA, FIXTURE, HORIZON, SCHEMES, action_key, encoded, fitted, needs_shared, shared_datasets, tree_hash,
+)
+from advtok.lerobot import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN, DatasetWarning, open_dataset, read_actions  # noqa: E402
+from advtok.lerobot.chunks import chunk_index, frame_bounds  # noqa: E402
+
+CASES = [(p, s) for p in shared_datasets() + [FIXTURE] for s in SCHEMES]
+_SOURCE_HASHES = {p.name: tree_hash(p) for p, _ in CASES[:: len(SCHEMES)]}
+
+
+def _within_bound(tok, decoded: np.ndarray, chunks: np.ndarray) -> tuple[bool, float, float]:
+    """The core's round-trip bound, in normalized space, for the (clipped) normalized input."""
+    z = np.clip(tok.normalize(chunks), -1.0, 1.0)
+    z_hat = tok.normalize(decoded)
+    bound = tok.bound
+    if bound["kind"] == "l2_per_chunk":
+        err = float(np.sqrt(((z_hat - z) ** 2).sum(axis=(1, 2))).max())
+    else:
+        err = float(np.abs(z_hat - z).max())
+    return err <= bound["value"] + 1e-9, err, bound["value"]
+
+
+@pytest.mark.parametrize("root,scheme", CASES, ids=[f"{p.name}-{s}" for p, s in CASES])
+def test_every_frame_decodes_to_its_chunk(root, scheme):
+    if root.parent == DATA and not DATA.is_dir():
+        pytest.skip("../shared/data is absent")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        out = encoded(root, scheme)
+        src = open_dataset(root, action_key=action_key(root))
+    meta = json.loads((out / "meta" / "advtok.json").read_text())
+    info = json.loads((out / "meta" / "info.json").read_text())
+    L, pad_id = meta["token_length"], meta["pad_id"]
+    assert meta["scheme"] == scheme and meta["horizon"] == HORIZON and meta["source"]["codebase_version"] == src.version
+    assert info["codebase_version"] == src.version
+    assert info["features"][TOKENS_COLUMN] == {"dtype": "int32", "shape": [L], "names": None}
+    assert info["features"][TOKEN_LEN_COLUMN]["dtype"] == "int32"
+    assert info["features"][PAD_STEPS_COLUMN]["dtype"] == "int32"
+    tok = advtok.load(out / "meta" / "advtok_tokenizer")
+    assert tok.scheme == scheme and tok.pad_id == pad_id
+
+    for f in src.files:
+        table = pq.read_table(out / f.rel)
+        original = pq.read_table(f.path)
+        # every source column is still there, unchanged, in the same order, and ours follow
+        assert table.column_names == original.column_names + [TOKENS_COLUMN, TOKEN_LEN_COLUMN, PAD_STEPS_COLUMN]
+        assert table.select(original.column_names).equals(original)
+        assert table.schema.field(TOKENS_COLUMN).type == pa.list_(pa.int32(), L)
+        tokens = table.column(TOKENS_COLUMN).combine_chunks().flatten().to_numpy().reshape(-1, L)
+        lengths = table.column(TOKEN_LEN_COLUMN).to_numpy()
+        pads = table.column(PAD_STEPS_COLUMN).to_numpy()
+        # the padding is the recorded pad id, and only after the real tokens
+        assert (tokens[np.arange(L)[None, :] >= lengths[:, None]] == pad_id).all()
+        # each frame's chunk under lerobot's delta_timestamps rule
+        actions = read_actions(src, f)
+        start, stop = frame_bounds([(e.start, e.stop) for e in f.episodes], f.rows)
+        idx, expected_pads = chunk_index(start, stop, HORIZON)
+        assert (pads == expected_pads).all()
+        decoded = tok.decode(tokens, lengths=lengths)
+        ok, err, bound = _within_bound(tok, decoded, actions[idx])
+        assert ok, f"{f.rel}: round-trip error {err:.4g} exceeds the {scheme} bound {bound:.4g}"
+
+    # every other file is a byte copy
+    src_hash, out_hash = _SOURCE_HASHES[root.name], tree_hash(out)
+    data_files = {f.rel for f in src.files}
+    for rel, digest in src_hash.items():
+        if rel not in data_files and rel != "meta/info.json":
+            assert out_hash[rel] == digest, rel
+
+
+def test_sources_are_unchanged_after_all_runs():
+    # Runs after the parametrized tests above (pytest keeps file order).
+    for root, _ in CASES[:: len(SCHEMES)]:
+        if root.is_dir():
+            assert tree_hash(root) == _SOURCE_HASHES[root.name], root
+
+
+@needs_shared()
+def test_info_counts_that_disagreed_are_corrected_in_the_copy():
+    out = encoded(DATA / "reachy2-apple-storage", "bins")
+    info = json.loads((out / "meta" / "info.json").read_text())
+    meta = json.loads((out / "meta" / "advtok.json").read_text())
+    assert info["total_frames"] == 899
+    assert any("total_frames is 14983" in w for w in meta["warnings"])
