@@ -38,11 +38,11 @@ STAGES = {"read": "reading actions", "fit": "fitting the code", "evaluate": "rou
 @contextmanager
 def _progress(enabled: bool):
     """A callback for the library's ``progress=``: one rich bar per stage."""
-    if not enabled:
+    if not enabled or not console.is_terminal:  # bars are for people; logs and pipes get the summary only
         yield None
         return
     with Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=False) as bar:
+                  console=console, transient=True) as bar:
         tasks: dict[str, int] = {}
 
         def update(stage: str, done: int, total: int) -> None:
