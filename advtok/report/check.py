@@ -2,7 +2,9 @@
 
 Every frame's ``action.tokens`` (first ``action.token_len`` ids) must decode,
 with the tokenizer stored in the dataset, to that frame's action chunk within
-the quantization bound; the ids after ``token_len`` must all be the pad id, and
+the quantization bound (a frame over it still passes when encoding its chunk
+gives exactly the stored ids: the code range clipped it, which the report
+counts); the ids after ``token_len`` must all be the pad id, and
 ``action.pad_steps`` must count the chunk's steps past the episode end. Any
 frame that breaks one of these is named by row, episode and frame index.
 
@@ -165,12 +167,14 @@ class EncodedDataset:
         n_failed = 0
         counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
 
-        def fail(i: int, kind: str, reason: str) -> None:
+        faithful = 0  # over the bound, but exactly what encoding the chunk gives (code-range clipping)
+
+        def fail(i: int, kind: str, reason) -> None:
             nonlocal n_failed
             n_failed += 1
             counts[kind] += 1
-            if len(failures) < MAX_LISTED:
-                failures.append({**self.frame_ref(i), "kind": kind, "reason": reason})
+            if len(failures) < MAX_LISTED:  # reasons can cost a decode each: only for listed frames
+                failures.append({**self.frame_ref(i), "kind": kind, "reason": reason() if callable(reason) else reason})
 
         decode_kwargs = {} if getattr(tok, "horizon", None) else {"horizon": H, "action_dim": D}
         for a in range(0, n, batch):
@@ -199,10 +203,13 @@ class EncodedDataset:
                                              f"gives {int(pad[i])}")
                     continue
                 if not valid[k]:
-                    fail(i, "decode_failure", "the stored tokens do not decode: " + _decode_reason(
+                    fail(i, "decode_failure", lambda k=k: "the stored tokens do not decode: " + _decode_reason(
                         tok, seqs[k], decode_kwargs))
                     continue
                 if excess is not None and excess[k] > 0:
+                    if _reencodes_to(tok, chunks[k], seqs[k]):
+                        faithful += 1  # clipped to the code range by encode itself: not a corruption
+                        continue
                     fail(i, "out_of_bound", _bound_reason(bound, excess[k]))
         return {
             "ok": n_failed == 0,
@@ -213,9 +220,22 @@ class EncodedDataset:
             "bound": bound,
             "frames_checked": int(n),
             "frames_failed": int(n_failed),
+            "frames_over_bound_as_encoded": int(faithful),
             "counts": counts,
             "failures": failures,
         }
+
+
+def _reencodes_to(tok, chunk: np.ndarray, seq: np.ndarray) -> bool:
+    """Whether encoding ``chunk`` now gives exactly ``seq`` (so the stored tokens are faithful)."""
+    import warnings
+
+    from advtok.errors import ClipWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ClipWarning)
+        ids = tok.encode(chunk[None])[0]
+    return len(ids) == len(seq) and bool(np.all(np.asarray(ids) == np.asarray(seq)))
 
 
 def _decode_reason(tok, seq, decode_kwargs) -> str:

@@ -94,6 +94,9 @@ def _check_section(c: dict) -> str:
     else:
         box = (f'<div class="box bad"><b>{c["frames_failed"]:,} of {c["frames_checked"]:,} frames</b> of '
                f'<code>{escape(c["column"])}</code> do not decode to their action chunk within the bound.</div>')
+    if c.get("frames_over_bound_as_encoded"):
+        box += (f'<div class="box info">{c["frames_over_bound_as_encoded"]:,} frames decode outside the bound only '
+                "because encoding clipped them to the code range; their stored tokens are what encoding gives.</div>")
     rows = "".join(
         f'<tr><td>{f.get("index", "")}</td><td>{f.get("episode_index", "")}</td><td>{f.get("frame_index", "")}</td>'
         f'<td>{escape(f["kind"])}</td><td class="l">{escape(f["reason"])}</td></tr>' for f in c["failures"][:50])

@@ -7,7 +7,7 @@ data. The result is a plain dict of JSON types.
 Error is measured twice:
 
 * **normalized**: in the tokenizer's own normalized space, where the original is
-  first clipped to [-1, 1] exactly as the encoder clips it. This is the space the
+  clipped to [-1, 1] by the normalizer exactly as the encoder sees it. This is the space the
   quantization bounds of the contract are stated in, and the one that compares
   across robots.
 * **physical**: in the dataset's units (radians, servo ticks, ...), against the
@@ -131,9 +131,12 @@ def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any] | Non
 
 
 def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
-    """The original chunks in normalized space, clipped to [-1, 1] like the encoder does."""
-    z = np.asarray(tok.normalize(chunks), dtype=np.float64)
-    return np.clip(z, -1.0, 1.0)
+    """The original chunks as the encoder sees them: normalized (and so clipped to [-1, 1]).
+
+    A tokenizer without normalization (``compat="pi-fast"``) sees the raw values
+    and clips nothing, so neither does this.
+    """
+    return np.asarray(tok.normalize(chunks), dtype=np.float64)
 
 
 def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray | None:

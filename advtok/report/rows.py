@@ -49,12 +49,12 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
     es = [s["error"]["scaled"] for s in S]
     en = [s["error"]["normalized"] for s in S]
     ep = [s["error"]["physical"] for s in S]
-    sec = "error (scaled to the data's q01..q99 half range)"
+    sec = "error, scaled to the data range"
     add(sec, "RMSE", [num(e["rmse"]) for e in es])
     add(sec, "MAE", [num(e["mae"]) for e in es])
     add(sec, "max abs", [num(e["max_abs"]) for e in es])
-    add("error (each tokenizer's normalized space)", "RMSE", [num(e["rmse"]) for e in en])
-    add("error (each tokenizer's normalized space)", "max abs", [num(e["max_abs"]) for e in en])
+    add("error, tokenizer-normalized", "RMSE", [num(e["rmse"]) for e in en])
+    add("error, tokenizer-normalized", "max abs", [num(e["max_abs"]) for e in en])
     bounds = []
     alarms = []
     for s in S:
@@ -67,10 +67,10 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
         rule = f"L2 ≤ {limit}" if b["bound"]["kind"] == "l2" else f"each ≤ {limit}"
         bounds.append(f'{b["out_of_bound"]} ({rule})')
         alarms.append(b["out_of_bound"] > 0)
-    add("error (each tokenizer's normalized space)", "chunks over the bound", bounds, alarms)
-    add("error (physical units)", "RMSE", [num(e["rmse"]) for e in ep])
-    add("error (physical units)", "MAE", [num(e["mae"]) for e in ep])
-    add("error (physical units)", "max abs", [num(e["max_abs"]) for e in ep])
+    add("error, tokenizer-normalized", "chunks over the bound", bounds, alarms)
+    add("error, physical units", "RMSE", [num(e["rmse"]) for e in ep])
+    add("error, physical units", "MAE", [num(e["mae"]) for e in ep])
+    add("error, physical units", "max abs", [num(e["max_abs"]) for e in ep])
     cl = [s["clipping"] for s in S]
     add("clipping", "clipped by normalization",
         [f'{c["normalization"]:,} ({100 * c["normalization_share"]:.2f}%)' for c in cl])
@@ -79,7 +79,7 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
     add("vocabulary", "ids used / vocab size",
         [f'{v["used"]:,} / {v["size"]:,}' + ("" if v["share_used"] is None else f' ({100 * v["share_used"]:.1f}%)')
          for v in vo])
-    add("vocabulary", "code entropy", [f'{v["entropy_bits"]:.2f} bits (max {v["max_entropy_bits"]:.2f})' for v in vo])
+    add("vocabulary", "code entropy", [f'{v["entropy_bits"]:.2f} of {v["max_entropy_bits"]:.2f} bits' for v in vo])
     df = [s["decode_failures"]["count"] for s in S]
     add("decoding", "decode failures", [str(d) for d in df], [d > 0 for d in df])
     th = [s["throughput"] for s in S]
