@@ -15,7 +15,7 @@ def report(
     dataset: Path = typer.Argument(..., help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
     tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", help="Fitted tokenizer folder to score; repeatable."),
     schemes: Optional[str] = typer.Option(None, "--schemes", "-s", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
-    horizon: Optional[int] = typer.Option(None, "--horizon", "-H", help="Chunk length H in steps (default: the tokenizer's, else 10)."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", "-H", help="Chunk length H for --schemes and for tokenizers that record none (default: the first tokenizer's, else 10)."),
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for vla0 / textual-fast (default qwen2.5)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number as JSON to this file ('-' for stdout)."),
     html_out: Optional[Path] = typer.Option(None, "--html", help="Write a self-contained HTML page with the pictures to this file."),

@@ -94,13 +94,13 @@ def report_chunks(
 
     >>> import numpy as np
     >>> x = np.cumsum(np.random.default_rng(0).normal(size=(200, 10, 3)), axis=1)
-    >>> r = report_chunks(x, schemes="bins,fast", sweeps=["bins=16,64,256"], target_rmse=0.01)
+    >>> r = report_chunks(x, schemes="bins,fast", sweeps=["bins=16,64,256"], target_rmse=0.05)
     >>> [s["scheme"] for s in r["schemes"]], r["target"]["sweeps"][0]["value"]
     (['bins', 'fast'], 64)
     """
     import advtok
 
-    scheme_list = parse_schemes(schemes) if not isinstance(schemes, list) else parse_schemes(",".join(schemes))
+    scheme_list = parse_schemes(schemes)
     specs = [s if isinstance(s, SweepSpec) else parse_sweep(s) for s in sweeps]
     toks = [advtok.load(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else t
             for t in tokenizers]
@@ -137,7 +137,7 @@ def report_chunks(
             )
         return arr, frame_ids
 
-    default_h = horizon
+    default_h = horizon  # for the schemes fitted here and tokenizers that record no horizon
     if default_h is None:
         hs = [t.horizon for t in toks if getattr(t, "horizon", None)]
         default_h = hs[0] if hs else (None if callable(chunks) else np.asarray(chunks).shape[1])
@@ -151,7 +151,7 @@ def report_chunks(
     results = []
     notes = []
     for tok, src in zip(toks, tok_sources):
-        h = horizon or getattr(tok, "horizon", None) or default_h
+        h = getattr(tok, "horizon", None) or horizon or default_h  # a fitted horizon is the only one it takes
         x, ids = chunks_for(h)
         if getattr(tok, "action_dim", None) not in (None, x.shape[2]):
             raise AdvtokError(
