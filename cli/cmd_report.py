@@ -12,14 +12,14 @@ from advtok.errors import AdvtokError
 
 
 def report(
-    dataset: Path = typer.Argument(..., help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
-    tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", help="Fitted tokenizer folder to score; repeatable."),
-    schemes: Optional[str] = typer.Option(None, "--schemes", "-s", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
+    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
+    tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", metavar="TOKDIR", help="Fitted tokenizer folder to score; repeatable."),
+    schemes: Optional[str] = typer.Option(None, "--schemes", "-s", metavar="LIST", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
     horizon: Optional[int] = typer.Option(None, "--horizon", "-H", help="Chunk length H for --schemes and for tokenizers that record none (default: the first tokenizer's, else 10)."),
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for vla0 / textual-fast (default qwen2.5)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number as JSON to this file ('-' for stdout)."),
-    html_out: Optional[Path] = typer.Option(None, "--html", help="Write a self-contained HTML page with the pictures to this file."),
-    sweep: Optional[List[str]] = typer.Option(None, "--sweep", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
+    json_out: Optional[Path] = typer.Option(None, "--json", metavar="FILE", help="Write every number as JSON to this file ('-' for stdout)."),
+    html_out: Optional[Path] = typer.Option(None, "--html", metavar="FILE", help="Write a self-contained HTML page with the pictures to this file."),
+    sweep: Optional[List[str]] = typer.Option(None, "--sweep", metavar="PARAM=V1,V2,..", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
     target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE is at most this (scaled: 1.0 = half a dim's q01..q99 range)."),
     action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column (default: action, or actions where only that exists)."),
     stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
