@@ -589,6 +589,17 @@ def _call_with_cache(model, cache, **kwargs):
     return model(**{name: cache}, **kwargs)
 
 
+def _keep_kwargs(model, n: int) -> dict:
+    """Ask for the last ``n`` positions' logits only, under whichever name this model knows."""
+    import inspect
+
+    params = inspect.signature(model.forward).parameters
+    for name in ("logits_to_keep", "num_logits_to_keep"):
+        if name in params:
+            return {name: int(n)}
+    return {}
+
+
 def _output_cache(out):
     fields = getattr(out, "__dataclass_fields__", {})
     return out.cache if "cache" in fields else out.past_key_values
@@ -632,13 +643,15 @@ def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.
         cont_loss[m, :n] = batch.loss_mask[m, s : s + n]
     col = np.arange(Lc)[None, :]
     cont_attn = (col < cont_len[:, None]).astype(np.int64)
+    rows, cols = np.nonzero(cont_loss)
+    targets = cont[rows, cols]
+    at0 = cols == 0  # predicted by the prompt's last position
+    # Continuation logits are needed from the first scored position's predecessor on.
+    keep = Lc - (int(cols[~at0].min()) - 1) if (~at0).any() else 1
     device = next(model.parameters()).device
     with torch.no_grad():
-        first = model(
-            input_ids=torch.as_tensor(prompt[None], device=device),
-            use_cache=True,
-            logits_to_keep=1,
-        )
+        first = model(input_ids=torch.as_tensor(prompt[None], device=device), use_cache=True,
+                      **_keep_kwargs(model, 1))
         last = first.logits[:, -1]  # (1, V): predicts the first continuation token
         cache = _repeat_cache(_output_cache(first), M)
         attn = np.concatenate([np.ones((M, P), np.int64), cont_attn], axis=1)
@@ -649,14 +662,13 @@ def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.
             attention_mask=torch.as_tensor(attn, device=device),
             position_ids=torch.as_tensor(np.broadcast_to(P + col, (M, Lc)).copy(), device=device),
             use_cache=True,
+            **_keep_kwargs(model, keep),
         )
-        logits = out.logits  # (M, Lc, V): column c predicts continuation token c+1
-        rows, cols = np.nonzero(cont_loss)
-        targets = cont[rows, cols]
-        at0 = cols == 0
+        logits = out.logits  # (M, n, V): the last n continuation columns; column c predicts token c+1
+        offset = Lc - int(logits.shape[1])
         nll = np.zeros(M, dtype=np.float64)
         if (~at0).any():
-            nll += _nll_sums(logits, rows[~at0], cols[~at0] - 1, targets[~at0], M)
+            nll += _nll_sums(logits, rows[~at0], cols[~at0] - 1 - offset, targets[~at0], M)
         if at0.any():
             stacked = last.expand(int(at0.sum()), -1)[:, None, :]  # (K0, 1, V)
             k0 = np.arange(int(at0.sum()))
