@@ -51,6 +51,11 @@ def test_sweep_traces_tokens_against_error_and_names_the_cheapest(chunks):
         ok = [p for p in sweep["points"] if p["rmse"] <= 0.01]
         best = min(ok, key=lambda p: (p["tokens_mean"], p["value"]))
         assert target["value"] == best["value"]
+    # And the overall pick is the cheapest of every scored tokenizer and sweep setting that meets it.
+    pool = [(s["tokens"]["mean"], s["name"]) for s in r["schemes"] if s["error"]["scaled"]["rmse"] <= 0.01]
+    pool += [(p["tokens_mean"], f'{sw["scheme"]} {sw["param"]}={p["value"]}')
+             for sw in r["sweeps"] for p in sw["points"] if p["rmse"] <= 0.01]
+    assert r["target"]["cheapest_overall_tokens_mean"] == min(pool)[0]
     # Scalar quantization bounds hold for what was scored.
     assert all(s["bound"]["out_of_bound"] == 0 for s in r["schemes"])
 

@@ -197,10 +197,19 @@ def report_chunks(
                 "rmse": hit["rmse"] if hit else None,
                 "best_rmse": min((p["rmse"] for p in s["points"] if p["rmse"] is not None), default=None),
             })
+        # Across everything scored: compared tokenizers and every sweep setting.
+        everything = cands + [{"name": f'{s["scheme"]} {s["param"]}={p["value"]}', "tokens_mean": p["tokens_mean"],
+                               "rmse": p["rmse"]}
+                              for s in sweep_results for p in s["points"] if p["decode_failures"] == 0]
+        overall = cheapest_meeting(everything, target_rmse)
         target = {"rmse": float(target_rmse), "space": "scaled",
+                  "compared": len(cands),
                   "cheapest_scheme": best["name"] if best else None,
                   "cheapest_scheme_tokens_mean": best["tokens_mean"] if best else None,
-                  "sweeps": per_sweep}
+                  "sweeps": per_sweep,
+                  "cheapest_overall": overall["name"] if overall else None,
+                  "cheapest_overall_tokens_mean": overall["tokens_mean"] if overall else None,
+                  "cheapest_overall_rmse": overall["rmse"] if overall else None}
 
     first = results[0] if results else None
     if first is not None:

@@ -115,7 +115,7 @@ def _target_section(r: dict) -> str:
     if t["cheapest_scheme"]:
         lines.append(f'Cheapest compared tokenizer with RMSE ≤ {t["rmse"]:g}: <b>{escape(t["cheapest_scheme"])}</b> '
                      f'({t["cheapest_scheme_tokens_mean"]:.2f} tokens per chunk).')
-    else:
+    elif t.get("compared", 1):
         lines.append(f'No compared tokenizer reaches RMSE ≤ {t["rmse"]:g}.')
     for s in t["sweeps"]:
         if s["value"] is not None:
@@ -123,6 +123,12 @@ def _target_section(r: dict) -> str:
                          f'({s["tokens_mean"]:.2f} tokens, RMSE {num(s["rmse"])}).')
         else:
             lines.append(f'Sweep <code>{escape(s["spec"])}</code>: no setting meets it (best RMSE {num(s["best_rmse"])}).')
+    if t["sweeps"]:
+        if t.get("cheapest_overall"):
+            lines.append(f'Cheapest of everything scored: <b>{escape(t["cheapest_overall"])}</b> '
+                         f'({t["cheapest_overall_tokens_mean"]:.2f} tokens, RMSE {num(t["cheapest_overall_rmse"])}).')
+        else:
+            lines.append("Nothing scored meets the target.")
     return f'<div class="box info" id="target">{"<br>".join(lines)}</div>'
 
 
@@ -208,7 +214,7 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
     if result.get("schemes"):
         parts.append("<h2>Summary</h2>")
         parts.append(_summary_table(result))
-        parts.append(_target_section(result))
+    parts.append(_target_section(result))
     figs = _figures(result)
     if figs:
         parts.append("<h2>Pictures</h2>")

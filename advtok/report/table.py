@@ -107,7 +107,7 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
         if t["cheapest_scheme"]:
             items.append(Text(f'target RMSE {t["rmse"]:g}: cheapest compared tokenizer is {t["cheapest_scheme"]} '
                               f'({t["cheapest_scheme_tokens_mean"]:.2f} tokens/chunk)', style="green"))
-        else:
+        elif t.get("compared", 1):
             items.append(Text(f'target RMSE {t["rmse"]:g}: no compared tokenizer meets it', style="yellow"))
         for s in t["sweeps"]:
             if s["value"] is not None:
@@ -116,6 +116,13 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
             else:
                 items.append(Text(f'target RMSE {t["rmse"]:g}: {s["spec"]} -> no setting meets it '
                                   f'(best RMSE {num(s["best_rmse"])})', style="yellow"))
+    if t and (t["sweeps"] or not t.get("compared", 1)):
+        if t.get("cheapest_overall"):
+            items.append(Text(f'target RMSE {t["rmse"]:g}: cheapest of everything scored is {t["cheapest_overall"]} '
+                              f'({t["cheapest_overall_tokens_mean"]:.2f} tokens/chunk, '
+                              f'RMSE {num(t["cheapest_overall_rmse"])})', style="bold green"))
+        else:
+            items.append(Text(f'target RMSE {t["rmse"]:g}: nothing scored meets it', style="bold yellow"))
     for n in result.get("notes") or []:
         items.append(Text(f"note: {n}", style="dim"))
     if result.get("check"):  # last, so the bad frames sit right above the exit message
