@@ -31,6 +31,9 @@ TORCH=2.14.1
 TORCHVISION=0.29.1
 LEROBOT=0.4.4
 
+# issue 5 (tests/test_verify_model.py): transformers for the tiny Qwen2 verifier; 5.18.0 accepts the huggingface-hub 1.x that datasets 4 needs. Before the early exit below, so it is never skipped.
+"$PY" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.18.0"' 2>/dev/null || "$PY" -m pip install -q --disable-pip-version-check "torch==$TORCH" "transformers==5.18.0"
+
 if "$PY" - "$TORCH" "$TORCHVISION" "$LEROBOT" <<'PYCHECK' 2>/dev/null; then
 import sys
 from importlib.metadata import version
