@@ -109,7 +109,7 @@ class Framing:
         return cls(prefix="Action: ", suffix="|", eos=True, loss=loss)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class VerifyBatch:
     """One teacher-forced batch of M candidates after a shared prompt.
 
@@ -257,7 +257,7 @@ def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> list[np
         )
     ids = tokenizer.encode(chunks)
     if id_map is None:
-        return [np.asarray(a, dtype=np.int64) for a in ids]
+        return ids  # 1-D integer arrays; _layout casts them once, in one concatenate
     if isinstance(id_map, (int, np.integer)):
         return [np.asarray(a, dtype=np.int64) + int(id_map) for a in ids]
     if not callable(id_map):
@@ -303,34 +303,31 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
         )
     starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
     input_ids = np.full((M, L), pad_id, dtype=np.int64)
-    # One scatter per piece instead of a Python loop over rows.
+    # All rows unpadded, back to back, then one scatter into place: no per-row numpy calls.
     head = np.concatenate([prompt, prefix])
-    h = len(head)
-    rix = np.arange(M)[:, None]
-    if h:
-        input_ids[rix, starts[:, None] + np.arange(h)] = head
-    if M:
-        flat = np.concatenate(actions) if M > 1 else np.asarray(actions[0])
-        first = np.cumsum(act_len) - act_len
-        owner = np.repeat(np.arange(M), act_len)
-        within = np.arange(len(flat)) - np.repeat(first, act_len)
-        input_ids[owner, np.repeat(starts + h, act_len) + within] = flat
-    if n_suf:
-        input_ids[rix, (starts + h + act_len)[:, None] + np.arange(n_suf)] = suffix
+    pieces = []
+    for a in actions:
+        pieces += (head, a, suffix)
+    flat = np.concatenate(pieces).astype(np.int64, copy=False) if M else np.zeros(0, np.int64)
+    row_of = np.repeat(np.arange(M), seq_len)
+    first = np.cumsum(seq_len) - seq_len
+    input_ids[row_of, np.arange(flat.size) - np.repeat(first - starts, seq_len)] = flat
     col = np.arange(L, dtype=np.int64)[None, :]
     s2 = starts[:, None]
     attention = (col >= s2) & (col < s2 + seq_len[:, None])
-    lo = s2 + lo_in
-    hi = s2 + P + n_pre + act_len[:, None] + hi_extra
-    loss_mask = (col >= lo) & (col < hi)
+    lo = starts + lo_in
+    n_loss = P + n_pre + act_len + hi_extra - lo_in
+    rows = np.repeat(np.arange(M), n_loss)
+    cols = np.arange(int(n_loss.sum())) - np.repeat(np.cumsum(n_loss) - n_loss - lo, n_loss)
+    loss_mask = np.zeros((M, L), dtype=bool)
+    loss_mask[rows, cols] = True
     position_ids = np.maximum(col - s2, 0)
-    rows, cols = np.nonzero(loss_mask)
     return dict(
         input_ids=input_ids,
         attention_mask=attention.astype(np.int64),
         loss_mask=loss_mask,
         position_ids=position_ids,
-        lengths=(hi - lo)[:, 0].astype(np.int64),
+        lengths=n_loss.astype(np.int64),
         action_lengths=act_len,
         seq_lengths=seq_len.astype(np.int64),
         starts=starts.astype(np.int64),
@@ -414,7 +411,7 @@ def training_example(
     >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
     >>> ex = training_example(tok, [1, 2, 3], np.zeros((4, 2)), pad_id=0, length=16)
     >>> ex["labels"][:4].tolist(), int((ex["labels"] != -100).sum())
-    ([-100, -100, -100, 8], 8)
+    ([-100, -100, -100, 9], 8)
     """
     prompt = _prompt_array(prompt_ids)
     prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)

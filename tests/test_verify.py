@@ -350,3 +350,12 @@ def test_training_example_padding(text_tok, data):
         training_example(text_tok, [1, 2], data[0], length=3)
     with pytest.raises(ShapeError, match=r"\(H, D\)"):
         training_example(text_tok, [1, 2], data[:2])
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import advtok.verify
+
+    result = doctest.testmod(advtok.verify)
+    assert result.attempted > 0 and result.failed == 0
