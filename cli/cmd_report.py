@@ -23,6 +23,7 @@ def report(
     target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE is at most this (scaled: 1.0 = half a dim's q01..q99 range)."),
     action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column (default: action, or actions where only that exists)."),
     stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
+    holdout: float = typer.Option(0.0, "--holdout", min=0.0, max=0.95, help="Fit --schemes/--sweep on the other episodes and score every tokenizer on this fraction of them (0: fit and score on all)."),
 ) -> None:
     """Show what each tokenizer costs in tokens and round-trip error on DATASET.
 
@@ -43,11 +44,12 @@ def report(
             raise AdvtokError(f"{dataset}: no such file; expected a .npy array of action chunks (N, H, D).")
         result = rep.report_chunks(np.load(dataset), tokenizers=toks, schemes=schemes, horizon=horizon,
                                    vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                   source={"kind": "npy", "path": str(dataset), "name": dataset.name})
+                                   source={"kind": "npy", "path": str(dataset), "name": dataset.name},
+                                   holdout=holdout)
     else:
         result = rep.report_dataset(dataset, tokenizers=toks, schemes=schemes, horizon=horizon,
                                     vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                    action_key=action_key, stride=stride)
+                                    action_key=action_key, stride=stride, holdout=holdout)
 
     to_stdout = json_out is not None and str(json_out) == "-"
     if to_stdout:

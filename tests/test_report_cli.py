@@ -106,3 +106,17 @@ def test_user_errors_are_one_line_and_exit_1(tmp_path, capsys):
     assert "unknown scheme 'fsat'" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "missing"), "--schemes", "bins"]) == 1
     assert "missing" in capsys.readouterr().err
+
+
+def test_holdout_fits_on_some_chunks_and_scores_all_tokenizers_on_the_rest(chunks):
+    import advtok
+
+    given = advtok.fit(chunks, scheme="bins")
+    r = report_chunks(chunks, tokenizers=[given], schemes="fast", sweeps=["scale=5,10"], holdout=0.25)
+    n_scored = max(1, int(round(0.25 * len(chunks))))  # plain arrays: the last quarter is held out
+    assert r["n_chunks"] == n_scored
+    assert all(s["n_chunks"] == n_scored for s in r["schemes"])
+    assert r["holdout"]["chunks_fitted"] == len(chunks) - n_scored
+    assert "held-out" in " ".join(r["notes"])
+    with pytest.raises(AdvtokError, match="--holdout"):
+        report_chunks(chunks, schemes="fast", holdout=1.5)

@@ -53,6 +53,38 @@ def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]
     return fit
 
 
+def holdout_mask(n: int, frame_ids: dict | None, fraction: float) -> np.ndarray:
+    """True for the chunks to fit on; the rest (about ``fraction``) are held out for scoring.
+
+    Whole episodes are held out, spread evenly over the dataset; with one
+    episode (or plain arrays) the last ``fraction`` of the chunks is.
+
+    >>> holdout_mask(6, {"episode_index": np.array([0, 0, 1, 1, 2, 2])}, 0.3).tolist()
+    [True, True, False, False, True, True]
+    >>> holdout_mask(5, None, 0.4).tolist()
+    [True, True, True, False, False]
+    """
+    ep = None if frame_ids is None else frame_ids.get("episode_index")
+    if ep is not None:
+        ep = np.asarray(ep)
+        eps = np.unique(ep)
+        if len(eps) >= 2:
+            k = min(len(eps) - 1, max(1, int(round(fraction * len(eps)))))
+            held = eps[np.unique(np.round(np.linspace(0, len(eps) - 1, k + 2)[1:-1]).astype(int))]
+            return ~np.isin(ep, held)
+    cut = n - max(1, int(round(fraction * n)))
+    if cut < 1:
+        raise AdvtokError(f"--holdout {fraction:g} leaves nothing to fit on ({n} chunks); lower it or drop it")
+    return np.arange(n) < cut
+
+
+def _holdout_info(fraction: float, ids: dict | None, n_fit: int) -> dict | None:
+    if not fraction:
+        return None
+    eps = None if not ids or "episode_index" not in ids else sorted({int(e) for e in ids["episode_index"]})
+    return {"fraction": float(fraction), "chunks_fitted": int(n_fit), "episodes_scored": eps}
+
+
 def _unique_names(results: list[dict]) -> None:
     """Two tokenizers with the same label (say, two fast scale-10 folders) get their folder name added."""
     from pathlib import Path
@@ -84,13 +116,16 @@ def report_chunks(
     frame_ids: dict[str, np.ndarray] | None = None,
     source: dict[str, Any] | None = None,
     n_worst: int = 5,
+    holdout: float = 0.0,
 ) -> dict[str, Any]:
     """Score fitted ``tokenizers`` and freshly fitted ``schemes`` on the same chunks.
 
     ``chunks`` is an array ``(N, H, D)`` in raw units, or a function
     ``horizon -> (chunks, frame_ids)`` when tokenizers of different horizons are
-    compared on one dataset. Tokenizers named by ``schemes`` are fitted on the
-    chunks they are scored on (an in-sample score; the report says so).
+    compared on one dataset. Tokenizers named by ``schemes`` (and sweeps) are
+    fitted on the chunks they are scored on (in-sample), or with ``holdout=f``
+    on the other episodes while every tokenizer is scored on a fraction ``f``
+    of the episodes (see :func:`holdout_mask`).
 
     >>> import numpy as np
     >>> x = np.cumsum(np.random.default_rng(0).normal(size=(200, 10, 3)), axis=1)
@@ -144,15 +179,32 @@ def report_chunks(
     if default_h is None:
         default_h = 10  # lerobot-train-tokenizer's default action horizon
 
+    if not 0.0 <= float(holdout) < 1.0:
+        raise AdvtokError(f"--holdout must be a fraction in [0, 1), got {holdout}; e.g. 0.2 scores on a fifth "
+                          "of the episodes and fits on the rest")
+
+    def scored(h):
+        """The chunks every tokenizer is scored on (the held-out part, or all)."""
+        x, ids = chunks_for(h)
+        if not holdout:
+            return x, ids
+        keep = ~holdout_mask(x.shape[0], ids, holdout)
+        return x[keep], (None if ids is None else {k: np.asarray(v)[keep] for k, v in ids.items()})
+
+    def fitting(h):
+        """The chunks the schemes and sweeps fitted here are trained on."""
+        x, ids = chunks_for(h)
+        return x if not holdout else x[holdout_mask(x.shape[0], ids, holdout)]
+
     fit = _fitter(vlm_tokenizer, normalization)
     # One reference scale for every tokenizer, so their scaled errors compare.
-    scale_ref = data_scale(chunks_for(default_h)[0])
+    scale_ref = data_scale(scored(default_h)[0])
     half = scale_ref["half_range"]
     results = []
     notes = []
     for tok, src in zip(toks, tok_sources):
         h = getattr(tok, "horizon", None) or horizon or default_h  # a fitted horizon is the only one it takes
-        x, ids = chunks_for(h)
+        x, ids = scored(h)
         if getattr(tok, "action_dim", None) not in (None, x.shape[2]):
             raise AdvtokError(
                 f"tokenizer {src} expects action_dim {tok.action_dim} but the data has {x.shape[2]} dims; "
@@ -162,23 +214,29 @@ def report_chunks(
         m.update({"horizon": int(x.shape[1]), "source": src, "fitted_here": False})
         results.append(m)
     if scheme_list:
-        x, ids = chunks_for(default_h)
+        x, ids = scored(default_h)
+        train = fitting(default_h)
         for scheme in scheme_list:
-            tok = fit(x, scheme)
+            tok = fit(train, scheme)
             m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half)
             m.update({"horizon": int(x.shape[1]), "source": "fitted here", "fitted_here": True})
             results.append(m)
+    if (scheme_list or specs) and not holdout:
         notes.append("Tokenizers fitted here were trained on the same chunks they are scored on "
-                     "(in-sample); token counts on unseen data can be somewhat higher.")
+                     "(in-sample); token counts on unseen data can be somewhat higher (try --holdout 0.2).")
+    if (scheme_list or specs) and holdout:
+        notes.append(f"Tokenizers fitted here were trained on {fitting(default_h).shape[0]:,} chunks and scored on "
+                     f"{scored(default_h)[0].shape[0]:,} held-out ones (--holdout {holdout:g}).")
 
     _unique_names(results)
 
     sweep_results = []
     if specs:
-        x, _ = chunks_for(default_h)
-        ev = lambda tok, c: evaluate(tok, c, dim_names=dim_names, n_worst=0, half_range=half)  # noqa: E731
+        x, _ = scored(default_h)
+        train = fitting(default_h)
+        ev = lambda tok, _c: evaluate(tok, x, dim_names=dim_names, n_worst=0, half_range=half)  # noqa: E731
         for spec in specs:
-            sweep_results.append(run_sweep(spec, x, fit, ev))
+            sweep_results.append(run_sweep(spec, train, fit, ev))
 
     target = None
     if target_rmse is not None:
@@ -226,7 +284,8 @@ def report_chunks(
         "horizon": int(default_h),
         "action_dim": int(d),
         "dim_names": list(names),
-        "n_chunks": int(first["n_chunks"]) if first else int(chunks_for(default_h)[0].shape[0]),
+        "n_chunks": int(first["n_chunks"]) if first else int(scored(default_h)[0].shape[0]),
+        "holdout": _holdout_info(holdout, scored(default_h)[1], fitting(default_h).shape[0]),
         "scale_reference": {"what": "per-dim q01/q99 of the scored chunks; scaled error = physical error / "
                                     "half_range", **scale_ref},
         "schemes": results,

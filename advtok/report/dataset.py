@@ -143,6 +143,7 @@ def report_dataset(
     target_rmse: float | None = None,
     action_key: str | None = None,
     stride: int = 1,
+    holdout: float = 0.0,
     check: bool | None = None,
 ) -> dict[str, Any]:
     """Compare tokenizers on a LeRobot dataset, and check stored tokens if it has them.
@@ -178,7 +179,7 @@ def report_dataset(
     result = report_chunks(
         lambda h: data.chunks(h, stride),
         tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
-        sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(),
+        sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(), holdout=holdout,
     )
     if stride > 1:
         result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")

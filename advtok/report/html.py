@@ -209,6 +209,11 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
     for k in ("action_key", "n_episodes", "fps"):
         if src.get(k) is not None:
             meta.append(f"{k.replace('_', ' ')} {src[k]}")
+    ho = result.get("holdout")
+    if ho:
+        eps = ho.get("episodes_scored")
+        meta.append(f'scored on held-out {"episodes " + ", ".join(map(str, eps[:12])) + ("…" if len(eps) > 12 else "") if eps else "chunks"}'
+                    f' ({ho["fraction"]:g}), fitted on {ho["chunks_fitted"]:,} chunks')
     parts = [f"<h1>{escape(title)}</h1>", f'<p class="meta">{escape(" · ".join(str(m) for m in meta))}</p>']
     parts.append(_check_section(result.get("check")))
     if result.get("schemes"):
