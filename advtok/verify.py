@@ -249,11 +249,13 @@ def _prompt_array(prompt_ids) -> np.ndarray:
 
 def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> list[np.ndarray]:
     scheme = getattr(tokenizer, "scheme", None)
-    if text_framing and id_map is None and scheme in ("fast", "bins"):
+    in_vlm_space = bool((getattr(tokenizer, "params", None) or {}).get("tail_end"))
+    if text_framing and id_map is None and scheme in ("fast", "bins") and not in_vlm_space:
         raise AdvtokError(
             f"The framing is VLM text, but {scheme} ids live in their own space 0..{tokenizer.vocab_size - 1} "
             f"and would collide with text ids. Pass id_map= to place them in the VLM vocabulary "
-            f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), use textual-fast, or give framing as ids."
+            f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), fit with tail_end=, use textual-fast, "
+            f"or give the framing as ids."
         )
     ids = tokenizer.encode(chunks)
     if id_map is None:
