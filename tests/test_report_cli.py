@@ -120,3 +120,16 @@ def test_holdout_fits_on_some_chunks_and_scores_all_tokenizers_on_the_rest(chunk
     assert "held-out" in " ".join(r["notes"])
     with pytest.raises(AdvtokError, match="--holdout"):
         report_chunks(chunks, schemes="fast", holdout=1.5)
+
+
+@pytest.mark.parametrize("module", ["metrics", "sweep", "compare", "dataset", "check", "rows", "svg", "html", "table"])
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+    import warnings
+
+    mod = importlib.import_module(f"advtok.report.{module}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
