@@ -45,13 +45,18 @@ def fast_tok(data):
 
 
 @pytest.fixture(scope="module")
-def text_tok(data):
-    return advtok.fit(data, scheme="textual-fast", vocab_size=300, vlm_tokenizer="qwen2.5")
+def qwen():
+    return advtok.load_vlm_tokenizer("qwen2.5")  # loaded once: each load parses the 151k vocab
 
 
 @pytest.fixture(scope="module")
-def vla0_tok(data):
-    return advtok.fit(data, scheme="vla0", vlm_tokenizer="qwen2.5")
+def text_tok(data, qwen):
+    return advtok.fit(data, scheme="textual-fast", vocab_size=300, vlm_tokenizer=qwen)
+
+
+@pytest.fixture(scope="module")
+def vla0_tok(data, qwen):
+    return advtok.fit(data, scheme="vla0", vlm_tokenizer=qwen)
 
 
 def _candidates(rng, data, m=5, noise=0.3):
