@@ -91,9 +91,9 @@ def test_export_json_output_and_overwrite(compat_dir, tmp_path):
     assert main(["export", "--format", "pi-fast", str(tokdir), str(out), "--overwrite"]) == 0
 
 
-def test_textual_fast_exports_its_fast_code(tmp_path):
+def test_textual_fast_exports_its_fast_code(tmp_path, qwen):
     x = _chunks(2, 400)
-    tok = advtok.fit(x, scheme="textual-fast", compat="pi-fast", vocab_size=300, vlm_tokenizer="qwen2.5")
+    tok = advtok.fit(x, scheme="textual-fast", compat="pi-fast", vocab_size=300, vlm_tokenizer=qwen)
     out = tmp_path / "pi"
     assert main(["export", "--format", "pi-fast", str(tok.save(tmp_path / "t")), str(out)]) == 0
     assert reference_encode(out, x[:50]) == _ids(tok.as_scheme("fast").encode(x[:50]))

@@ -45,11 +45,6 @@ def fast_tok(data):
 
 
 @pytest.fixture(scope="module")
-def qwen():
-    return advtok.load_vlm_tokenizer("qwen2.5")  # loaded once: each load parses the 151k vocab
-
-
-@pytest.fixture(scope="module")
 def text_tok(data, qwen):
     return advtok.fit(data, scheme="textual-fast", vocab_size=300, vlm_tokenizer=qwen)
 

@@ -32,9 +32,9 @@ def _smooth_chunks(rng, n):
 
 
 @pytest.fixture(scope="module")
-def tok():
+def tok(qwen):  # qwen: the session-wide qwen2.5 VLM tokenizer from conftest.py
     data = _smooth_chunks(np.random.default_rng(0), 300)
-    return advtok.fit(data, scheme="textual-fast", vocab_size=256, vlm_tokenizer="qwen2.5")
+    return advtok.fit(data, scheme="textual-fast", vocab_size=256, vlm_tokenizer=qwen)
 
 
 def _model(tok, dtype):
