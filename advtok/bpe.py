@@ -31,6 +31,11 @@ from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
 
+try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
+    from advtok._merge_jit import build_table as _build_table, merge_words as _merge_words
+except ImportError:  # pragma: no cover - depends on the environment
+    _merge_words = _build_table = None
+
 
 def _bytes_to_unicode() -> dict[int, str]:
     """GPT-2's reversible byte -> printable character table."""
@@ -135,6 +140,40 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.stack(out, axis=1)
 
 
+class Merger:
+    """The merge table of a BPE model as sorted pair keys, for merging many words per call."""
+
+    def __init__(self, left: np.ndarray, right: np.ndarray, new: np.ndarray, n_ids: int):
+        self.n = np.int64(max(n_ids, 1))
+        keys = left.astype(np.int64) * self.n + right.astype(np.int64)
+        order = np.argsort(keys, kind="stable")
+        self.keys = keys[order]
+        self.rank = order.astype(np.int64)  # merge position in the file is its rank
+        self.new = new.astype(np.int64)[order]
+        self.table = _build_table(self.keys) if _build_table is not None else None
+
+    @classmethod
+    def from_tokenizer(cls, model: dict) -> "Merger":
+        vocab = model["vocab"]
+        left, right, new = [], [], []
+        for m in model.get("merges", []):
+            a, b = m if isinstance(m, (list, tuple)) else m.split(" ", 1)
+            left.append(vocab[a])
+            right.append(vocab[b])
+            new.append(vocab[a + b])
+        n_ids = max(vocab.values(), default=0) + 1
+        return cls(np.array(left, dtype=np.int64), np.array(right, dtype=np.int64), np.array(new, dtype=np.int64), n_ids)
+
+    def merge(self, symbols: np.ndarray, word_len: np.ndarray):
+        """Initial symbol ids (ragged by ``word_len``; -1 = not in the vocabulary, dropped) -> merged ids.
+
+        Returns None when the merge table is not rank-monotone (see ``advtok._merge_jit``).
+        """
+        flat, lengths, ok = _merge_words(symbols.astype(np.int64), word_len.astype(np.int64), *self.table, self.rank,
+                                         self.new, self.n)
+        return (flat, np.cumsum(lengths) - lengths, lengths) if ok else None
+
+
 class ByteLevelBPE:
     """The reference FAST byte-level BPE, loaded from its ``tokenizer.json``."""
 
@@ -142,6 +181,7 @@ class ByteLevelBPE:
         self.tokenizer = tokenizer
         self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
         cfg = json.loads(tokenizer.to_str())
+        self._merger = None
         pre = cfg.get("pre_tokenizer") or {}
         self._fast = (
             cfg.get("normalizer") is None
@@ -151,6 +191,10 @@ class ByteLevelBPE:
             and pre.get("use_regex", True)
             and (cfg.get("model") or {}).get("type") == "BPE"
         )
+        vocab = (cfg.get("model") or {}).get("vocab") or {}
+        self._byte_ids = np.array([vocab.get(BYTE_TO_CHAR[b], -1) for b in range(256)], dtype=np.int64)
+        if self._fast and _merge_words is not None:
+            self._merger = Merger.from_tokenizer(cfg["model"])
         self._token_bytes = self._decode_table(tokenizer)
         self.vocab_size = len(self._token_bytes)
         self._bytes_len = np.array([len(b) for b in self._token_bytes], dtype=np.int64)
@@ -197,14 +241,19 @@ class ByteLevelBPE:
     # -- encoding -------------------------------------------------------------------------
     def encode(self, codes: np.ndarray) -> list[np.ndarray]:
         """(N, K) non-negative integer codes -> the reference's ids for each row."""
-        return ragged.split(*self.encode_flat(codes))
+        flat, lengths, _ = self.encode_flat(codes)
+        return ragged.split(flat, lengths)
 
-    def encode_flat(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Like ``encode``, as one flat int32 array plus per-row lengths."""
+    def encode_flat(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like ``encode``, as one flat int32 array, per-row lengths, and per-row completeness.
+
+        A row is incomplete when the vocabulary lacks the byte symbols of one of
+        its values: the reference BPE then drops that value without a word.
+        """
         codes = np.asarray(codes, dtype=np.int64)
         n, k = codes.shape
         if n == 0:
-            return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
         bad = (codes >= SURROGATES[0]) & (codes <= SURROGATES[1]) | (codes > 0x10FFFF)
         if bad.any():
             row = int(np.argwhere(bad)[0, 0])
@@ -224,15 +273,38 @@ class ByteLevelBPE:
         inverse = inverse.reshape(-1)
         if not np.array_equal(keys[first[inverse], 1], keys[:, 1]):  # pragma: no cover - 2**-64 odds
             return self._encode_slow(codes)
-        tok_flat, tok_off, tok_len = self._merge_words(flat, starts[first], ends[first])
+        tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first])
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
-        per_row = np.bincount(starts // k, weights=lens, minlength=n).astype(np.int64)
-        return ids.astype(np.int32), per_row
+        row = starts // k
+        per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
+        complete = np.bincount(row, weights=~word_ok[inverse], minlength=n) == 0
+        return ids.astype(np.int32), per_row, complete
 
     def _encode_slow(self, codes):
-        return ragged.concat([self.tokenizer.encode(_codes_to_str(r)).ids for r in codes])
+        flat, lengths = ragged.concat([self.tokenizer.encode(_codes_to_str(r)).ids for r in codes])
+        back, valid, _ = self.decode(flat, lengths, codes.shape[1])
+        return flat.astype(np.int32), lengths, valid & (back == codes).all(axis=1)
 
     def _merge_words(self, flat, starts, ends):
+        """BPE ids of each word ``flat[s:e]`` (code points), as ragged (flat, offsets, lengths)."""
+        if self._merger is None:
+            return self._merge_words_hf(flat, starts, ends)
+        lengths = ends - starts
+        pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
+        cps = flat[pos]
+        raw = np.frombuffer(_codes_to_str(cps).encode("utf-8"), dtype=np.uint8)
+        width = np.select([cps < 0x80, cps < 0x800, cps < 0x10000], [1, 2, 3], 4)
+        word_bytes = np.add.reduceat(width, np.cumsum(lengths) - lengths) if len(lengths) else width[:0]
+        symbols = self._byte_ids[raw]
+        merged = self._merger.merge(symbols, word_bytes)
+        if merged is None:
+            return self._merge_words_hf(flat, starts, ends)
+        byte_word = np.repeat(np.arange(len(lengths)), word_bytes)
+        word_ok = np.bincount(byte_word, weights=symbols < 0, minlength=len(lengths)) == 0
+        return (*merged, word_ok)
+
+    def _merge_words_hf(self, flat, starts, ends):
+        """The same through HF tokenizers, one word at a time (without the ``speed`` extra)."""
         model = self.tokenizer.model
         lengths = ends - starts
         pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
@@ -243,9 +315,10 @@ class ByteLevelBPE:
             word = text[s:e].encode("utf-8").decode("latin-1").translate(_BYTE_LEVEL)
             pieces.append([t.id for t in model.tokenize(word)])
         tok_len = np.array([len(p) for p in pieces], dtype=np.int64)
-        tok_off = np.cumsum(tok_len) - tok_len
         tok_flat = np.fromiter((i for p in pieces for i in p), dtype=np.int64, count=int(tok_len.sum()))
-        return tok_flat, tok_off, tok_len
+        word_ok = np.array([all(self._byte_ids[b] >= 0 for b in text[s:e].encode("utf-8"))
+                            for s, e in zip(bounds[:-1], bounds[1:])], dtype=bool)
+        return tok_flat, np.cumsum(tok_len) - tok_len, tok_len, word_ok
 
     # -- decoding -------------------------------------------------------------------------
     def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):

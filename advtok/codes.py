@@ -64,11 +64,10 @@ class FastCode:
         if not self.compat:
             return [_tail(ids, self.tail_end) for ids in self.bpe.encode(np.clip(v, 0, self.alphabet_size - 1))]
         v = np.maximum(v, 0)
-        flat, lengths = self.bpe.encode_flat(v)
         # The reference vocabulary may lack the bytes of a value never seen in fitting, and its
-        # BPE then drops that value without a word. Check every row decodes back to its codes.
-        back, valid, _ = self.bpe.decode(flat.astype(np.int64), lengths, v.shape[1])
-        lost = ~valid | (back != v).any(axis=1)
+        # BPE then drops that value without a word; advtok refuses such rows instead.
+        flat, lengths, complete = self.bpe.encode_flat(v)
+        lost = ~complete
         if lost.any():
             i = int(np.flatnonzero(lost)[0])
             raise AdvtokError(

@@ -295,13 +295,23 @@ def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
         ids = [ids]
     if not isinstance(ids, (list, tuple)):
         raise ShapeError(f"ids must be a list of id sequences; got {type(ids).__name__}")
+    if ids and all(type(s) is np.ndarray for s in ids):
+        kinds = {s.dtype.kind for s in ids} | {s.ndim for s in ids}
+        if kinds <= {"i", "u", 1}:  # the common case: what encode returned
+            lengths = np.fromiter((s.size for s in ids), dtype=np.int64, count=len(ids))
+            return np.concatenate(ids).astype(np.int64, copy=False), lengths
     try:
-        flat, lens = ragged.concat(ids)
-    except (TypeError, ValueError, OverflowError) as exc:
+        arrs = [np.asarray(s) for s in ids]
+    except (TypeError, ValueError) as exc:
         raise DecodeError(f"ids must be sequences of integers ({exc})", reason="not integers") from exc
-    if flat.size and not np.issubdtype(flat.dtype, np.integer):
-        raise DecodeError("ids must be integers", reason="not integers")
-    return flat, lens
+    for i, a in enumerate(arrs):
+        if a.ndim > 1 or (a.size and not np.issubdtype(a.dtype, np.integer)):
+            raise DecodeError(f"chunk {i}: ids must be a 1-D sequence of integers; got dtype {a.dtype}, "
+                              f"shape {a.shape}", index=i, reason="not integers")
+    try:
+        return ragged.concat(arrs)
+    except OverflowError as exc:
+        raise DecodeError(f"ids must fit in 64-bit integers ({exc})", reason="not integers") from exc
 
 
 # -- fit ------------------------------------------------------------------------------------

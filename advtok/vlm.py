@@ -261,11 +261,13 @@ class IntegerText:
 
     def decode(self, seqs) -> list["np.ndarray | str"]:
         """VLM ids -> integer arrays, or a reason string where the text is not a strict rendering."""
-        out: list[np.ndarray | str] = []
-        texts = self.vlm.decode_batch(seqs)
-        for text in texts:
-            out.append(self.parse(text))
-        return out
+        vocab = self.vlm.vocab_size
+        seqs = [np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]
+        bad = {i: s[(s < 0) | (s >= vocab)] for i, s in enumerate(seqs)}
+        bad = {i: b for i, b in bad.items() if b.size}
+        texts = self.vlm.decode_batch([np.zeros(0, np.int64) if i in bad else s for i, s in enumerate(seqs)])
+        return [f"id {int(bad[i][0])} is outside the VLM vocabulary 0..{vocab - 1}" if i in bad else self.parse(t)
+                for i, t in enumerate(texts)]
 
     def parse(self, text: str) -> "np.ndarray | str":
         if text == "":

@@ -37,7 +37,8 @@ _register()
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; user errors print one line and return exit code 1."""
     try:
-        app(args=argv, standalone_mode=False)
+        # With standalone_mode=False click returns (not raises) the code of a typer.Exit.
+        rc = app(args=argv, standalone_mode=False)
     except AdvtokError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         return 1
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(exc, click.exceptions.Abort):
             return 1
         raise
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

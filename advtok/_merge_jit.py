@@ -1,0 +1,180 @@
+"""Compiled BPE merging (numba, the ``speed`` extra): HF tokenizers' merge result, all words in one pass.
+
+HF tokenizers merges each word with a priority queue ordered by (merge rank,
+position). A BPE merge table has one property that makes a queue unneeded: a
+pair that contains the token a merge just made always ranks after that merge
+(the token did not exist before it). So every word applies its merges in
+non-decreasing rank order, and all words can be processed together, rank by
+rank, from buckets; inside a bucket positions run left to right, which is the
+queue's tie-break. Should a table break that property, the function says so
+and the caller falls back to HF tokenizers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _lookup(table_keys, table_vals, key):
+    """Open-addressing hash lookup of a pair key; -1 when absent."""
+    mask = table_keys.size - 1
+    h = (key * 0x9E3779B97F4A7C15) >> 20 & mask
+    while True:
+        k = table_keys[h]
+        if k == key:
+            return table_vals[h]
+        if k == -1:
+            return -1
+        h = (h + 1) & mask
+
+
+@njit(cache=True)
+def build_table(keys):
+    """Hash table from pair key to its index in ``keys``."""
+    size = 1
+    while size < 4 * max(keys.size, 1):
+        size <<= 1
+    table_keys = np.full(size, -1, dtype=np.int64)
+    table_vals = np.full(size, -1, dtype=np.int64)
+    mask = size - 1
+    for i in range(keys.size):
+        h = (keys[i] * 0x9E3779B97F4A7C15) >> 20 & mask
+        while table_keys[h] != -1:
+            h = (h + 1) & mask
+        table_keys[h] = keys[i]
+        table_vals[h] = i
+    return table_keys, table_vals
+
+
+BLOCK = 1 << 12  # symbols merged together; small enough to stay in cache
+
+
+@njit(cache=True)
+def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
+    """Ragged initial symbols (-1 = no id, dropped) -> (merged flat ids, lengths, ok)."""
+    n_words = word_len.size
+    n_ranks = 1
+    for r in ranks:
+        if r + 1 > n_ranks:
+            n_ranks = r + 1
+    longest = 0
+    for w in range(n_words):
+        longest = max(longest, word_len[w])
+    size = max(BLOCK, longest) + 1
+    sym = np.empty(size, dtype=np.int64)
+    nxt = np.empty(size, dtype=np.int64)
+    prv = np.empty(size, dtype=np.int64)
+    first = np.empty(size, dtype=np.int64)
+    head = np.full(n_ranks, -1, dtype=np.int64)
+    pool_pos = np.empty(3 * size, dtype=np.int64)
+    pool_next = np.empty(3 * size, dtype=np.int64)
+    buf = np.empty(3 * size, dtype=np.int64)
+    out = np.empty(symbols.size, dtype=np.int64)
+    out_len = np.zeros(n_words, dtype=np.int64)
+    o = 0
+    j = 0
+    w0 = 0
+    while w0 < n_words:
+        # One block: whole words, up to BLOCK symbols (or one longer word).
+        w1 = w0
+        count = 0
+        while w1 < n_words and (w1 == w0 or count + word_len[w1] <= BLOCK):
+            count += word_len[w1]
+            w1 += 1
+        n = 0
+        for w in range(w0, w1):
+            last = -1
+            first[w - w0] = -1
+            for _ in range(word_len[w]):
+                s = symbols[j]
+                j += 1
+                if s < 0:
+                    continue
+                sym[n] = s
+                prv[n] = last
+                nxt[n] = -1
+                if last >= 0:
+                    nxt[last] = n
+                else:
+                    first[w - w0] = n
+                last = n
+                n += 1
+        if not _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news,
+                            n_ids, n_ranks):
+            return out[:0], out_len, False
+        for w in range(w0, w1):
+            i = first[w - w0]
+            while i >= 0:
+                out[o] = sym[i]
+                o += 1
+                out_len[w] += 1
+                i = nxt[i]
+        w0 = w1
+    return out[:o], out_len, True
+
+
+@njit(cache=True)
+def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news, n_ids,
+                 n_ranks):
+    used = 0
+    lo_rank = n_ranks
+    # Initial pairs, pushed right to left so that each bucket lists them left to right.
+    for i in range(n - 1, -1, -1):
+        if nxt[i] >= 0:
+            m = _lookup(table_keys, table_vals, sym[i] * n_ids + sym[nxt[i]])
+            if m >= 0:
+                r = ranks[m]
+                pool_pos[used] = i
+                pool_next[used] = head[r]
+                head[r] = used
+                used += 1
+                lo_rank = min(lo_rank, r)
+    ok = True
+    for r in range(lo_rank, n_ranks):
+        e = head[r]
+        if e < 0:
+            continue
+        count = 0
+        ordered = True
+        while e >= 0:
+            buf[count] = pool_pos[e]
+            if count and buf[count] < buf[count - 1]:
+                ordered = False
+            count += 1
+            e = pool_next[e]
+        head[r] = -1
+        if not ordered:
+            buf[:count].sort()
+        for t in range(count):
+            pos = buf[t]
+            right = nxt[pos]
+            if sym[pos] < 0 or right < 0:
+                continue
+            m = _lookup(table_keys, table_vals, sym[pos] * n_ids + sym[right])
+            if m < 0 or ranks[m] != r:
+                continue
+            sym[pos] = news[m]
+            sym[right] = -1
+            after = nxt[right]
+            nxt[pos] = after
+            if after >= 0:
+                prv[after] = pos
+            for side in range(2):
+                a = prv[pos] if side == 0 else pos
+                b = pos if side == 0 else after
+                if a >= 0 and b >= 0:
+                    m2 = _lookup(table_keys, table_vals, sym[a] * n_ids + sym[b])
+                    if m2 >= 0:
+                        r2 = ranks[m2]
+                        if r2 <= r:
+                            ok = False
+                        pool_pos[used] = a
+                        pool_next[used] = head[r2]
+                        head[r2] = used
+                        used += 1
+        if not ok:
+            head[:] = -1
+            return False
+    return True
