@@ -14,7 +14,9 @@ For M = 16 candidates and H in {5, 16, 32} (D = 7):
    The prompt stands in for a VLA observation: 256 image-token ids plus an
    instruction.
 
-Medians over repeated runs, and ratios against the baseline of the same run.
+Medians over repeated runs; the variants run round-robin and each ratio is the
+median over rounds of baseline time / variant time, so a busy machine skews
+the absolute times more than the ratios.
 Run: python benchmarks/bench_verify.py [--quick]
 """
 
@@ -38,15 +40,26 @@ HORIZONS = (5, 16, 32)
 FRAMING = Framing.openpi()
 
 
-def median_time(fn, reps: int, warmup: int = 2) -> float:
+def interleaved(fns: dict, reps: int, warmup: int = 1) -> tuple[dict, dict]:
+    """Time several functions round-robin, so a change in machine load hits all of them alike.
+
+    Returns the median time of each, and the median over rounds of each one's time divided by
+    the first function's (the baseline) in the same round.
+    """
+    names = list(fns)
     for _ in range(warmup):
-        fn()
-    times = []
+        for f in fns.values():
+            f()
+    times = {n: [] for n in names}
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for n in names:
+            t0 = time.perf_counter()
+            fns[n]()
+            times[n].append(time.perf_counter() - t0)
+    base = times[names[0]]
+    med = {n: statistics.median(t) for n, t in times.items()}
+    ratio = {n: statistics.median(b / t for b, t in zip(base, times[n])) for n in names}
+    return med, ratio
 
 
 def smooth_chunks(rng, n, h):
@@ -105,23 +118,24 @@ def bench_build(rng, quick: bool) -> list[dict]:
         want = ref(prompt, cands)
         assert np.array_equal(got.input_ids, want[0]) and np.array_equal(got.loss_mask, want[2]), h
         reps = 50 if quick else 300
-        t_adv = median_time(lambda: build_batch(tok, prompt, cands, framing=FRAMING), reps)
-        t_own = median_time(lambda: build_batch(own, prompt, cands, framing=FRAMING), reps)
-        t_enc = median_time(lambda: tok.encode(cands), reps)
-        t_ref = median_time(lambda: ref(prompt, cands), reps)
-        out.append(dict(H=h, L=got.input_ids.shape[1], T=float(got.lengths.mean()), adv=t_adv, own=t_own,
-                        encode=t_enc, ref=t_ref))
+        med, ratio = interleaved({
+            "ref": lambda: ref(prompt, cands),
+            "adv": lambda: build_batch(tok, prompt, cands, framing=FRAMING),
+            "own": lambda: build_batch(own, prompt, cands, framing=FRAMING),
+            "encode": lambda: tok.encode(cands),
+        }, reps, warmup=5)
+        out.append(dict(H=h, L=got.input_ids.shape[1], T=float(got.lengths.mean()), speedup=ratio["adv"], **med))
     return out
 
 
-def bench_forward(rng, quick: bool) -> list[dict]:
+def bench_forward(rng, quick: bool, hidden: int = 64, layers: int = 2) -> list[dict]:
     import torch
     import transformers
 
     torch.manual_seed(0)
     vlm = advtok.load_vlm_tokenizer("qwen2.5")
     cfg = transformers.Qwen2Config(
-        vocab_size=vlm.vocab_size, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+        vocab_size=vlm.vocab_size, hidden_size=hidden, intermediate_size=2 * hidden, num_hidden_layers=layers,
         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=2048, tie_word_embeddings=True)
     model = transformers.Qwen2ForCausalLM(cfg).eval()
     image = rng.integers(0, 150000, size=256).tolist()
@@ -149,8 +163,9 @@ def bench_forward(rng, quick: bool) -> list[dict]:
         s_full, s_keep, s_shared = full(), full_keep(), shared()
         assert np.allclose(s_keep, s_full, rtol=1e-4) and np.allclose(s_shared, s_full, rtol=1e-4), h
         reps = 3 if quick else 7
-        out.append(dict(H=h, P=len(prompt), L=b.input_ids.shape[1], full=median_time(full, reps, 1),
-                        keep=median_time(full_keep, reps, 1), shared=median_time(shared, reps, 1)))
+        med, ratio = interleaved({"full": full, "keep": full_keep, "shared": shared}, reps)
+        out.append(dict(H=h, P=len(prompt), L=b.input_ids.shape[1], r_keep=ratio["keep"],
+                        r_shared=ratio["shared"], **med))
     return out
 
 
@@ -158,6 +173,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--skip-model", action="store_true", help="only the batch-building benchmark")
+    parser.add_argument("--hidden", type=int, default=64, help="hidden size of the tiny model (default 64)")
+    parser.add_argument("--layers", type=int, default=2, help="layers of the tiny model (default 2)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", ClipWarning)
     rng = np.random.default_rng(0)
@@ -168,22 +185,24 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for r in bench_build(rng, args.quick):
         print(f"| {r['H']} | {r['L']} | {r['T']:.1f} | {r['ref'] * 1e3:.3f} ms | {r['adv'] * 1e3:.3f} ms "
-              f"| {r['ref'] / r['adv']:.1f}x | {r['encode'] * 1e3:.3f} ms | {r['own'] * 1e3:.3f} ms |")
+              f"| {r['speedup']:.1f}x | {r['encode'] * 1e3:.3f} ms | {r['own'] * 1e3:.3f} ms |")
     if args.skip_model:
         return
     try:
-        import torch  # noqa: F401
+        import torch
         import transformers  # noqa: F401
     except ImportError:
         print("\n(torch/transformers not installed: forward-pass benchmark skipped; see tests/install-heavy.sh)")
         return
-    print(f"\n## Tiny Qwen2 (hidden 64, 2 layers, vocab 151665) forward + scores, M={M}, CPU\n")
+    print(f"\n## Tiny Qwen2 (hidden {args.hidden}, {args.layers} layers, vocab 151665) forward + scores, M={M}, "
+          f"CPU, {torch.get_num_threads()} threads\n")
     print("| H | prompt P | row length L | full batch, all logits | full batch, logits_to_keep | shared prefix "
-          "| shared vs all logits | shared vs logits_to_keep |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in bench_forward(rng, args.quick):
+          "| logits_to_keep vs all logits | shared vs all logits | shared vs logits_to_keep |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in bench_forward(rng, args.quick, args.hidden, args.layers):
         print(f"| {r['H']} | {r['P']} | {r['L']} | {r['full'] * 1e3:.0f} ms | {r['keep'] * 1e3:.0f} ms "
-              f"| {r['shared'] * 1e3:.0f} ms | {r['full'] / r['shared']:.2f}x | {r['keep'] / r['shared']:.2f}x |")
+              f"| {r['shared'] * 1e3:.0f} ms | {r['r_keep']:.2f}x | {r['r_shared']:.2f}x "
+              f"| {r['r_shared'] / r['r_keep']:.2f}x |")
 
 
 if __name__ == "__main__":
