@@ -386,6 +386,8 @@ def build_batch(
             f"candidates must be raw action chunks of shape (M, H, D); got shape {cand.shape}. "
             f"For a single chunk use candidates[None]."
         )
+    if cand.shape[0] == 0:
+        raise ShapeError("candidates holds no chunks (M = 0); pass at least one (M, H, D) candidate.")
     actions = _action_ids(tokenizer, cand, id_map, text)
     return VerifyBatch(**_layout(prompt, prefix, actions, suffix, loss, pad, padding_side))
 

@@ -160,6 +160,8 @@ def test_id_map_places_fast_ids(fast_tok, data):
 def test_input_errors(bins_tok):
     with pytest.raises(ShapeError, match=r"\(M, H, D\)"):
         build_batch(bins_tok, [1], np.zeros((H, D)), pad_id=0)
+    with pytest.raises(ShapeError, match="M = 0"):
+        build_batch(bins_tok, [1], np.zeros((0, H, D)), pad_id=0)
     with pytest.raises(ShapeError, match="1-D"):
         build_batch(bins_tok, [[1, 2]], np.zeros((1, H, D)), pad_id=0)
     with pytest.raises(AdvtokError, match="BOS"):
