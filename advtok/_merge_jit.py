@@ -30,7 +30,7 @@ def _lookup(table_keys, table_vals, key):
         h = (h + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def build_table(keys):
     """Hash table from pair key to its index in ``keys``."""
     size = 1
@@ -51,7 +51,7 @@ def build_table(keys):
 BLOCK = 1 << 12  # symbols merged together; small enough to stay in cache
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
     """Ragged initial symbols (-1 = no id, dropped) -> (merged flat ids, lengths, ok)."""
     n_words = word_len.size
@@ -115,7 +115,7 @@ def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
     return out[:o], out_len, True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news, n_ids,
                  n_ranks):
     used = 0

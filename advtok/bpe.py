@@ -21,6 +21,8 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
 from __future__ import annotations
 
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
@@ -126,6 +128,16 @@ def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
     return start
 
 
+def _utf8_tables(top: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First byte, last byte and byte count of the UTF-8 form of code points 0..top."""
+    cp = np.arange(top + 1, dtype=np.int64)
+    first = np.select([cp < 0x80, cp < 0x800, cp < 0x10000], [cp, 0xC0 | (cp >> 6), 0xE0 | (cp >> 12)],
+                      0xF0 | (cp >> 18)).astype(np.uint8)
+    last = np.where(cp < 0x80, cp, 0x80 | (cp & 0x3F)).astype(np.uint8)
+    width = np.select([cp < 0x80, cp < 0x800, cp < 0x10000], [1, 2, 3], 4).astype(np.int64)
+    return first, last, width
+
+
 def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Two independent 64-bit polynomial hashes of each word ``codes_flat[s:e]``, as (M, 2)."""
     lengths = ends - starts
@@ -138,6 +150,17 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
             h = np.add.reduceat(vals * powers[local], starts)
             out.append(h ^ lengths.astype(np.uint64))
     return np.stack(out, axis=1)
+
+
+PARALLEL_SYMBOLS = 1 << 20  # below this, one thread is quicker than starting more
+
+
+def _split_work(word_len: np.ndarray, parts: int) -> list[tuple[int, int]]:
+    """Cut words into ``parts`` contiguous ranges of about equal symbol count."""
+    cum = np.cumsum(word_len)
+    cuts = np.searchsorted(cum, cum[-1] * np.arange(1, parts) / parts)
+    edges = [0, *sorted(set(int(c) for c in cuts if 0 < c < len(word_len))), len(word_len)]
+    return list(zip(edges[:-1], edges[1:]))
 
 
 class Merger:
@@ -169,9 +192,25 @@ class Merger:
 
         Returns None when the merge table is not rank-monotone (see ``advtok._merge_jit``).
         """
-        flat, lengths, ok = _merge_words(symbols.astype(np.int64), word_len.astype(np.int64), *self.table, self.rank,
-                                         self.new, self.n)
-        return (flat, np.cumsum(lengths) - lengths, lengths) if ok else None
+        symbols = symbols.astype(np.int64)
+        word_len = word_len.astype(np.int64)
+        parts = _split_work(word_len, min(os.cpu_count() or 1, 4)) if symbols.size > PARALLEL_SYMBOLS else [(0, len(word_len))]
+        bounds = np.concatenate([[0], np.cumsum(word_len)])
+
+        def run(part):
+            a, b = part
+            return _merge_words(symbols[bounds[a]:bounds[b]], word_len[a:b], *self.table, self.rank, self.new, self.n)
+
+        if len(parts) == 1:
+            results = [run(parts[0])]
+        else:  # the compiled loop releases the GIL, so threads use every core
+            with ThreadPoolExecutor(len(parts)) as pool:
+                results = list(pool.map(run, parts))
+        if not all(ok for _, _, ok in results):
+            return None
+        flat = np.concatenate([r[0] for r in results])
+        lengths = np.concatenate([r[1] for r in results])
+        return flat, np.cumsum(lengths) - lengths, lengths
 
 
 class ByteLevelBPE:
@@ -197,6 +236,11 @@ class ByteLevelBPE:
             self._merger = Merger.from_tokenizer(cfg["model"])
         self._token_bytes = self._decode_table(tokenizer)
         self.vocab_size = len(self._token_bytes)
+        self._inner = np.zeros((256, 256), dtype=bool)  # byte pairs that occur inside some token
+        for tok in self._token_bytes:
+            if len(tok) > 1:
+                b = np.frombuffer(tok, dtype=np.uint8)
+                self._inner[b[:-1], b[1:]] = True
         self._bytes_len = np.array([len(b) for b in self._token_bytes], dtype=np.int64)
         self._bytes_off = np.cumsum(self._bytes_len) - self._bytes_len
         self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
@@ -265,6 +309,10 @@ class ByteLevelBPE:
         if not self._fast:
             return self._encode_slow(codes)
         starts2d = gpt2_word_starts(codes)
+        first_b, last_b, width = _utf8_tables(int(codes.max()))
+        # No token holds the byte pair across a "safe" boundary, so no merge can cross it and the
+        # pieces on both sides merge independently: shorter pieces, which repeat more often.
+        starts2d[:, 1:] |= ~self._inner[last_b[codes[:, :-1]], first_b[codes[:, 1:]]]
         flat = codes.reshape(-1)
         starts = np.flatnonzero(starts2d.reshape(-1))
         ends = np.append(starts[1:], flat.size)
@@ -273,7 +321,7 @@ class ByteLevelBPE:
         inverse = inverse.reshape(-1)
         if not np.array_equal(keys[first[inverse], 1], keys[:, 1]):  # pragma: no cover - 2**-64 odds
             return self._encode_slow(codes)
-        tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first])
+        tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first], width)
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
         row = starts // k
         per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
@@ -285,25 +333,31 @@ class ByteLevelBPE:
         back, valid, _ = self.decode(flat, lengths, codes.shape[1])
         return flat.astype(np.int32), lengths, valid & (back == codes).all(axis=1)
 
-    def _merge_words(self, flat, starts, ends):
-        """BPE ids of each word ``flat[s:e]`` (code points), as ragged (flat, offsets, lengths)."""
+    def _merge_words(self, flat, starts, ends, width):
+        """BPE ids of each word ``flat[s:e]`` (code points), as ragged (flat, offsets, lengths, ok).
+
+        ``width`` is the UTF-8 byte count per code point; ``ok`` is False for words
+        holding a byte the vocabulary has no symbol for.
+        """
         if self._merger is None:
             return self._merge_words_hf(flat, starts, ends)
         lengths = ends - starts
         pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
         cps = flat[pos]
         raw = np.frombuffer(_codes_to_str(cps).encode("utf-8"), dtype=np.uint8)
-        width = np.select([cps < 0x80, cps < 0x800, cps < 0x10000], [1, 2, 3], 4)
-        word_bytes = np.add.reduceat(width, np.cumsum(lengths) - lengths) if len(lengths) else width[:0]
+        w = width[cps]
+        word_bytes = np.add.reduceat(w, np.cumsum(lengths) - lengths) if len(lengths) else w[:0]
         symbols = self._byte_ids[raw]
         merged = self._merger.merge(symbols, word_bytes)
         if merged is None:
             return self._merge_words_hf(flat, starts, ends)
-        byte_word = np.repeat(np.arange(len(lengths)), word_bytes)
-        word_ok = np.bincount(byte_word, weights=symbols < 0, minlength=len(lengths)) == 0
+        missing = np.flatnonzero(symbols < 0)
+        word_ok = np.ones(len(lengths), dtype=bool)
+        if missing.size:
+            word_ok[np.searchsorted(np.cumsum(word_bytes), missing, side="right")] = False
         return (*merged, word_ok)
 
-    def _merge_words_hf(self, flat, starts, ends):
+    def _merge_words_hf(self, flat, starts, ends, width=None):
         """The same through HF tokenizers, one word at a time (without the ``speed`` extra)."""
         model = self.tokenizer.model
         lengths = ends - starts
@@ -433,6 +487,10 @@ class SymbolBPE:
         self._len = np.array([len(p) for p in pieces], dtype=np.int64)
         self._off = np.cumsum(self._len) - self._len
         self._flat = np.fromiter((v for p in pieces for v in p), dtype=np.int64, count=int(self._len.sum()))
+        self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
+                                    dtype=np.int64)
+        model = json.loads(tokenizer.to_str())["model"]
+        self._merger = Merger.from_tokenizer(model) if _merge_words is not None else None
 
     @classmethod
     def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
@@ -469,6 +527,10 @@ class SymbolBPE:
         codes = np.asarray(codes, dtype=np.int64)
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
+        if self._merger is not None:
+            merged = self._merger.merge(self._symbol_ids[codes.reshape(-1)], np.full(len(codes), codes.shape[1]))
+            if merged is not None:
+                return ragged.split(merged[0].astype(np.int32), merged[2])
         strs = [self._row_str(r) for r in codes]
         return [np.asarray(e.ids, dtype=np.int32) for e in self.tokenizer.encode_batch(strs)]
 
