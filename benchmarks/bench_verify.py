@@ -173,9 +173,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--skip-model", action="store_true", help="only the batch-building benchmark")
+    parser.add_argument("--horizons", default="5,16,32", help="comma list of H (default 5,16,32)")
     parser.add_argument("--hidden", type=int, default=64, help="hidden size of the tiny model (default 64)")
     parser.add_argument("--layers", type=int, default=2, help="layers of the tiny model (default 2)")
     args = parser.parse_args()
+    global HORIZONS
+    HORIZONS = tuple(int(h) for h in args.horizons.split(","))
     warnings.simplefilter("ignore", ClipWarning)
     rng = np.random.default_rng(0)
 
