@@ -6,7 +6,9 @@ here): ``bash tests/install-heavy.sh`` installs it. Without it they skip.
 The shared datasets were copied without their videos (PROVENANCE.json:
 "no videos/images"), and lerobot would try to download missing videos, so each
 test loads a copy of the encoded output whose meta/info.json lists no video
-features. Nothing else is changed.
+features. Nothing else is changed. v2.x outputs go through lerobot's own
+v2.1 -> v3.0 converter first (a v2.0 output through lerobot's per-episode stats
+step before that, which lerobot 0.4.4 no longer ships as a script).
 """
 
 from __future__ import annotations
@@ -107,9 +109,33 @@ def test_v30_output_loads_in_lerobot(name):
     assert len(ds) == json.loads((dst / "meta" / "advtok.json").read_text())["source"]["total_frames"]
 
 
+def _v20_to_v21(dst):
+    """lerobot 0.4.4 no longer ships its v2.0 -> v2.1 step, which wrote meta/episodes_stats.jsonl (per-episode
+    stats) and bumped the version; redo that step with lerobot's own compute_episode_stats."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import compute_episode_stats
+    from lerobot.datasets.utils import serialize_dict
+
+    info = json.loads((dst / "meta" / "info.json").read_text())
+    numeric = {k: v for k, v in info["features"].items() if v["dtype"] not in ("video", "image", "string")}
+    lines = []
+    for path in sorted((dst / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        data = {}
+        for k, ft in numeric.items():
+            if k in table.column_names:
+                col = np.asarray(table.column(k).to_pylist())
+                data[k] = col.reshape(len(col), *ft["shape"]) if list(ft["shape"]) != [1] else col
+        stats = compute_episode_stats(data, {k: numeric[k] for k in data})
+        lines.append(json.dumps({"episode_index": int(table.column("episode_index")[0].as_py()), "stats": serialize_dict(stats)}))
+    (dst / "meta" / "episodes_stats.jsonl").write_text("\n".join(lines) + "\n")
+    info["codebase_version"] = "v2.1"
+    (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+
+
 V2X = {
     "dobot-cr5-81": None,
-    "gr1-sim-picknplace": "v2.0: lerobot 0.4.4 only converts v2.1 (its converter refuses other versions)",
+    "gr1-sim-picknplace": None,  # v2.0: first lerobot's own v2.0 -> v2.1 stats step, see _v20_to_v21
     "so101-bimanual-cloth": "hand-made v2.1 without meta/episodes_stats.jsonl, index or task_index, "
                             "which lerobot's v2.1 -> v3.0 converter requires",
 }
@@ -125,7 +151,10 @@ def test_v2x_output_converts_with_lerobot_and_loads(name):
     src = DATA / name
     out = encoded(src, "fast")
     root, repo_id, dst = _loadable_copy(out, name)
-    assert json.loads((dst / "meta" / "info.json").read_text())["codebase_version"] == "v2.1"
+    version = json.loads((dst / "meta" / "info.json").read_text())["codebase_version"]
+    assert version == json.loads((src / "meta" / "info.json").read_text())["codebase_version"]
+    if version == "v2.0":
+        _v20_to_v21(dst)
     convert_dataset(repo_id, root=root, push_to_hub=False)
     info = json.loads((dst / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and TOKENS_COLUMN in info["features"]

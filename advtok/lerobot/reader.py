@@ -79,6 +79,7 @@ class LeRobotSource:
     action_arrow_type: str
     files: list[DataFile]
     warnings: list[str] = field(default_factory=list)
+    columns: tuple[str, ...] = ()  # the first data file's columns
 
     @property
     def total_frames(self) -> int:
@@ -140,6 +141,23 @@ def _is_float_list(arrow_type) -> bool:
     if not (t.is_fixed_size_list(arrow_type) or t.is_list(arrow_type) or t.is_large_list(arrow_type)):
         return False
     return t.is_floating(arrow_type.value_type)
+
+
+def to_numpy(arr) -> np.ndarray:
+    """A primitive arrow array as numpy, read from its buffer.
+
+    pyarrow's own ``to_numpy`` imports pandas when it is installed (0.8 s per
+    process, and every worker is a process); the buffer view does not.
+    """
+    pa = _pa()
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    if arr.null_count or not (pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type)):
+        return np.asarray(arr.to_numpy(zero_copy_only=False))
+    t = arr.type
+    kind = "f" if pa.types.is_floating(t) else ("i" if pa.types.is_signed_integer(t) else "u")
+    dtype = np.dtype(f"{kind}{t.bit_width // 8}")
+    return np.frombuffer(arr.buffers()[1], dtype=dtype)[arr.offset : arr.offset + len(arr)]
 
 
 def _episode_runs(ids: np.ndarray, path: Path) -> list[tuple[int, int, int]]:
@@ -217,12 +235,13 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
             )
         if arrow_type is None:
             arrow_type = ftype
+            src.columns = tuple(schema.names)
         elif not ftype.equals(arrow_type):
             src.warn(f"{path}: column {action_key!r} is {ftype} here but {arrow_type} in the first file; reading both.")
         rows = pf.metadata.num_rows
         if "episode_index" in schema.names:
             try:
-                ids = pf.read(columns=["episode_index"]).column(0).to_numpy()
+                ids = to_numpy(pf.read(columns=["episode_index"]).column(0))
             except Exception as exc:
                 raise DatasetError(f"{path}: episode_index could not be read ({_short(exc)}); restore this file.") from None
             runs = _episode_runs(np.asarray(ids), path)
@@ -274,7 +293,15 @@ def _compare_with_info(src: LeRobotSource) -> None:
         declared = info.get(key)
         if declared is not None and declared != actual:
             src.warn(f"{where}: {key} is {declared} but the data has {actual}; using the data.")
-    feature = (info.get("features") or {}).get(src.action_key)
+    declared = info.get("features") or {}
+    stored = [k for k, v in declared.items() if isinstance(v, dict) and v.get("dtype") not in ("video", "image")]
+    undeclared = [c for c in src.columns if c not in declared and not c.startswith("__index_level")]
+    missing = [c for c in stored if c not in src.columns]
+    if undeclared:
+        src.warn(f"{where}: data columns {undeclared} are not declared in features; lerobot's loader will refuse them.")
+    if missing:
+        src.warn(f"{where}: features {missing} are declared but not in the data files; using the data's columns.")
+    feature = declared.get(src.action_key)
     if feature is None:
         src.warn(f"{where}: features has no entry {src.action_key!r}; using the data's column.")
         return
@@ -319,7 +346,7 @@ def actions_from_column(column, action_dim: int, path: Path | str, key: str = "a
                 "expected one action size for the whole dataset."
             )
     else:
-        lengths = np.asarray(pc.list_value_length(arr))
+        lengths = to_numpy(pc.list_value_length(arr))
         bad = np.flatnonzero(lengths != action_dim)
         if len(bad):
             raise DatasetError(
@@ -329,7 +356,7 @@ def actions_from_column(column, action_dim: int, path: Path | str, key: str = "a
         values = pc.list_flatten(arr)
     if values.null_count:
         raise DatasetError(f"{path}: {key!r} holds {values.null_count} null values; drop or repair those frames.")
-    out = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64).reshape(n, action_dim)
+    out = np.asarray(to_numpy(values), dtype=np.float64).reshape(n, action_dim)
     finite = np.isfinite(out)
     if not finite.all():
         bad_rows = np.flatnonzero(~finite.all(axis=1))

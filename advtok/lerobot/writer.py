@@ -29,6 +29,7 @@ import shutil
 import time
 import warnings
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,7 +50,7 @@ from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, op
 
 Progress = Callable[[str, int, int], None]
 PARTIAL_MARK = ".advtok-partial-"
-FLOATS_PER_BATCH = 1 << 22  # about 32 MB of float64 chunk values per encode batch
+FLOATS_PER_BATCH = 1 << 19  # 4 MB of float64 chunk values per encode batch: the BPE stage needs ~50x that
 
 
 @dataclass(frozen=True)
@@ -369,10 +370,11 @@ def encode_dataset(
             for n, f in enumerate(src.files)
         ]
         _TOKENIZERS[str(tok_copy)] = tok  # this process has it loaded already
-        summaries = _run(tokenize_file, jobs, workers, "tokenize", progress)
-        L = max(1, max((s.max_len for s in summaries), default=1))
-        writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-        _run(_write_job, writes, workers, "write", progress)
+        with _pool(workers, len(jobs), str(tok_copy)) as pool:
+            summaries = _run(tokenize_file, jobs, pool, "tokenize", progress)
+            L = max(1, max((s.max_len for s in summaries), default=1))
+            writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
+            _run(_write_job, writes, pool, "write", progress)
         shutil.rmtree(scratch)
         _copy_other_files(src, tmp, progress)
         frames = src.total_frames
@@ -447,26 +449,45 @@ def _version() -> str:
         return getattr(advtok, "__version__", "unknown")
 
 
-def _run(fn, items: list, workers: int, stage: str, progress: Progress) -> list:
-    """Map ``fn`` over ``items`` in order, in ``workers`` processes (1 = this process)."""
+def _init_worker(tokenizer_dir: str) -> None:
+    warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
+    _tokenizer(tokenizer_dir)
+
+
+@contextmanager
+def _pool(workers: int, jobs: int, tokenizer_dir: str):
+    """One process pool for both stages (spawn, not fork: the tokenizers library's threads do not survive a fork)."""
+    if workers <= 1 or jobs <= 1:
+        yield None
+        return
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context("spawn"),
+                                initializer=_init_worker, initargs=(tokenizer_dir,)) as pool:
+        yield pool
+
+
+def _run(fn, items: list, pool, stage: str, progress: Progress) -> list:
+    """Map ``fn`` over ``items`` in order, in ``pool`` (None = this process)."""
     results: list = [None] * len(items)
     progress(stage, 0, len(items))
-    if workers <= 1 or len(items) <= 1:
+    if pool is None:
         for i, item in enumerate(items):
             results[i] = fn(item)
             progress(stage, i + 1, len(items))
         return results
     import concurrent.futures as cf
-    import multiprocessing as mp
 
-    # spawn, not fork: the tokenizers library's thread pool does not survive a fork.
-    with cf.ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
-        done = 0
-        for fut in cf.as_completed(futures):
+    futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+    try:
+        for done, fut in enumerate(cf.as_completed(futures), 1):
             results[futures[fut]] = fut.result()
-            done += 1
             progress(stage, done, len(items))
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        raise
     return results
 
 
