@@ -124,6 +124,7 @@ def encode(
     scheme: Optional[Scheme] = typer.Option(None, "--scheme", help="Render the artifact's code as another scheme where it allows that (fast <-> textual-fast)."),
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes."),
     action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column [default: the one the tokenizer was fitted on]."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length, only for tokenizer folders that record none (pi-FAST reference folders)."),
     workers: int = typer.Option(1, "--workers", "-w", help="Processes over data files."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out dataset."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
@@ -134,7 +135,7 @@ def encode(
     with _dataset_warnings(not as_json), _progress(not as_json) as progress:
         result = encode_dataset(
             dataset, tokenizer, out, scheme=scheme.value if scheme else None, vlm_tokenizer=vlm_tokenizer,
-            action_key=action_key, workers=workers, overwrite=overwrite, progress=progress,
+            action_key=action_key, horizon=horizon, workers=workers, overwrite=overwrite, progress=progress,
         )
     if as_json:
         out_console.print_json(json.dumps(result.to_json()))

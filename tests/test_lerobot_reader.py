@@ -73,11 +73,18 @@ def test_fixture_is_what_the_script_generates(tmp_path):
     import subprocess
     import sys
 
-    from _lerobot_common import REPO, tree_hash
+    from _lerobot_common import REPO
 
     subprocess.run([sys.executable, str(REPO / "fixtures" / "make_fixture.py"), "--out", str(tmp_path / "t")], check=True,
                    capture_output=True)
-    assert tree_hash(tmp_path / "t") == tree_hash(FIXTURE)
+    made = sorted(p.relative_to(tmp_path / "t") for p in (tmp_path / "t").rglob("*") if p.is_file())
+    assert made == sorted(p.relative_to(FIXTURE) for p in FIXTURE.rglob("*") if p.is_file())
+    for rel in made:  # parquet bytes carry the writer's version, so compare content
+        a, b = tmp_path / "t" / rel, FIXTURE / rel
+        if rel.suffix == ".parquet":
+            assert pq.read_table(a).equals(pq.read_table(b)), rel
+        else:
+            assert a.read_text() == b.read_text(), rel
 
 
 # --- bad input: one DatasetError naming the file and what to do -------------------------------

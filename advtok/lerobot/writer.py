@@ -343,6 +343,11 @@ def encode_dataset(
             f"{tok_dir}: the tokenizer encodes {tok.action_dim}-dim actions but {src.root} has "
             f"{src.action_dim}-dim {action_key!r}; fit a tokenizer on this dataset with advtok fit-bpe."
         )
+    if horizon and tok.horizon and int(horizon) != int(tok.horizon):
+        raise DatasetError(
+            f"{tok_dir}: the tokenizer was fitted on H={tok.horizon} but --horizon {horizon} was given; "
+            "drop --horizon, or fit a tokenizer for that horizon."
+        )
     H = int(horizon or tok.horizon or 0)
     if H < 1:
         raise DatasetError(f"{tok_dir}: the tokenizer records no horizon; pass --horizon.")
