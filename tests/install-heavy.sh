@@ -45,6 +45,12 @@ import numpy
 assert tuple(int(p) for p in numpy.__version__.split(".")[:2]) < (2, 4)
 for mod in ("datasets", "accelerate", "av", "jsonlines"):
     __import__(mod)
+try:  # datasets 4 needs huggingface-hub < 2; transformers >= 5.19 needs >= 2 (see below)
+    tf = version("transformers")
+except Exception:
+    tf = None
+if tf is not None:
+    assert tuple(int(p) for p in tf.split(".")[:2]) < (5, 19), tf
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # the import the tests need
 PYCHECK
   echo "install-heavy: torch $TORCH, torchvision $TORCHVISION, lerobot $LEROBOT already installed"
@@ -63,7 +69,11 @@ pip_install "torch==$TORCH" "torchvision==$TORCHVISION"
 # The torch pins keep pip from swapping torch while resolving the others. datasets 4 caps
 # huggingface-hub below 2.0, so a transformers in this env must be one that accepts hub 1.x
 # (transformers 5.18.0 does, and lies on this disk; 5.19+ need hub >= 2).
+extra=()
+if "$PY" -c "import importlib.metadata as m; m.version('transformers')" >/dev/null 2>&1; then
+  extra=("transformers>=4.57,<5.19")  # keep a transformers that shares huggingface-hub 1.x with datasets 4
+fi
 pip_install "torch==$TORCH" "torchvision==$TORCHVISION" \
-  "datasets>=4,<5" accelerate "av>=15,<16" "numpy<2.4" jsonlines "pyarrow>=14"
+  "datasets>=4,<5" accelerate "av>=15,<16" "numpy<2.4" jsonlines "pyarrow>=14" "${extra[@]}"
 pip_install --no-deps "lerobot==$LEROBOT"
 "$PY" -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset; import torch, torchvision; print('install-heavy: ok, torch', torch.__version__, 'torchvision', torchvision.__version__)"
