@@ -96,3 +96,18 @@ def test_info_counts_that_disagreed_are_corrected_in_the_copy():
     meta = json.loads((out / "meta" / "advtok.json").read_text())
     assert info["total_frames"] == 899
     assert any("total_frames is 14983" in w for w in meta["warnings"])
+
+
+@needs_shared()
+def test_quantiles_come_from_the_frames_not_lerobots_averaged_stats():
+    # so101-record-test's meta/stats.json holds lerobot's q01/q99: averages of per-episode quantiles,
+    # 12.9 (q01) and 3.9 (q99) units away from the data's own quantiles on the worst dim.
+    root = DATA / "so101-record-test"
+    tok = advtok.load(fitted(root, "fast"))
+    src = open_dataset(root)
+    frames = np.concatenate([read_actions(src, f) for f in src.files])
+    q01, q99 = np.quantile(frames, [0.01, 0.99], axis=0)
+    np.testing.assert_allclose(tok.normalizer.low, q01)
+    np.testing.assert_allclose(tok.normalizer.high, q99)
+    lerobot_q01 = np.array(json.loads((root / "meta" / "stats.json").read_text())["action"]["q01"])
+    assert np.abs(lerobot_q01 - q01).max() > 1.0
