@@ -233,6 +233,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="one repeat, 0.1M and 1M generated frames")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--gen-workers", type=int, default=1,
+                        help="workers for the generated datasets (the BPE stage already uses both cores)")
     parser.add_argument("--schemes", nargs="+", default=["fast", "bins"])
     parser.add_argument("--baseline-repeats", type=int, default=1, help="lerobot's path is slow: 1 run by default")
     parser.add_argument("--scratch", type=Path, default=None, help="working folder (default: a temp folder)")
@@ -299,10 +301,10 @@ def main() -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 fit_dataset(ds, gen_tok, horizon=HORIZON, max_chunks=50_000)
-        runs = [run_encode_cli(ds, gen_tok, work / f"enc-gen-{n}", args.workers) for _ in range(repeats if n < 2e6 else max(1, repeats - 1))]
+        runs = [run_encode_cli(ds, gen_tok, work / f"enc-gen-{n}", args.gen_workers) for _ in range(repeats)]
         shutil.rmtree(work / f"enc-gen-{n}", ignore_errors=True)
         sec = statistics.median(r[0] for r in runs)
-        rows.append([f"advtok encode fast, generated, workers={args.workers}", n, sec, n / sec, max(r[1] for r in runs),
+        rows.append([f"advtok encode fast, generated, workers={args.gen_workers}", n, sec, n / sec, max(r[1] for r in runs),
                      f"{len(runs)} runs", None])
 
     # table

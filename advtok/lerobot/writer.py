@@ -456,6 +456,8 @@ def _version() -> str:
 
 def _init_worker(tokenizer_dir: str) -> None:
     warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
+    # One thread per worker: the processes already use every core, and oversubscribing them costs time.
+    os.environ["TOKENIZERS_PARALLELISM"] = "false"
     _tokenizer(tokenizer_dir)
 
 
