@@ -163,3 +163,27 @@ def test_training_loss_is_log_of_the_score(tok, model, prompt, drafts, right):
                 labels=torch.as_tensor(ex["labels"])[None],
             )
         assert out.loss.item() == pytest.approx(np.log(s[m]), abs=1e-5)
+
+
+@pytest.mark.parametrize("scheme", ["fast", "bins", "vla0"])
+def test_every_scheme_scores_exactly(scheme, tok, qwen, model, prompt, drafts):
+    """fast and bins ids are placed at the tail of the VLM vocabulary, the way openpi places FAST
+    ids in PaliGemma's; vla0 is text like textual-fast. Framing is given as ids for all three."""
+    data = _smooth_chunks(np.random.default_rng(0), 300)
+    kw = {"vlm_tokenizer": qwen} if scheme == "vla0" else {"vocab_size": 256} if scheme == "fast" else {}
+    other = advtok.fit(data, scheme=scheme, **kw)
+    V = qwen.vocab_size
+    id_map = None if scheme == "vla0" else (lambda i: V - 1 - i)
+    pre, suf = qwen.encode("Action: "), qwen.encode("|") + [qwen.eos_id]
+    cands = drafts[:6]
+    b = build_batch(other, prompt, cands, pad_id=qwen.eos_id, framing=(pre, suf), id_map=id_map)
+    s = scores(_forward(model, b), b)
+    for m, ids in enumerate(other.encode(cands)):
+        actions = (ids if id_map is None else V - 1 - ids).tolist()
+        row = list(prompt) + pre + actions + suf
+        with torch.no_grad():
+            logp = torch.log_softmax(model(input_ids=torch.tensor([row])).logits[0].double(), dim=-1)
+        pos = np.arange(len(prompt) + len(pre), len(prompt) + len(pre) + len(actions))
+        direct = np.exp(-logp[pos - 1, torch.tensor(actions)].mean().item())
+        assert s[m] == pytest.approx(direct, rel=1e-5)
+    np.testing.assert_allclose(shared_prefix_scores(model, b), s, rtol=1e-4)
