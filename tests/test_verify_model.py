@@ -166,7 +166,7 @@ def test_training_loss_is_log_of_the_score(tok, model, prompt, drafts, right):
 
 
 @pytest.mark.parametrize("scheme", ["fast", "bins", "vla0"])
-def test_every_scheme_scores_exactly(scheme, tok, qwen, model, prompt, drafts):
+def test_every_scheme_scores_exactly(scheme, qwen, model, prompt, drafts):
     """fast and bins ids are placed at the tail of the VLM vocabulary, the way openpi places FAST
     ids in PaliGemma's; vla0 is text like textual-fast. Framing is given as ids for all three."""
     data = _smooth_chunks(np.random.default_rng(0), 300)
