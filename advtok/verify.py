@@ -403,7 +403,8 @@ def training_example(
     pad_id: int | None = None,
     padding_side: str = "right",
 ) -> dict:
-    """``input_ids``, ``attention_mask`` and ``labels`` for one co-training example.
+    """``input_ids``, ``attention_mask``, ``position_ids`` and ``labels`` (1-D int64
+    arrays) for one co-training example.
 
     The row is laid out exactly as ``build_batch`` lays out a candidate (same
     code). ``labels`` equal ``input_ids`` on the scored positions and are -100 on
