@@ -67,8 +67,12 @@ def _rss_tree(pid: int) -> int:
     return total
 
 
-def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[float, int]:
-    """Wall seconds and peak RSS of one ``advtok encode`` process tree."""
+def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[float, int, float]:
+    """Encode seconds (as the command reports them), peak RSS and wall seconds of one ``advtok encode``.
+
+    The encode seconds leave out the interpreter start and imports (about 2 s), as the
+    lerobot baseline's timer does; the wall seconds include them.
+    """
     if out.exists():
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "advtok.cli.app", "encode", str(dataset), "--tokenizer", str(tok), "--out", str(out),
@@ -83,7 +87,7 @@ def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[f
     stdout, stderr = proc.communicate()
     if proc.returncode:
         raise SystemExit(f"advtok encode failed ({proc.returncode}): {stderr.decode()[-2000:]}")
-    return seconds, peak
+    return json.loads(stdout)["seconds"], peak, seconds
 
 
 # --------------------------------------------------------------------------- generated datasets
@@ -228,6 +232,24 @@ def same_columns(a: Path, b: Path) -> bool:
 # --------------------------------------------------------------------------- main
 
 
+def _row(what, frames, runs, note=""):
+    sec = statistics.median(r[0] for r in runs)
+    wall = statistics.median(r[2] for r in runs)
+    return {"what": what, "frames": frames, "sec": sec, "wall": wall, "fps": frames / sec,
+            "rss": max(r[1] for r in runs), "note": f"{len(runs)} runs{note}", "ratio": None}
+
+
+def _baseline(stripped, repo_id, tok, key, enc, out, repeats, frames, what):
+    runs = []
+    for _ in range(repeats):
+        runs.append(lerobot_add_features(stripped, repo_id, tok, key, json.loads((enc / "meta/advtok.json").read_text())["token_length"], out))
+    same = same_columns(enc, out)
+    shutil.rmtree(out, ignore_errors=True)
+    sec = statistics.median(runs)
+    return {"what": what, "frames": frames, "sec": sec, "wall": float("nan"), "fps": frames / sec, "rss": 0,
+            "note": f"{len(runs)} runs; " + ("same token columns" if same else "COLUMNS DIFFER"), "ratio": None}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repeat, 0.1M and 1M generated frames")
@@ -246,79 +268,80 @@ def main() -> None:
     sys.path.insert(0, str(REPO))
     from advtok.lerobot import fit_dataset
 
-    rows = []  # [what, frames, median seconds, frames/s, peak RSS, note, ratio to lerobot]
-
-    # 1. the largest shared dataset, both paths, for FAST (BPE-bound) and bins (no BPE)
-    src = SHARED / LARGEST
     try:
         import lerobot  # noqa: F401
         lerobot_error = None
     except Exception as exc:
-        lerobot_error = f"skipped: lerobot not importable ({type(exc).__name__})"
-    if src.is_dir():
-        key = "actions"
-        stripped = strip_videos(src, work / "lerobot-root", f"advtok/{LARGEST}")
-        frames = json.loads((src / "meta/info.json").read_text())["total_frames"]
-        for scheme in args.schemes:
-            tok = work / f"tok-lingzu-{scheme}"
-            if not tok.exists():
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    fit_dataset(src, tok, scheme=scheme, horizon=HORIZON, action_key=key)
-            enc = work / f"enc-lingzu-{scheme}"
-            group = []
-            for w in sorted({1, args.workers}):
-                runs = [run_encode_cli(stripped, tok, enc, w) for _ in range(repeats)]
-                sec = statistics.median(r[0] for r in runs)
-                group.append([f"advtok encode {scheme}, {LARGEST}, workers={w}", frames, sec, frames / sec,
-                              max(r[1] for r in runs), f"{len(runs)} runs", None])
-            length = json.loads((enc / "meta/advtok.json").read_text())["token_length"]
-            if lerobot_error:
-                rows.extend(group)
-                rows.append([f"lerobot add_features {scheme}, {LARGEST}", frames, float("nan"), float("nan"), 0,
-                             lerobot_error, None])
-                continue
-            out = work / f"lerobot-out-{scheme}"
-            lr_runs = [lerobot_add_features(stripped, f"advtok/{LARGEST}", tok, key, length, out)
-                       for _ in range(args.baseline_repeats)]
-            sec = statistics.median(lr_runs)
-            same = same_columns(enc, out)
-            shutil.rmtree(out, ignore_errors=True)
-            base_fps = frames / sec
-            for g in group:
-                g[6] = g[3] / base_fps
-            rows.extend(group)
-            rows.append([f"lerobot add_features {scheme} (per-frame callable), {LARGEST}", frames, sec, base_fps, 0,
-                         f"{len(lr_runs)} runs; " + ("same token columns" if same else "COLUMNS DIFFER"), None])
-    else:
-        print(f"{src} is absent: skipping the shared-dataset rows", file=sys.stderr)
+        lerobot_error = f"lerobot not importable ({type(exc).__name__}): baseline skipped"
+    rows = []
 
-    # 2. generated datasets
-    gen_tok = work / "tok-generated"
-    for n in sizes:
-        ds = generate(work / f"gen-{n}", n)
-        if not gen_tok.exists():
+    def fit(ds, tok, **kw):
+        if not tok.exists():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                fit_dataset(ds, gen_tok, horizon=HORIZON, max_chunks=50_000)
-        runs = [run_encode_cli(ds, gen_tok, work / f"enc-gen-{n}", args.gen_workers) for _ in range(repeats)]
-        shutil.rmtree(work / f"enc-gen-{n}", ignore_errors=True)
-        sec = statistics.median(r[0] for r in runs)
-        rows.append([f"advtok encode fast, generated, workers={args.gen_workers}", n, sec, n / sec, max(r[1] for r in runs),
-                     f"{len(runs)} runs", None])
+                fit_dataset(ds, tok, horizon=HORIZON, **kw)
 
-    # table
+    # 1. the largest shared dataset and a 6-dim 50k-frame dataset: advtok encode vs lerobot add_features
+    cases = []
+    src = SHARED / LARGEST
+    if src.is_dir():
+        cases.append((LARGEST, strip_videos(src, work / "lerobot-root", f"advtok/{LARGEST}"), "actions"))
+    else:
+        print(f"{src} is absent: skipping the shared-dataset rows", file=sys.stderr)
+    sys.path.insert(0, str(REPO / "fixtures"))
+    import make_fixture
+
+    six = work / "lerobot-root" / "advtok" / "six-dim-50k"
+    if not six.exists():
+        make_fixture.make(six, episodes=125, frames=400)
+    cases.append(("six-dim-50k", six, "action"))
+    for name, ds, key in cases:
+        frames = json.loads((ds / "meta/info.json").read_text())["total_frames"]
+        for scheme in args.schemes:
+            tok = work / f"tok-{name}-{scheme}"
+            fit(ds, tok, scheme=scheme, action_key=key)
+            enc = work / f"enc-{name}-{scheme}"
+            group = {w: [] for w in sorted({1, args.workers})}
+            for _ in range(repeats):  # interleaved, so load from elsewhere on the machine hits both alike
+                for w in group:
+                    group[w].append(run_encode_cli(ds, tok, enc, w))
+            mine = [_row(f"advtok encode {scheme}, {name}, workers={w}", frames, r) for w, r in group.items()]
+            if lerobot_error:
+                rows.extend(mine)
+                continue
+            base = _baseline(ds, f"advtok/{ds.name}", tok, key, enc, work / f"lerobot-out-{name}-{scheme}",
+                             args.baseline_repeats, frames, f"lerobot add_features {scheme} (per-frame callable), {name}")
+            for m in mine:
+                m["ratio"] = m["fps"] / base["fps"]
+            rows.extend(mine + [base])
+
+    # 2. generated datasets, sizes interleaved
+    gen_tok = work / "tok-generated"
+    data = {n: generate(work / f"gen-{n}", n) for n in sizes}
+    fit(data[sizes[0]], gen_tok, max_chunks=50_000)
+    gen_runs = {n: [] for n in sizes}
+    for _ in range(repeats):
+        for n in sizes:
+            gen_runs[n].append(run_encode_cli(data[n], gen_tok, work / f"enc-gen-{n}", args.gen_workers))
+            shutil.rmtree(work / f"enc-gen-{n}", ignore_errors=True)
+    gen = [_row(f"advtok encode fast, generated, workers={args.gen_workers}", n, gen_runs[n]) for n in sizes]
+    rows.extend(gen)
+
     print()
-    print(f"load average during the run: {os.getloadavg()[0]:.1f} (2 cores)")
-    print("| what | frames | median s | frames/s | vs lerobot | peak RSS MB | note |")
-    print("|---|---:|---:|---:|---:|---:|---|")
-    for what, n, sec, fps, rss, note, ratio in rows:
-        r = f"{ratio:.1f}x" if ratio else ""
-        m = f"{rss / 2**20:,.0f}" if rss else ""
-        print(f"| {what} | {n:,} | {sec:.2f} | {fps:,.0f} | {r} | {m} | {note} |")
-    gen = [r for r in rows if "generated" in r[0]]
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores); H={HORIZON}; "
+          "encode s = time inside the command (no interpreter start), as for the lerobot baseline")
+    print("| what | frames | median encode s | median wall s | frames/s | vs lerobot | peak RSS MB | note |")
+    print("|---|---:|---:|---:|---:|---:|---:|---|")
+    for r in rows:
+        ratio = f"{r['ratio']:.1f}x" if r["ratio"] else ""
+        rss = f"{r['rss'] / 2**20:,.0f}" if r["rss"] else ""
+        wall = f"{r['wall']:.2f}" if r["wall"] == r["wall"] else ""
+        print(f"| {r['what']} | {r['frames']:,} | {r['sec']:.2f} | {wall} | {r['fps']:,.0f} | {ratio} | {rss} | {r['note']} |")
+    if lerobot_error:
+        print(lerobot_error)
     if len(gen) == 2:
-        print(f"\nlinearity: frames/s at {gen[1][1]:,} / at {gen[0][1]:,} = {gen[1][3] / gen[0][3]:.2f} (1.00 = linear)")
+        print(f"\nlinearity: encode seconds per frame at {gen[1]['frames']:,} / at {gen[0]['frames']:,} = "
+              f"{(gen[1]['sec'] / gen[1]['frames']) / (gen[0]['sec'] / gen[0]['frames']):.2f} (1.00 = linear)")
     if args.scratch is None:
         shutil.rmtree(work, ignore_errors=True)
 
