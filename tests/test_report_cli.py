@@ -20,9 +20,10 @@ GOLDEN = SHARED / "golden" / "fast" / "so101-h16" / "chunks.npy"
 def chunks():
     if GOLDEN.is_file():
         return np.load(GOLDEN).astype(np.float64)
-    # Smooth random trajectories when the shared folder is absent.
+    # Smooth trajectories (slow sines with random phases) when the shared folder is absent.
     rng = np.random.default_rng(0)
-    return np.cumsum(rng.normal(size=(400, 16, 6)), axis=1)
+    t = np.arange(16)[None, :, None] / 16
+    return np.sin(2 * np.pi * rng.uniform(0.1, 0.5, size=(400, 1, 6)) * t + rng.uniform(0, 6.3, size=(400, 1, 6)))
 
 
 def test_help_names_every_option():
@@ -49,13 +50,16 @@ def test_sweep_traces_tokens_against_error_and_names_the_cheapest(chunks):
     # The named setting is the cheapest one that meets the target, computed here from the points.
     for sweep, target in zip((fast, bins), r["target"]["sweeps"]):
         ok = [p for p in sweep["points"] if p["rmse"] <= 0.01]
+        if not ok:
+            assert target["value"] is None
+            continue
         best = min(ok, key=lambda p: (p["tokens_mean"], p["value"]))
         assert target["value"] == best["value"]
     # And the overall pick is the cheapest of every scored tokenizer and sweep setting that meets it.
     pool = [(s["tokens"]["mean"], s["name"]) for s in r["schemes"] if s["error"]["scaled"]["rmse"] <= 0.01]
     pool += [(p["tokens_mean"], f'{sw["scheme"]} {sw["param"]}={p["value"]}')
              for sw in r["sweeps"] for p in sw["points"] if p["rmse"] <= 0.01]
-    assert r["target"]["cheapest_overall_tokens_mean"] == min(pool)[0]
+    assert r["target"]["cheapest_overall_tokens_mean"] == (min(pool)[0] if pool else None)
     # Scalar quantization bounds hold for what was scored.
     assert all(s["bound"]["out_of_bound"] == 0 for s in r["schemes"])
 
