@@ -304,25 +304,21 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
             "the framing has no prefix. Start the prompt with at least one token (e.g. BOS)."
         )
     starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
-    input_ids = np.full((M, L), pad_id, dtype=np.int64)
-    # All rows unpadded, back to back, then one scatter into place: no per-row numpy calls.
+    col = np.arange(L, dtype=np.int64)
+    s2 = starts[:, None]
+    attention = (col >= s2) & (col < (starts + seq_len)[:, None])
+    # Each row's real tokens are contiguous and in order, so the rows laid back to back fill
+    # the attention mask's True cells in row-major order: one concatenate, one masked store.
     head = np.concatenate([prompt, prefix])
     pieces = []
     for a in actions:
         pieces += (head, a, suffix)
-    flat = np.concatenate(pieces).astype(np.int64, copy=False) if M else np.zeros(0, np.int64)
-    row_of = np.repeat(np.arange(M), seq_len)
-    first = np.cumsum(seq_len) - seq_len
-    input_ids[row_of, np.arange(flat.size) - np.repeat(first - starts, seq_len)] = flat
-    col = np.arange(L, dtype=np.int64)[None, :]
-    s2 = starts[:, None]
-    attention = (col >= s2) & (col < s2 + seq_len[:, None])
-    lo = starts + lo_in
+    input_ids = np.full((M, L), pad_id, dtype=np.int64)
+    input_ids[attention] = np.concatenate(pieces)
+    lo = (starts + lo_in)[:, None]
     n_loss = P + n_pre + act_len + hi_extra - lo_in
-    rows = np.repeat(np.arange(M), n_loss)
-    cols = np.arange(int(n_loss.sum())) - np.repeat(np.cumsum(n_loss) - n_loss - lo, n_loss)
-    loss_mask = np.zeros((M, L), dtype=bool)
-    loss_mask[rows, cols] = True
+    loss_mask = (col >= lo) & (col < lo + n_loss[:, None])
+    rows, cols = np.nonzero(loss_mask)
     position_ids = np.maximum(col - s2, 0)
     return dict(
         input_ids=input_ids,
