@@ -10,13 +10,11 @@ H or D must then be passed to ``decode``.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 from tokenizers import Tokenizer as HFTokenizer
 
+from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE
 from advtok.codes import FastCode
 from advtok.errors import AdvtokError, ArtifactError
@@ -75,11 +73,7 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
     if code.tail_end is not None:
         raise AdvtokError("the reference layout has no vocabulary-tail mapping; fit without tail_end to export")
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise ArtifactError(f"{out} already exists; choose a new path or pass overwrite=True")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with new_directory(out, overwrite) as tmp:
         cfg = {
             "action_dim": tok.action_dim,
             "min_token": code.min_token,
@@ -93,10 +87,4 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
         if tok.normalizer is not None:
             # Not read by the reference; kept so that a person knows how to normalize.
             (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

@@ -11,9 +11,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
-import shutil
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -22,6 +19,7 @@ import numpy as np
 from tokenizers import Tokenizer as HFTokenizer
 
 from advtok import ragged
+from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.codes import BinsCode, FastCode, TextualFastCode, Vla0Code
 from advtok.errors import AdvtokError, ArtifactError, ClipWarning, DecodeError, ShapeError
@@ -236,11 +234,7 @@ class Tokenizer:
     def save(self, path, overwrite: bool = False) -> Path:
         """Write a directory with ``manifest.json`` (and ``bpe.json`` for FAST codes), atomically."""
         path = Path(path)
-        if path.exists() and not overwrite:
-            raise ArtifactError(f"{path} already exists; choose a new path or pass overwrite=True")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with new_directory(path, overwrite) as tmp:
             files = {}
             fast = _fast_of(self.code)
             if fast is not None:
@@ -261,12 +255,6 @@ class Tokenizer:
                 "files": files,
             }
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-            if path.exists():
-                shutil.rmtree(path)
-            os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return path
 
 

@@ -79,7 +79,7 @@ def test_hub_name_offline_is_a_clear_error(monkeypatch):
 
 
 @pytest.mark.parametrize("module", ["advtok", "advtok.stages", "advtok.ragged", "advtok.tokenizer", "advtok.errors",
-                                    "advtok.vlm"])
+                                    "advtok.vlm", "advtok.atomic"])
 def test_docstring_examples_run(module):
     mod = importlib.import_module(module)
     result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
