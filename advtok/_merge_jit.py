@@ -63,14 +63,14 @@ def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
     for w in range(n_words):
         longest = max(longest, word_len[w])
     size = max(BLOCK, longest) + 1
-    sym = np.empty(size, dtype=np.int64)
-    nxt = np.empty(size, dtype=np.int64)
-    prv = np.empty(size, dtype=np.int64)
-    first = np.empty(size, dtype=np.int64)
-    head = np.full(n_ranks, -1, dtype=np.int64)
-    pool_pos = np.empty(3 * size, dtype=np.int64)
-    pool_next = np.empty(3 * size, dtype=np.int64)
-    buf = np.empty(3 * size, dtype=np.int64)
+    sym = np.empty(size, dtype=np.int32)
+    nxt = np.empty(size, dtype=np.int32)
+    prv = np.empty(size, dtype=np.int32)
+    first = np.empty(size, dtype=np.int32)
+    head = np.full(n_ranks, -1, dtype=np.int32)
+    pool_pos = np.empty(3 * size, dtype=np.int32)
+    pool_next = np.empty(3 * size, dtype=np.int32)
+    buf = np.empty(3 * size, dtype=np.int32)
     out = np.empty(symbols.size, dtype=np.int64)
     out_len = np.zeros(n_words, dtype=np.int64)
     o = 0
@@ -123,7 +123,7 @@ def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, t
     # Initial pairs, pushed right to left so that each bucket lists them left to right.
     for i in range(n - 1, -1, -1):
         if nxt[i] >= 0:
-            m = _lookup(table_keys, table_vals, sym[i] * n_ids + sym[nxt[i]])
+            m = _lookup(table_keys, table_vals, np.int64(sym[i]) * n_ids + sym[nxt[i]])
             if m >= 0:
                 r = ranks[m]
                 pool_pos[used] = i
@@ -152,7 +152,7 @@ def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, t
             right = nxt[pos]
             if sym[pos] < 0 or right < 0:
                 continue
-            m = _lookup(table_keys, table_vals, sym[pos] * n_ids + sym[right])
+            m = _lookup(table_keys, table_vals, np.int64(sym[pos]) * n_ids + sym[right])
             if m < 0 or ranks[m] != r:
                 continue
             sym[pos] = news[m]
@@ -165,7 +165,7 @@ def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, t
                 a = prv[pos] if side == 0 else pos
                 b = pos if side == 0 else after
                 if a >= 0 and b >= 0:
-                    m2 = _lookup(table_keys, table_vals, sym[a] * n_ids + sym[b])
+                    m2 = _lookup(table_keys, table_vals, np.int64(sym[a]) * n_ids + sym[b])
                     if m2 >= 0:
                         r2 = ranks[m2]
                         if r2 <= r:

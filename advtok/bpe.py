@@ -87,10 +87,13 @@ def _class_block(block: int) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=8)
+def _class_table(blocks: int) -> np.ndarray:
+    return np.concatenate([_class_block(b) for b in range(blocks)])
+
+
 def _classes(codes: np.ndarray) -> np.ndarray:
-    top = int(codes.max(initial=0)) // 4096
-    table = np.concatenate([_class_block(b) for b in range(top + 1)])
-    return table[codes]
+    return _class_table(int(codes.max(initial=0)) // 4096 + 1)[codes]
 
 
 def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
@@ -129,8 +132,13 @@ def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
 
 
 def _utf8_tables(top: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """First byte, last byte and byte count of the UTF-8 form of code points 0..top."""
-    cp = np.arange(top + 1, dtype=np.int64)
+    """First byte, last byte and byte count of the UTF-8 form of code points 0..top (or more)."""
+    return _utf8_tables_upto(1 << max(int(top), 255).bit_length())
+
+
+@lru_cache(maxsize=8)
+def _utf8_tables_upto(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    cp = np.arange(size, dtype=np.int64)
     first = np.select([cp < 0x80, cp < 0x800, cp < 0x10000], [cp, 0xC0 | (cp >> 6), 0xE0 | (cp >> 12)],
                       0xF0 | (cp >> 18)).astype(np.uint8)
     last = np.where(cp < 0x80, cp, 0x80 | (cp & 0x3F)).astype(np.uint8)
@@ -152,6 +160,7 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.stack(out, axis=1)
 
 
+DEDUP_ABOVE = 1 << 15  # code points per call below which distinct words are not looked for
 PARALLEL_SYMBOLS = 1 << 20  # below this, one thread is quicker than starting more
 
 
@@ -316,6 +325,12 @@ class ByteLevelBPE:
         flat = codes.reshape(-1)
         starts = np.flatnonzero(starts2d.reshape(-1))
         ends = np.append(starts[1:], flat.size)
+        row = starts // k
+        if flat.size <= DEDUP_ABOVE:  # small batches: merging everything beats finding repeats
+            ids, _, lens, word_ok = self._merge_words(flat, starts, ends, width)
+            per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
+            complete = np.bincount(row, weights=~word_ok, minlength=n) == 0
+            return ids.astype(np.int32), per_row, complete
         keys = _hash_words(flat, starts, ends)
         _, first, inverse = np.unique(keys[:, 0], return_index=True, return_inverse=True)
         inverse = inverse.reshape(-1)
@@ -323,7 +338,6 @@ class ByteLevelBPE:
             return self._encode_slow(codes)
         tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first], width)
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
-        row = starts // k
         per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
         complete = np.bincount(row, weights=~word_ok[inverse], minlength=n) == 0
         return ids.astype(np.int32), per_row, complete

@@ -31,9 +31,9 @@ def split(flat: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
 
 def concat(seqs) -> tuple[np.ndarray, np.ndarray]:
     """Flatten a list of 1-D sequences into (flat int64, lengths)."""
-    arrs = [np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]
+    arrs = [s if type(s) is np.ndarray and s.ndim == 1 else np.asarray(s, dtype=np.int64).reshape(-1) for s in seqs]
     lengths = np.fromiter((a.size for a in arrs), dtype=np.int64, count=len(arrs))
-    flat = np.concatenate(arrs) if arrs else np.zeros(0, dtype=np.int64)
+    flat = np.concatenate(arrs).astype(np.int64, copy=False) if arrs else np.zeros(0, dtype=np.int64)
     return flat, lengths
 
 

@@ -127,9 +127,17 @@ class Normalizer:
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """Raw (..., D) to [-1, 1], clipped; constant dims become 0."""
+        return self.normalize_counted(x)[0]
+
+    def normalize_counted(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``normalize`` plus how many values per dim it clipped (see ``clip_counts``)."""
         mid, half, const = self._affine()
-        y = np.clip((np.asarray(x, dtype=np.float64) - mid) / half, -1.0, 1.0)
-        return np.where(const, 0.0, y)
+        x = np.asarray(x, dtype=np.float64)
+        z = (x - mid) / half
+        flat_x, flat_z = x.reshape(-1, self.action_dim), z.reshape(-1, self.action_dim)
+        outside = np.where(const, np.abs(flat_x - self.low) > 1e-9 * np.maximum(1.0, np.abs(self.low)),
+                           np.abs(flat_z) > 1.0 + 1e-12)
+        return np.where(const, 0.0, np.clip(z, -1.0, 1.0)), outside.sum(axis=0)
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
         """[-1, 1] back to raw units; constant dims restore their constant."""
@@ -138,11 +146,7 @@ class Normalizer:
 
     def clip_counts(self, x: np.ndarray) -> np.ndarray:
         """How many values per dim normalization clips (or flattens, for constant dims)."""
-        mid, half, const = self._affine()
-        x = np.asarray(x, dtype=np.float64).reshape(-1, self.action_dim)
-        z = (x - mid) / half
-        outside = np.where(const, np.abs(x - self.low) > 1e-9 * np.maximum(1.0, np.abs(self.low)), np.abs(z) > 1.0 + 1e-12)
-        return outside.sum(axis=0)
+        return self.normalize_counted(x)[1]
 
     forward = normalize
     inverse = denormalize

@@ -154,14 +154,15 @@ class Tokenizer:
         reported with a ``ClipWarning``; nothing is clipped silently.
         """
         x = self._check_chunks(chunks)
-        if self.normalizer is not None:
-            counts = self.normalizer.clip_counts(x)
+        if self.normalizer is None:
+            z = x  # the reference keeps the input dtype (float32 stays float32)
+        else:
+            z, counts = self.normalizer.normalize_counted(x)
             if counts.any():
                 dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
                 warnings.warn(ClipWarning(
                     f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
                     "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=2)
-        z = self._normalized(x)
         out = self.code.clipped(z)
         if out:
             warnings.warn(ClipWarning(f"{out} quantized values fell outside the code range and were clipped to it; "

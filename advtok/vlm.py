@@ -236,7 +236,8 @@ class IntegerText:
     def encode(self, rows: list[np.ndarray]) -> list[np.ndarray]:
         """Ragged integer rows (each value in 0..max_value) -> VLM ids per row."""
         tbl = self._tbl
-        if tbl is None or any(r.size and (r.min() < 0 or r.max() > self.max_value) for r in rows):
+        vals, counts = ragged.concat(rows)
+        if tbl is None or (vals.size and (vals.min() < 0 or vals.max() > self.max_value)):
             return [np.asarray(ids, dtype=np.int32) for ids in self.vlm.encode_batch([self.render(r) for r in rows])]
         flat, off, lens, sep = tbl
         # Append the separator as a pseudo-entry, interleave it between values, then gather.
@@ -244,7 +245,6 @@ class IntegerText:
         t_flat = np.concatenate([flat, sep])
         t_off = np.append(off, flat.size)
         t_len = np.append(lens, sep.size)
-        vals, counts = ragged.concat(rows)
         keys = np.full(max(2 * vals.size, 1), sep_key, dtype=np.int64)
         keys[0 : 2 * vals.size : 2] = vals
         # Drop the separator after each row's last value.

@@ -110,3 +110,13 @@ def test_surrogate_values_get_a_clear_error():
     x[0, :, 0] = target / np.sqrt(h)
     with pytest.raises(advtok.AdvtokError, match="surrogate"):
         tok.encode(x)
+
+
+@pytest.mark.parametrize("case", CASES, ids=ids)
+def test_small_batches_take_the_same_ids(case):
+    """Small calls skip the search for repeated words; the ids must not change."""
+    chunks, tokens = _read(case)
+    tok = advtok.load(case / "tokenizer")
+    for start in (0, 7, len(chunks) - 3):
+        got = tok.encode(chunks[start:start + 3])
+        assert [t.tolist() for t in got] == tokens[start:start + 3]
