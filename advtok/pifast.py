@@ -66,7 +66,9 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
 
     code = tok.code.fast if isinstance(tok.code, TextualFastCode) else tok.code
     if not isinstance(code, FastCode):
-        raise AdvtokError(f"only FAST tokenizers export to the pi-fast layout; this one is {tok.scheme!r}")
+        raise AdvtokError(f"only FAST tokenizers export to the pi-fast layout; this one is {tok.scheme!r}. Fit one with "
+                          "advtok.fit(chunks, scheme='fast', compat='pi-fast') (or advtok fit-bpe --scheme fast "
+                          "--compat pi-fast) and export that")
     if not code.compat:
         raise AdvtokError("this FAST tokenizer uses advtok's own BPE, which the reference processor cannot read; "
                           "fit it with compat='pi-fast' to export it")

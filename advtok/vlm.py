@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -87,8 +88,7 @@ def load_vlm_tokenizer(spec: "str | os.PathLike | VLMTokenizer") -> VLMTokenizer
         return VLMTokenizer("<tokenizers.Tokenizer>", spec, _sha(spec), _guess_eos(spec))
     text = str(spec)
     if text.lower() in (QWEN_NAME, "qwen2", "qwen"):
-        tok = _qwen_tokenizer()
-        return VLMTokenizer(QWEN_NAME, tok, _sha(tok), tok.token_to_id("<|endoftext|>"))
+        return _builtin_qwen()
     path = Path(text).expanduser()
     if path.is_dir() and (path / "tokenizer.json").is_file():
         path = path / "tokenizer.json"
@@ -102,6 +102,13 @@ def load_vlm_tokenizer(spec: "str | os.PathLike | VLMTokenizer") -> VLMTokenizer
     if path.exists() or text.startswith((".", "/", "~")):
         raise AdvtokError(f"no tokenizer.json at {path}: expected a tokenizer.json file or a folder holding one")
     return _from_hub(text)
+
+
+@lru_cache(maxsize=1)
+def _builtin_qwen() -> VLMTokenizer:
+    """One Qwen2.5 tokenizer per process: building it takes seconds, and advtok never mutates it."""
+    tok = _qwen_tokenizer()
+    return VLMTokenizer(QWEN_NAME, tok, _sha(tok), tok.token_to_id("<|endoftext|>"))
 
 
 def _guess_eos(tok: Tokenizer) -> int | None:
