@@ -107,7 +107,9 @@ def fit_bpe(
     t.add_row("fitted on", f"{result.chunks_fitted} of {result.windows_available} full windows, normalization {result.normalization}")
     t.add_row("tokens per chunk", f"mean {tpc['mean']:.1f}, median {tpc['median']:.0f}, max {tpc['max']}")
     rt = result.roundtrip
-    t.add_row("round-trip error", f"max {rt['max_abs_error']:.4g} raw, {rt['max_abs_error_normalized']:.4g} normalized")
+    bound = result.bound.get("value")
+    t.add_row("round-trip error", f"max {rt['max_abs_error']:.4g} in action units; {rt['max_error_normalized']:.4g} "
+              f"normalized ({rt['metric_normalized'].replace('_', ' ')}" + (f", bound {bound:.4g})" if bound else ")"))
     cl = result.clipped
     clipped = "nothing" if not (cl["normalization_total"] or cl["code_range"]) else (
         f"{cl['normalization_total']} of {cl['values']} values at the normalization range, {cl['code_range']} at the code range")

@@ -49,6 +49,7 @@ class FitResult:
     tokens_per_chunk: dict
     roundtrip: dict
     clipped: dict
+    bound: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
@@ -155,8 +156,15 @@ def fit_dataset(
         ids = tok.encode(sample)
     lengths = np.array([len(x) for x in ids])
     decoded = tok.decode(ids)
-    err_raw = np.abs(decoded - sample)
-    err_norm = np.abs(tok.normalize(decoded) - tok.normalize(np.clip(sample, *_norm_range(tok, sample))))
+    # The code's own error, on the input as normalization clipped it; what was clipped is counted apart.
+    clipped_sample = np.clip(sample, *_norm_range(tok, sample))
+    err_raw = np.abs(decoded - clipped_sample)
+    diff_norm = tok.normalize(decoded) - tok.normalize(clipped_sample)
+    bound = dict(getattr(tok, "bound", {}) or {})
+    if bound.get("kind") == "l2_per_chunk":  # FAST's bound is on each chunk's L2 norm
+        err_norm = np.sqrt((diff_norm**2).sum(axis=(1, 2)))
+    else:
+        err_norm = np.abs(diff_norm)
     clips = tok.clip_counts(chunks)
     progress("evaluate", 1, 1)
 
@@ -189,7 +197,8 @@ def fit_dataset(
         },
         roundtrip={
             "max_abs_error": float(err_raw.max()), "mean_abs_error": float(err_raw.mean()),
-            "max_abs_error_normalized": float(np.nanmax(err_norm)),
+            "max_error_normalized": float(np.nanmax(err_norm)),
+            "metric_normalized": bound.get("kind", "max_abs"),
             "max_abs_error_per_dim": err_raw.max(axis=(0, 1)).tolist(),
         },
         clipped={
@@ -198,6 +207,7 @@ def fit_dataset(
             "code_range": int(clips.get("code_range", 0)),
             "values": int(chunks.size),
         },
+        bound=bound,
         warnings=list(src.warnings),
     )
 
