@@ -182,3 +182,16 @@ def test_killed_run_leaves_nothing_that_looks_finished(tmp_path):
     assert main(["encode", str(src), "--tokenizer", str(tok), "--out", str(out)]) == 0
     assert not partial.exists() and (out / "meta" / "info.json").is_file()
     assert tree_hash(src) == before
+
+
+def test_fit_samples_full_windows_with_stride_and_max_chunks(tmp_path, capsys):
+    # The fixture's episodes have 120, 140, 160 and 180 frames: with H=8 and stride 5 the full
+    # windows are ceil((len - 7) / 5) per episode.
+    expected = sum(-(-(n - 7) // 5) for n in (120, 140, 160, 180))
+    args = ["fit-bpe", str(FIXTURE), "--scheme", "bins", "--horizon", "8", "--stride", "5", "--json"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["windows_available"] == expected and res["chunks_fitted"] == expected
+    assert main(args + ["--out", str(tmp_path / "b"), "--max-chunks", "40"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["windows_available"] == expected and res["chunks_fitted"] == 40
