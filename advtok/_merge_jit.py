@@ -71,6 +71,16 @@ def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
     pool_pos = np.empty(3 * size, dtype=np.int32)
     pool_next = np.empty(3 * size, dtype=np.int32)
     buf = np.empty(3 * size, dtype=np.int32)
+    # Per merge rank: the pair it merges (keys are left * n_ids + right) and where it sits in `news`.
+    left_of = np.full(n_ranks, -1, dtype=np.int64)
+    right_of = np.full(n_ranks, -1, dtype=np.int64)
+    rank_to_m = np.zeros(n_ranks, dtype=np.int64)
+    for i in range(table_keys.size):
+        m = table_vals[i]
+        if m >= 0:
+            rank_to_m[ranks[m]] = m
+            left_of[ranks[m]] = table_keys[i] // n_ids
+            right_of[ranks[m]] = table_keys[i] % n_ids
     out = np.empty(symbols.size, dtype=np.int64)
     out_len = np.zeros(n_words, dtype=np.int64)
     o = 0
@@ -102,7 +112,7 @@ def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
                 last = n
                 n += 1
         if not _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news,
-                            n_ids, n_ranks):
+                            n_ids, n_ranks, left_of, right_of, rank_to_m):
             return out[:0], out_len, False
         for w in range(w0, w1):
             i = first[w - w0]
@@ -117,7 +127,7 @@ def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
 
 @njit(cache=True, nogil=True)
 def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news, n_ids,
-                 n_ranks):
+                 n_ranks, left_of, right_of, rank_to_m):
     used = 0
     lo_rank = n_ranks
     # Initial pairs, pushed right to left so that each bucket lists them left to right.
@@ -147,15 +157,13 @@ def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, t
         head[r] = -1
         if not ordered:
             buf[:count].sort()
+        want_left, want_right, new_id = left_of[r], right_of[r], news[rank_to_m[r]]
         for t in range(count):
             pos = buf[t]
             right = nxt[pos]
-            if sym[pos] < 0 or right < 0:
-                continue
-            m = _lookup(table_keys, table_vals, np.int64(sym[pos]) * n_ids + sym[right])
-            if m < 0 or ranks[m] != r:
-                continue
-            sym[pos] = news[m]
+            if right < 0 or sym[pos] != want_left or sym[right] != want_right:
+                continue  # stale: the pair changed since it was queued
+            sym[pos] = new_id
             sym[right] = -1
             after = nxt[right]
             nxt[pos] = after
