@@ -153,7 +153,7 @@ class Vla0Code:
         valid = np.zeros(n, dtype=bool)
         reasons: list[str | None] = [None] * n
         bounds = np.concatenate([[0], np.cumsum(lengths)])
-        parsed = self.text.decode([flat[bounds[i] : bounds[i + 1]] for i in range(n)])
+        parsed = self.text.decode_flat(flat, lengths)
         for i, vals in enumerate(parsed):
             if isinstance(vals, str):
                 reasons[i] = vals
@@ -185,7 +185,7 @@ class TextualFastCode:
     def decode(self, flat, lengths, h: int, d: int):
         n = len(lengths)
         bounds = np.concatenate([[0], np.cumsum(lengths)])
-        parsed = self.text.decode([flat[bounds[i] : bounds[i + 1]] for i in range(n)])
+        parsed = self.text.decode_flat(flat, lengths)
         ok = np.array([not isinstance(p, str) for p in parsed], dtype=bool)
         fast_seqs = [p if isinstance(p, np.ndarray) else np.zeros(0, dtype=np.int64) for p in parsed]
         f_flat, f_len = ragged.concat(fast_seqs)

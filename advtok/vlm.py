@@ -266,6 +266,82 @@ class IntegerText:
         per_row = np.bincount(per_key_row, weights=klen, minlength=len(rows)).astype(np.int64)
         return ragged.split(ids.astype(np.int32), per_row)
 
+    def _digit_codes(self):
+        """id -> 0..9 for digits, 10 for the separator, -1 otherwise; None unless every digit is one token."""
+        tbl = self._tbl
+        if tbl is None or tbl[3].size != 1:
+            return None
+        flat, off, lens, sep = tbl
+        digit_ids = [int(flat[off[d]]) for d in range(min(10, self.max_value + 1))]
+        if len(digit_ids) < 10 or any(lens[d] != 1 for d in range(10)):
+            return None
+        # Every integer must be its digits' ids, one token per digit.
+        strs = [str(i) for i in range(self.max_value + 1)]
+        if not np.array_equal(lens, [len(t) for t in strs]):
+            return None
+        expect = np.array([digit_ids[int(c)] for t in strs for c in t], dtype=np.int64)
+        if not np.array_equal(flat, expect):
+            return None
+        codes = np.full(self.vlm.vocab_size, -1, dtype=np.int8)
+        codes[digit_ids] = np.arange(10)
+        codes[int(sep[0])] = 10
+        return codes
+
+    def decode_flat(self, flat: np.ndarray, lengths: np.ndarray) -> list["np.ndarray | str"]:
+        """Like ``decode`` on ragged ids; rows that are plain digits and separators parse as arrays."""
+        codes = getattr(self, "_codes", None)
+        if codes is None:
+            codes = self._digit_codes()
+            object.__setattr__(self, "_codes", codes if codes is not None else False)
+        bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        n = len(lengths)
+        if codes is False or flat.size == 0:
+            return self.decode([flat[bounds[i]:bounds[i + 1]] for i in range(n)])
+        row = np.repeat(np.arange(n), lengths)
+        in_vocab = (flat >= 0) & (flat < codes.size)
+        c = np.where(in_vocab, codes[np.where(in_vocab, flat, 0)], -1).astype(np.int64)
+        is_sep = c == 10
+        starts = bounds[:-1]
+        first = np.zeros(flat.size, dtype=bool)
+        first[starts[lengths > 0]] = True
+        last = np.zeros(flat.size, dtype=bool)
+        last[bounds[1:][lengths > 0] - 1] = True
+        num_start = ~is_sep & (first | np.concatenate([[False], is_sep[:-1]]))
+        # Bad: unknown ids, a separator at either end or twice in a row, a leading zero, too many digits.
+        bad_tok = (c < 0) | (is_sep & (first | last)) | (is_sep & np.concatenate([is_sep[1:], [False]]) & ~last)
+        bad_tok |= num_start & (c == 0) & ~last & ~np.concatenate([is_sep[1:], [True]])
+        num_id = np.cumsum(num_start) - 1
+        digits = np.bincount(num_id[~is_sep], minlength=int(num_start.sum())) if num_start.any() else np.zeros(0, int)
+        width = len(str(self.max_value))
+        bad_row = np.bincount(row, weights=bad_tok, minlength=n) > 0
+        if digits.size:
+            bad_row |= np.bincount(row[num_start], weights=digits > width, minlength=n) > 0
+        out: list[np.ndarray | str] = [None] * n  # type: ignore[list-item]
+        good = ~bad_row
+        if good.any() and num_start.any():
+            dig = ~is_sep & good[row]
+            nid = num_id[dig]
+            # position from the number's end: digits - 1 - index within the number
+            start_of = np.flatnonzero(num_start)
+            within = np.flatnonzero(dig) - start_of[nid]
+            power = np.clip(digits[nid] - 1 - within, 0, width)
+            vals = np.bincount(nid, weights=c[dig] * 10.0 ** power, minlength=digits.size)
+            vals = np.rint(vals).astype(np.int64)
+            per_row = np.bincount(row[num_start], minlength=n)
+            row_num_start = np.concatenate([[0], np.cumsum(per_row)])
+            for i in np.flatnonzero(good).tolist():
+                v = vals[row_num_start[i]:row_num_start[i + 1]]
+                out[i] = v if not v.size or v.max() <= self.max_value else (
+                    f"value {int(v.max())} is above the largest code {self.max_value}")
+        for i in np.flatnonzero(good).tolist():
+            if out[i] is None:
+                out[i] = np.zeros(0, dtype=np.int64)
+        rest = np.flatnonzero(bad_row).tolist()
+        if rest:
+            for i, r in zip(rest, self.decode([flat[bounds[i]:bounds[i + 1]] for i in rest])):
+                out[i] = r
+        return out
+
     def decode(self, seqs) -> list["np.ndarray | str"]:
         """VLM ids -> integer arrays, or a reason string where the text is not a strict rendering."""
         vocab = self.vlm.vocab_size
@@ -284,6 +360,9 @@ class IntegerText:
         if bad is not None:
             shown = text if len(text) < 60 else text[:57] + "..."
             return f"text {shown!r} is not integers separated by {self.separator!r} (found {bad!r})"
+        longest = max(parts, key=len)
+        if len(longest) > len(str(self.max_value)):
+            return f"value {longest[:20]}{'...' if len(longest) > 20 else ''} is above the largest code {self.max_value}"
         vals = np.array([int(p) for p in parts], dtype=np.int64)
         if vals.max() > self.max_value:
             return f"value {int(vals.max())} is above the largest code {self.max_value}"

@@ -161,3 +161,25 @@ def test_non_integer_ids_are_a_decode_error(toks):
         toks["bins"].decode([["a", "b"]])
     with pytest.raises(advtok.AdvtokError):
         toks["bins"].decode([[0.5] * 12])
+
+
+def test_fast_integer_parser_agrees_with_the_text_parser(qwen):
+    """The vectorized digit parser and the strict text parser accept and reject the same rows."""
+    from advtok import ragged
+    from advtok.vlm import IntegerText
+
+    text = IntegerText(qwen, " ", 1000)
+    alphabet = [15 + d for d in range(10)] + [220, 220, 11, 151643]  # digits, space (twice as likely), ',', eos
+
+    @settings(max_examples=300, deadline=None)
+    @given(rows=st.lists(st.lists(st.sampled_from(alphabet), max_size=30), min_size=1, max_size=8))
+    def check(rows):
+        flat, lengths = ragged.concat(rows)
+        fast = text.decode_flat(flat, lengths)
+        slow = text.decode([np.asarray(r, dtype=np.int64) for r in rows])
+        for a, b in zip(fast, slow):
+            assert isinstance(a, str) == isinstance(b, str)
+            if not isinstance(a, str):
+                np.testing.assert_array_equal(a, b)
+
+    check()
