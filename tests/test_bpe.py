@@ -1,0 +1,59 @@
+"""The byte-level BPE re-implementation against HF tokenizers itself, on adversarial code sequences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from tokenizers import pre_tokenizers
+
+from advtok import ragged
+from advtok.bpe import ByteLevelBPE, SymbolBPE, gpt2_word_starts
+
+# Characters where the GPT-2 split has special cases: contractions, spaces, other whitespace,
+# letters, digits, punctuation, and multi-byte code points.
+TRICKY = [ord(c) for c in "'stmdrevl ASZ09\t\n\r\x0b\x0c!(.-_"] + [0x85, 0xA0, 0x100, 0x3A9, 0x7FF, 0x800, 0x2028]
+CODES = st.lists(st.lists(st.one_of(st.sampled_from(TRICKY), st.integers(0, 0x900)), min_size=1, max_size=24),
+                 min_size=1, max_size=6)
+
+
+def _hf_word_starts(row: list[int]) -> list[int]:
+    pt = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    return [start for _, (start, _) in pt.pre_tokenize_str("".join(map(chr, row)))]
+
+
+@settings(max_examples=400, deadline=None)
+@given(rows=CODES)
+def test_word_split_matches_hf_pre_tokenizer(rows):
+    width = max(len(r) for r in rows)
+    for row in rows:
+        codes = np.array([row], dtype=np.int64)
+        got = np.flatnonzero(gpt2_word_starts(codes)[0]).tolist()
+        assert got == _hf_word_starts(row), row
+    assert width >= 1
+
+
+@pytest.fixture(scope="module")
+def trained():
+    rng = np.random.default_rng(0)
+    codes = np.clip(np.rint(np.cumsum(rng.normal(0, 3, size=(600, 40)), axis=1)) + 60, 0, 200).astype(np.int64)
+    return ByteLevelBPE.train(codes, vocab_size=700, alphabet_size=201), SymbolBPE.train(codes, 500, 201)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=70))
+def test_encode_matches_hf_encode(trained, rows):
+    """Both BPEs give exactly the ids HF tokenizers gives on each row's string, for any batch size."""
+    byte_level, symbol = trained
+    codes = np.array(rows, dtype=np.int64)
+    expect = [byte_level.tokenizer.encode("".join(map(chr, row))).ids for row in codes]
+    reps = 1 + (40000 // codes.size)  # also cross the size above which repeated words are searched for
+    for batch in (codes, np.tile(codes, (reps, 1))):
+        flat, lengths, complete = byte_level.encode_flat(batch)
+        for i, (ids, ok) in enumerate(zip(ragged.split(flat, lengths), complete)):
+            want = expect[i % len(codes)]
+            assert ids.tolist() == want
+            back, valid, _ = byte_level.decode(np.asarray(want, dtype=np.int64), np.array([len(want)]), 40)
+            assert ok == bool(valid[0] and (back[0] == codes[i % len(codes)]).all())
+    for row, ids in zip(codes, symbol.encode(codes)):
+        assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids
