@@ -186,3 +186,94 @@ def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, t
             head[:] = -1
             return False
     return True
+
+
+_L, _N, _O, _W, _P = 0, 1, 2, 3, 4
+
+
+@njit(cache=True, nogil=True)
+def split_to_bytes(codes, classes, first_b, last_b, width, inner, byte_ids):
+    """Rows of code points -> the byte-level symbols of their words, split as the reference splits.
+
+    Words follow the GPT-2 pattern (see ``advtok.bpe.gpt2_word_starts``, which this mirrors) and
+    are cut further where no token holds the byte pair. Returns (symbols, word lengths in bytes,
+    row of each word); a symbol of -1 is a byte the vocabulary has no id for.
+    """
+    n, k = codes.shape
+    total = 0
+    for i in range(n):
+        for j in range(k):
+            total += width[codes[i, j]]
+    symbols = np.empty(total, dtype=np.int64)
+    word_len = np.empty(n * k, dtype=np.int64)
+    word_row = np.empty(n * k, dtype=np.int64)
+    start = np.empty(k, dtype=np.bool_)
+    cls = np.empty(k, dtype=np.int64)
+    o = 0
+    w = -1
+    for i in range(n):
+        row = codes[i]
+        for j in range(k):
+            cls[j] = classes[row[j]]
+        for j in range(k):
+            g = _W if cls[j] >= _W else cls[j]
+            gp = _W if j and cls[j - 1] >= _W else (cls[j - 1] if j else -1)
+            start[j] = j == 0 or g != gp
+        for j in range(k - 1):
+            if cls[j] >= _W and cls[j + 1] < _W:  # the last whitespace before a word stands alone ...
+                start[j] = True
+                if cls[j] == _P:  # ... and a plain space there joins the next word
+                    start[j + 1] = False
+        # Contractions where an apostrophe starts a word (collected first, as the array version does).
+        n_apos = 0
+        for j in range(k):
+            if row[j] == 39 and start[j]:
+                n_apos += 1
+        apos = np.empty(n_apos, dtype=np.int64)
+        n_apos = 0
+        for j in range(k):
+            if row[j] == 39 and start[j]:
+                apos[n_apos] = j
+                n_apos += 1
+        for a in apos:
+            length = 0
+            if a + 1 < k:
+                c1 = row[a + 1]
+                if c1 == 115 or c1 == 116 or c1 == 109 or c1 == 100:  # s t m d
+                    length = 2
+                elif a + 2 < k:
+                    c2 = row[a + 2]
+                    if (c1 == 114 and c2 == 101) or (c1 == 118 and c2 == 101) or (c1 == 108 and c2 == 108):
+                        length = 3  # re ve ll
+            if length:
+                for t in range(a + 1, a + length):
+                    start[t] = False
+                if a + length < k:
+                    start[a + length] = True
+        for j in range(1, k):
+            if not inner[last_b[row[j - 1]], first_b[row[j]]]:
+                start[j] = True
+        for j in range(k):
+            if start[j]:
+                w += 1
+                word_len[w] = 0
+                word_row[w] = i
+            cp = row[j]
+            nb = width[cp]
+            if nb == 1:
+                symbols[o] = byte_ids[cp]
+            elif nb == 2:
+                symbols[o] = byte_ids[0xC0 | (cp >> 6)]
+                symbols[o + 1] = byte_ids[0x80 | (cp & 0x3F)]
+            elif nb == 3:
+                symbols[o] = byte_ids[0xE0 | (cp >> 12)]
+                symbols[o + 1] = byte_ids[0x80 | ((cp >> 6) & 0x3F)]
+                symbols[o + 2] = byte_ids[0x80 | (cp & 0x3F)]
+            else:
+                symbols[o] = byte_ids[0xF0 | (cp >> 18)]
+                symbols[o + 1] = byte_ids[0x80 | ((cp >> 12) & 0x3F)]
+                symbols[o + 2] = byte_ids[0x80 | ((cp >> 6) & 0x3F)]
+                symbols[o + 3] = byte_ids[0x80 | (cp & 0x3F)]
+            o += nb
+            word_len[w] += nb
+    return symbols, word_len[: w + 1], word_row[: w + 1]

@@ -35,8 +35,9 @@ SURROGATES = (0xD800, 0xDFFF)
 
 try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
     from advtok._merge_jit import build_table as _build_table, merge_words as _merge_words
+    from advtok._merge_jit import split_to_bytes as _split_to_bytes
 except ImportError:  # pragma: no cover - depends on the environment
-    _merge_words = _build_table = None
+    _merge_words = _build_table = _split_to_bytes = None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -160,7 +161,6 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.stack(out, axis=1)
 
 
-DEDUP_ABOVE = 1 << 15  # code points per call below which distinct words are not looked for
 PARALLEL_SYMBOLS = 1 << 20  # below this, one thread is quicker than starting more
 
 
@@ -317,6 +317,10 @@ class ByteLevelBPE:
             )
         if not self._fast:
             return self._encode_slow(codes)
+        if self._merger is not None:
+            fused = self._encode_fused(codes)
+            if fused is not None:
+                return fused
         starts2d = gpt2_word_starts(codes)
         first_b, last_b, width = _utf8_tables(int(codes.max()))
         # No token holds the byte pair across a "safe" boundary, so no merge can cross it and the
@@ -326,11 +330,6 @@ class ByteLevelBPE:
         starts = np.flatnonzero(starts2d.reshape(-1))
         ends = np.append(starts[1:], flat.size)
         row = starts // k
-        if flat.size <= DEDUP_ABOVE:  # small batches: merging everything beats finding repeats
-            ids, _, lens, word_ok = self._merge_words(flat, starts, ends, width)
-            per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
-            complete = np.bincount(row, weights=~word_ok, minlength=n) == 0
-            return ids.astype(np.int32), per_row, complete
         keys = _hash_words(flat, starts, ends)
         _, first, inverse = np.unique(keys[:, 0], return_index=True, return_inverse=True)
         inverse = inverse.reshape(-1)
@@ -340,6 +339,25 @@ class ByteLevelBPE:
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
         per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
         complete = np.bincount(row, weights=~word_ok[inverse], minlength=n) == 0
+        return ids.astype(np.int32), per_row, complete
+
+    def _encode_fused(self, codes):
+        """Split and merge in compiled code, every word as it comes (no search for repeats)."""
+        n = len(codes)
+        top = int(codes.max())
+        first_b, last_b, width = _utf8_tables(top)
+        classes = _class_table(top // 4096 + 1)
+        symbols, word_len, word_row = _split_to_bytes(codes, classes, first_b, last_b, width, self._inner,
+                                                      self._byte_ids)
+        merged = self._merger.merge(symbols, word_len)
+        if merged is None:
+            return None
+        ids, _, lens = merged
+        per_row = np.bincount(word_row, weights=lens, minlength=n).astype(np.int64)
+        complete = np.ones(n, dtype=bool)
+        missing = np.flatnonzero(symbols < 0)
+        if missing.size:
+            complete[word_row[np.searchsorted(np.cumsum(word_len), missing, side="right")]] = False
         return ids.astype(np.int32), per_row, complete
 
     def _encode_slow(self, codes):

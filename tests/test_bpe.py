@@ -40,11 +40,21 @@ def trained():
     return ByteLevelBPE.train(codes, vocab_size=700, alphabet_size=201), SymbolBPE.train(codes, 500, 201)
 
 
-@settings(max_examples=60, deadline=None)
-@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=70))
-def test_encode_matches_hf_encode(trained, rows):
-    """Both BPEs give exactly the ids HF tokenizers gives on each row's string, for any batch size."""
+@pytest.fixture(scope="module", params=["compiled", "without-numba"])
+def variants(request, trained):
+    """The compiled merge, and the path taken without the speed extra (distinct words through HF)."""
     byte_level, symbol = trained
+    if request.param == "without-numba":
+        byte_level = ByteLevelBPE(byte_level.tokenizer)
+        byte_level._merger = None
+    return byte_level, symbol
+
+
+@settings(max_examples=40, deadline=None)
+@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=70))
+def test_encode_matches_hf_encode(variants, rows):
+    """Both BPEs give exactly the ids HF tokenizers gives on each row's string, for any batch size."""
+    byte_level, symbol = variants
     codes = np.array(rows, dtype=np.int64)
     expect = [byte_level.tokenizer.encode("".join(map(chr, row))).ids for row in codes]
     reps = 1 + (40000 // codes.size)  # also cross the size above which repeated words are searched for
