@@ -277,3 +277,19 @@ def split_to_bytes(codes, classes, first_b, last_b, width, inner, byte_ids):
             o += nb
             word_len[w] += nb
     return symbols, word_len[: w + 1], word_row[: w + 1]
+
+
+@njit(cache=True, nogil=True)
+def gather_bytes(ids, table, offsets, lengths):
+    """Concatenate the byte strings ``table[offsets[i]:offsets[i] + lengths[i]]`` of every id."""
+    total = 0
+    for t in ids:
+        total += lengths[t]
+    out = np.empty(total, dtype=np.uint8)
+    o = 0
+    for t in ids:
+        s = offsets[t]
+        for j in range(lengths[t]):
+            out[o + j] = table[s + j]
+        o += lengths[t]
+    return out

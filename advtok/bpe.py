@@ -35,9 +35,9 @@ SURROGATES = (0xD800, 0xDFFF)
 
 try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
     from advtok._merge_jit import build_table as _build_table, merge_words as _merge_words
-    from advtok._merge_jit import split_to_bytes as _split_to_bytes
+    from advtok._merge_jit import gather_bytes as _gather_bytes, split_to_bytes as _split_to_bytes
 except ImportError:  # pragma: no cover - depends on the environment
-    _merge_words = _build_table = _split_to_bytes = None
+    _merge_words = _build_table = _split_to_bytes = _gather_bytes = None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -254,6 +254,9 @@ class ByteLevelBPE:
         self._bytes_off = np.cumsum(self._bytes_len) - self._bytes_len
         self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
         self._bytes_obj = np.array(self._token_bytes + [b""], dtype=object)
+        self._bytes_u8 = self._bytes_flat.astype(np.uint8)
+        self._bytes_off_x = np.append(self._bytes_off, self._bytes_flat.size)
+        self._bytes_len_x = np.append(self._bytes_len, 0)
         # Per token: how many characters start in it, and whether it opens with a continuation byte.
         self._chars = np.array([sum((c & 0xC0) != 0x80 for c in b) for b in self._token_bytes], dtype=np.int64)
         self._opens_cont = np.array([bool(b) and (b[0] & 0xC0) == 0x80 for b in self._token_bytes] + [False])
@@ -453,7 +456,10 @@ class ByteLevelBPE:
         Returns None when it is not, and the caller takes the general path.
         """
         n = len(lengths)
-        joined = b"".join(self._bytes_obj[safe])
+        if _gather_bytes is not None:  # ``safe`` uses vocab_size for "no id": an empty entry
+            joined = _gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x).tobytes()
+        else:
+            joined = b"".join(self._bytes_obj[safe])
         try:
             text = joined.decode("utf-8")
         except UnicodeDecodeError:
