@@ -293,3 +293,35 @@ def gather_bytes(ids, table, offsets, lengths):
             out[o + j] = table[s + j]
         o += lengths[t]
     return out
+
+
+@njit(cache=True, nogil=True)
+def tokens_to_codes(flat, lengths, k, cp_flat, cp_off, cp_len, whole, n_vocab):
+    """Ragged ids -> (codes (N, K), state (N,)) through each token's own code points.
+
+    state: 0 valid; 1 an id out of range; 2 wrong number of values; 3 a token that is not whole
+    UTF-8 characters (the caller decodes that row from bytes instead).
+    """
+    n = lengths.size
+    codes = np.zeros((n, k), dtype=np.int64)
+    state = np.zeros(n, dtype=np.int64)
+    o = 0
+    for i in range(n):
+        count = 0
+        for t in range(lengths[i]):
+            tid = flat[o + t]
+            if tid < 0 or tid >= n_vocab:
+                state[i] = 1
+                break
+            if not whole[tid]:
+                state[i] = 3
+                break
+            s = cp_off[tid]
+            for j in range(cp_len[tid]):
+                if count < k:
+                    codes[i, count] = cp_flat[s + j]
+                count += 1
+        if state[i] == 0 and count != k:
+            state[i] = 2
+        o += lengths[i]
+    return codes, state

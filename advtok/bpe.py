@@ -36,8 +36,9 @@ SURROGATES = (0xD800, 0xDFFF)
 try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
     from advtok._merge_jit import build_table as _build_table, merge_words as _merge_words
     from advtok._merge_jit import gather_bytes as _gather_bytes, split_to_bytes as _split_to_bytes
+    from advtok._merge_jit import tokens_to_codes as _tokens_to_codes
 except ImportError:  # pragma: no cover - depends on the environment
-    _merge_words = _build_table = _split_to_bytes = _gather_bytes = None
+    _merge_words = _build_table = _split_to_bytes = _gather_bytes = _tokens_to_codes = None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -255,6 +256,17 @@ class ByteLevelBPE:
         self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
         self._bytes_obj = np.array(self._token_bytes + [b""], dtype=object)
         self._bytes_u8 = self._bytes_flat.astype(np.uint8)
+        # Code points of every token whose bytes are whole UTF-8 characters (most tokens).
+        cps = []
+        for b in self._token_bytes:
+            try:
+                cps.append([ord(c) for c in b.decode("utf-8")] if b else None)
+            except UnicodeDecodeError:
+                cps.append(None)
+        self._whole = np.array([c is not None for c in cps], dtype=np.bool_)
+        self._cp_len = np.array([len(c) if c else 0 for c in cps], dtype=np.int64)
+        self._cp_off = np.cumsum(self._cp_len) - self._cp_len
+        self._cp_flat = np.array([v for c in cps if c for v in c], dtype=np.int64)
         self._bytes_off_x = np.append(self._bytes_off, self._bytes_flat.size)
         self._bytes_len_x = np.append(self._bytes_len, 0)
         # Per token: how many characters start in it, and whether it opens with a continuation byte.
@@ -419,6 +431,17 @@ class ByteLevelBPE:
         exactly K values.
         """
         n = len(lengths)
+        if _tokens_to_codes is not None:
+            codes, state = _tokens_to_codes(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len, self._whole,
+                                            self.vocab_size)
+            if not (state == 3).any():
+                valid = state == 0
+                reasons: list[str | None] = [None] * n
+                offsets = np.concatenate([[0], np.cumsum(lengths)])
+                for i in np.flatnonzero(~valid).tolist():
+                    reasons[i] = self._why_invalid(flat[offsets[i] : offsets[i + 1]], k)
+                codes[~valid] = 0
+                return codes, valid, reasons
         row_of = np.repeat(np.arange(n), lengths)
         in_range = (flat >= 0) & (flat < self.vocab_size)
         valid = np.bincount(row_of[~in_range], minlength=n) == 0
