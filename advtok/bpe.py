@@ -7,8 +7,9 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
     The reference FAST processor's tokenizer, bit for bit: codes become
     characters with ``chr``, a GPT-2 regex splits them into words, every word
     is UTF-8 encoded and merged byte-level. Encoding here reproduces its ids
-    exactly but runs the regex split as array code and merges each distinct
-    word once per call, which is many times faster than a per-chunk call.
+    exactly, with the split and the merge compiled (``advtok._merge_jit``, the
+    ``speed`` extra) over the whole batch; without numba the split runs as
+    array code and each distinct word goes through HF tokenizers once.
     Decoding checks what the reference does not: ids out of range, byte
     sequences that are not UTF-8, and the wrong number of values.
 
