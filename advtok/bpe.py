@@ -317,7 +317,9 @@ class ByteLevelBPE:
         """Like ``encode``, as one flat int32 array, per-row lengths, and per-row completeness.
 
         A row is incomplete when the vocabulary lacks the byte symbols of one of
-        its values: the reference BPE then drops that value without a word.
+        its values: the reference BPE then drops that value without a word (and
+        may merge across the gap). Its ids are not the reference's; callers
+        refuse such rows.
         """
         codes = np.asarray(codes, dtype=np.int64)
         n, k = codes.shape
