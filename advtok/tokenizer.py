@@ -136,17 +136,16 @@ class Tokenizer:
             x = x.astype(np.float64)
         return x
 
-    def _normalized(self, x: np.ndarray) -> np.ndarray:
-        if self.normalizer is None:
-            return x  # the reference keeps the input dtype (float32 stays float32)
-        return self.normalizer.normalize(x)
+    def _normalized(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalized chunks and per-dim clip counts; without normalization the input as it is."""
+        if self.normalizer is None:  # the reference keeps the input dtype (float32 stays float32)
+            return x, np.zeros(x.shape[-1], dtype=np.int64)
+        return self.normalizer.normalize_counted(x)
 
     def clip_counts(self, chunks) -> dict:
         """How many values encoding these chunks would clip: per dim by normalization, and by the code range."""
-        x = self._check_chunks(chunks)
-        by_norm = (self.normalizer.clip_counts(x) if self.normalizer is not None
-                   else np.zeros(x.shape[-1], dtype=np.int64))
-        return {"normalization": by_norm, "code_range": self.code.clipped(self._normalized(x))}
+        z, by_norm = self._normalized(self._check_chunks(chunks))
+        return {"normalization": by_norm, "code_range": self.code.clipped(z)}
 
     def encode(self, chunks) -> list[np.ndarray]:
         """Raw chunks (N, H, D) or (H, D) -> a list of N 1-D int32 id arrays.
@@ -155,15 +154,12 @@ class Tokenizer:
         reported with a ``ClipWarning``; nothing is clipped silently.
         """
         x = self._check_chunks(chunks)
-        if self.normalizer is None:
-            z = x  # the reference keeps the input dtype (float32 stays float32)
-        else:
-            z, counts = self.normalizer.normalize_counted(x)
-            if counts.any():
-                dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
-                warnings.warn(ClipWarning(
-                    f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
-                    "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=2)
+        z, counts = self._normalized(x)
+        if counts.any():
+            dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
+            warnings.warn(ClipWarning(
+                f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
+                "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=2)
         out = self.code.clipped(z)
         if out:
             warnings.warn(ClipWarning(f"{out} quantized values fell outside the code range and were clipped to it; "
