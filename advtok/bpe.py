@@ -340,7 +340,7 @@ class ByteLevelBPE:
             if fused is not None:
                 return fused
         starts2d = gpt2_word_starts(codes)
-        first_b, last_b, width = _utf8_tables(int(codes.max()))
+        first_b, last_b, _ = _utf8_tables(int(codes.max()))
         # No token holds the byte pair across a "safe" boundary, so no merge can cross it and the
         # pieces on both sides merge independently: shorter pieces, which repeat more often.
         starts2d[:, 1:] |= ~self._inner[last_b[codes[:, :-1]], first_b[codes[:, 1:]]]
@@ -353,7 +353,7 @@ class ByteLevelBPE:
         inverse = inverse.reshape(-1)
         if not np.array_equal(keys[first[inverse], 1], keys[:, 1]):  # pragma: no cover - 2**-64 odds
             return self._encode_slow(codes)
-        tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first], width)
+        tok_flat, tok_off, tok_len, word_ok = self._merge_words(flat, starts[first], ends[first])
         ids, lens = ragged.gather(tok_flat, tok_off, tok_len, inverse)
         per_row = np.bincount(row, weights=lens, minlength=n).astype(np.int64)
         complete = np.bincount(row, weights=~word_ok[inverse], minlength=n) == 0
@@ -383,46 +383,25 @@ class ByteLevelBPE:
         back, valid, _ = self.decode(flat, lengths, codes.shape[1])
         return flat.astype(np.int32), lengths, valid & (back == codes).all(axis=1)
 
-    def _merge_words(self, flat, starts, ends, width):
-        """BPE ids of each word ``flat[s:e]`` (code points), as ragged (flat, offsets, lengths, ok).
+    def _merge_words(self, flat, starts, ends):
+        """BPE ids of each word ``flat[s:e]`` through HF tokenizers, as ragged (flat, offsets, lengths, ok).
 
-        ``width`` is the UTF-8 byte count per code point; ``ok`` is False for words
-        holding a byte the vocabulary has no symbol for.
+        The path without the compiled merge. ``ok`` is False for words holding
+        a byte the vocabulary has no symbol for.
         """
-        if self._merger is None:
-            return self._merge_words_hf(flat, starts, ends)
-        lengths = ends - starts
-        pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
-        cps = flat[pos]
-        raw = np.frombuffer(_codes_to_str(cps).encode("utf-8"), dtype=np.uint8)
-        w = width[cps]
-        word_bytes = np.add.reduceat(w, np.cumsum(lengths) - lengths) if len(lengths) else w[:0]
-        symbols = self._byte_ids[raw]
-        merged = self._merger.merge(symbols, word_bytes)
-        if merged is None:
-            return self._merge_words_hf(flat, starts, ends)
-        missing = np.flatnonzero(symbols < 0)
-        word_ok = np.ones(len(lengths), dtype=bool)
-        if missing.size:
-            word_ok[np.searchsorted(np.cumsum(word_bytes), missing, side="right")] = False
-        return (*merged, word_ok)
-
-    def _merge_words_hf(self, flat, starts, ends, width=None):
-        """The same through HF tokenizers, one word at a time (without the ``speed`` extra)."""
         model = self.tokenizer.model
         lengths = ends - starts
         pos = np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths - starts, lengths)
         text = _codes_to_str(flat[pos])
         bounds = np.concatenate([[0], np.cumsum(lengths)]).tolist()
-        pieces = []
+        pieces, word_ok = [], []
         for s, e in zip(bounds[:-1], bounds[1:]):
-            word = text[s:e].encode("utf-8").decode("latin-1").translate(_BYTE_LEVEL)
-            pieces.append([t.id for t in model.tokenize(word)])
+            raw = text[s:e].encode("utf-8")
+            word_ok.append(bool((self._byte_ids[np.frombuffer(raw, dtype=np.uint8)] >= 0).all()))
+            pieces.append([t.id for t in model.tokenize(raw.decode("latin-1").translate(_BYTE_LEVEL))])
         tok_len = np.array([len(p) for p in pieces], dtype=np.int64)
         tok_flat = np.fromiter((i for p in pieces for i in p), dtype=np.int64, count=int(tok_len.sum()))
-        word_ok = np.array([all(self._byte_ids[b] >= 0 for b in text[s:e].encode("utf-8"))
-                            for s, e in zip(bounds[:-1], bounds[1:])], dtype=bool)
-        return tok_flat, np.cumsum(tok_len) - tok_len, tok_len, word_ok
+        return tok_flat, np.cumsum(tok_len) - tok_len, tok_len, np.array(word_ok, dtype=bool)
 
     # -- decoding -------------------------------------------------------------------------
     def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
