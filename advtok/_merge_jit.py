@@ -1,13 +1,18 @@
-"""Compiled BPE merging (numba, the ``speed`` extra): HF tokenizers' merge result, all words in one pass.
+"""Compiled BPE encoding (numba, the ``speed`` extra): HF tokenizers' merge result, many rows per call.
 
 HF tokenizers merges each word with a priority queue ordered by (merge rank,
 position). A BPE merge table has one property that makes a queue unneeded: a
 pair that contains the token a merge just made always ranks after that merge
 (the token did not exist before it). So every word applies its merges in
-non-decreasing rank order, and all words can be processed together, rank by
-rank, from buckets; inside a bucket positions run left to right, which is the
-queue's tie-break. Should a table break that property, the function says so
-and the caller falls back to HF tokenizers.
+non-decreasing rank order, and all words of a block can be processed
+together, rank by rank, from buckets. Inside a bucket the order matters only
+for a pair of two equal symbols ``(x, x)``, whose occurrences can overlap; the
+queue then pairs each run of ``x`` from its left end, and so does the loop
+here. Should a table break the rank property, the functions say so and the
+caller falls back to HF tokenizers.
+
+Words of a block live in one linked list; a word-start flag on a node stops
+pairs from forming across it.
 """
 
 from __future__ import annotations
@@ -15,268 +20,407 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
 
 @njit(cache=True, inline="always")
-def _lookup(table_keys, table_vals, key):
-    """Open-addressing hash lookup of a pair key; -1 when absent."""
+def _slot(key, mask):
+    return np.int64((np.uint64(key) * _GOLDEN) >> np.uint64(40)) & mask
+
+
+@njit(cache=True, inline="always")
+def _rank(table_keys, table_ranks, left, right, n_ids):
+    """Merge rank of the pair (left, right); -1 when the table has no such merge.
+
+    A table with no keys is dense: ``table_ranks[left * n_ids + right]``.
+    """
+    key = np.int64(left) * n_ids + right
+    if table_keys.size == 0:
+        return np.int64(table_ranks[key])
     mask = table_keys.size - 1
-    h = (key * 0x9E3779B97F4A7C15) >> 20 & mask
+    h = _slot(key, mask)
     while True:
         k = table_keys[h]
         if k == key:
-            return table_vals[h]
+            return np.int64(table_ranks[h])
         if k == -1:
-            return -1
+            return np.int64(-1)
         h = (h + 1) & mask
 
 
 @njit(cache=True, nogil=True)
-def build_table(keys):
-    """Hash table from pair key to its index in ``keys``."""
+def build_table(keys, ranks):
+    """Open-addressing hash table from pair key (left * n_ids + right) to merge rank.
+
+    A pair listed twice keeps its last rank, as HF tokenizers' merge map does.
+    """
     size = 1
     while size < 4 * max(keys.size, 1):
         size <<= 1
     table_keys = np.full(size, -1, dtype=np.int64)
-    table_vals = np.full(size, -1, dtype=np.int64)
+    table_ranks = np.full(size, -1, dtype=np.int32)
     mask = size - 1
     for i in range(keys.size):
-        h = (keys[i] * 0x9E3779B97F4A7C15) >> 20 & mask
-        while table_keys[h] != -1:
+        h = _slot(keys[i], mask)
+        while table_keys[h] != -1 and table_keys[h] != keys[i]:
             h = (h + 1) & mask
-        table_keys[h] = keys[i]
-        table_vals[h] = i
-    return table_keys, table_vals
+        if table_keys[h] == -1 or ranks[i] > table_ranks[h]:
+            table_keys[h] = keys[i]
+            table_ranks[h] = ranks[i]
+    return table_keys, table_ranks
 
 
 BLOCK = 1 << 12  # symbols merged together; small enough to stay in cache
 
 
-@njit(cache=True, nogil=True)
-def merge_words(symbols, word_len, table_keys, table_vals, ranks, news, n_ids):
-    """Ragged initial symbols (-1 = no id, dropped) -> (merged flat ids, lengths, ok)."""
-    n_words = word_len.size
-    n_ranks = 1
-    for r in ranks:
-        if r + 1 > n_ranks:
-            n_ranks = r + 1
-    longest = 0
-    for w in range(n_words):
-        longest = max(longest, word_len[w])
-    size = max(BLOCK, longest) + 1
-    sym = np.empty(size, dtype=np.int32)
-    nxt = np.empty(size, dtype=np.int32)
-    prv = np.empty(size, dtype=np.int32)
-    first = np.empty(size, dtype=np.int32)
-    head = np.full(n_ranks, -1, dtype=np.int32)
-    pool_pos = np.empty(3 * size, dtype=np.int32)
-    pool_next = np.empty(3 * size, dtype=np.int32)
-    buf = np.empty(3 * size, dtype=np.int32)
-    # Per merge rank: the pair it merges (keys are left * n_ids + right) and where it sits in `news`.
-    left_of = np.full(n_ranks, -1, dtype=np.int64)
-    right_of = np.full(n_ranks, -1, dtype=np.int64)
-    rank_to_m = np.zeros(n_ranks, dtype=np.int64)
-    for i in range(table_keys.size):
-        m = table_vals[i]
-        if m >= 0:
-            rank_to_m[ranks[m]] = m
-            left_of[ranks[m]] = table_keys[i] // n_ids
-            right_of[ranks[m]] = table_keys[i] % n_ids
-    out = np.empty(symbols.size, dtype=np.int64)
-    out_len = np.zeros(n_words, dtype=np.int64)
-    o = 0
-    j = 0
-    w0 = 0
-    while w0 < n_words:
-        # One block: whole words, up to BLOCK symbols (or one longer word).
-        w1 = w0
-        count = 0
-        while w1 < n_words and (w1 == w0 or count + word_len[w1] <= BLOCK):
-            count += word_len[w1]
-            w1 += 1
-        n = 0
-        for w in range(w0, w1):
-            last = -1
-            first[w - w0] = -1
-            for _ in range(word_len[w]):
-                s = symbols[j]
-                j += 1
-                if s < 0:
-                    continue
-                sym[n] = s
-                prv[n] = last
-                nxt[n] = -1
-                if last >= 0:
-                    nxt[last] = n
-                else:
-                    first[w - w0] = n
-                last = n
-                n += 1
-        if not _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news,
-                            n_ids, n_ranks, left_of, right_of, rank_to_m):
-            return out[:0], out_len, False
-        for w in range(w0, w1):
-            i = first[w - w0]
-            while i >= 0:
-                out[o] = sym[i]
-                o += 1
-                out_len[w] += 1
-                i = nxt[i]
-        w0 = w1
-    return out[:o], out_len, True
+@njit(cache=True, inline="always")
+def _push(pool_pos, pool_next, head, used, node, r):
+    pool_pos[used] = node
+    pool_next[used] = head[r]
+    head[r] = used
+    return used + 1
+
+
+@njit(cache=True, inline="always")
+def _unlink(node, nxt, prv, sym):
+    a, b = prv[node], nxt[node]
+    if a >= 0:
+        nxt[a] = b
+    if b >= 0:
+        prv[b] = a
+    sym[node] = -1
 
 
 @njit(cache=True, nogil=True)
-def _merge_block(sym, nxt, prv, n, head, pool_pos, pool_next, buf, table_keys, table_vals, ranks, news, n_ids,
-                 n_ranks, left_of, right_of, rank_to_m):
+def _merge_runs(sym, cnt, nxt, prv, wstart, n, head, pool_pos, pool_next, table_keys, table_ranks, left_of,
+                right_of, new_of, self_rank, n_ids):
+    """Merge a block of run nodes in place. Returns the node count, or -1 when the table is not rank-monotone.
+
+    Node i stands for ``cnt[i]`` consecutive copies of the symbol ``sym[i]``
+    (merged-away nodes get sym -1). Neighbouring nodes of one word never share
+    a symbol, so a pair ``(x, x)`` lives inside a node, and ``(x, y)`` at the
+    border of two. Merging ``(x, x)`` halves a run as pairing it from the left
+    would; merging ``(x, y)`` takes one symbol from each side.
+    """
     used = 0
-    lo_rank = n_ranks
-    # Initial pairs, pushed right to left so that each bucket lists them left to right.
-    for i in range(n - 1, -1, -1):
-        if nxt[i] >= 0:
-            m = _lookup(table_keys, table_vals, np.int64(sym[i]) * n_ids + sym[nxt[i]])
-            if m >= 0:
-                r = ranks[m]
-                pool_pos[used] = i
-                pool_next[used] = head[r]
-                head[r] = used
-                used += 1
-                lo_rank = min(lo_rank, r)
-    ok = True
-    for r in range(lo_rank, n_ranks):
+    lo = head.size
+    hi = -1
+    for i in range(n):
+        if cnt[i] >= 2 and self_rank[sym[i]] >= 0:
+            used = _push(pool_pos, pool_next, head, used, i, self_rank[sym[i]])
+            lo = min(lo, self_rank[sym[i]])
+            hi = max(hi, self_rank[sym[i]])
+        if i + 1 < n and not wstart[i + 1]:
+            r = _rank(table_keys, table_ranks, sym[i], sym[i + 1], n_ids)
+            if r >= 0:
+                used = _push(pool_pos, pool_next, head, used, i, r)
+                lo = min(lo, r)
+                hi = max(hi, r)
+    r = lo
+    while r <= hi:
         e = head[r]
-        if e < 0:
-            continue
-        count = 0
-        ordered = True
-        while e >= 0:
-            buf[count] = pool_pos[e]
-            if count and buf[count] < buf[count - 1]:
-                ordered = False
-            count += 1
-            e = pool_next[e]
         head[r] = -1
-        if not ordered:
-            buf[:count].sort()
-        want_left, want_right, new_id = left_of[r], right_of[r], news[rank_to_m[r]]
-        for t in range(count):
-            pos = buf[t]
-            right = nxt[pos]
-            if right < 0 or sym[pos] != want_left or sym[right] != want_right:
-                continue  # stale: the pair changed since it was queued
-            sym[pos] = new_id
-            sym[right] = -1
-            after = nxt[right]
-            nxt[pos] = after
-            if after >= 0:
-                prv[after] = pos
-            for side in range(2):
-                a = prv[pos] if side == 0 else pos
-                b = pos if side == 0 else after
-                if a >= 0 and b >= 0:
-                    m2 = _lookup(table_keys, table_vals, np.int64(sym[a]) * n_ids + sym[b])
-                    if m2 >= 0:
-                        r2 = ranks[m2]
-                        if r2 <= r:
-                            ok = False
-                        pool_pos[used] = a
-                        pool_next[used] = head[r2]
-                        head[r2] = used
-                        used += 1
-        if not ok:
-            head[:] = -1
-            return False
-    return True
+        x, y, z = left_of[r], right_of[r], new_of[r]
+        while e >= 0:
+            p = pool_pos[e]
+            e = pool_next[e]
+            if sym[p] != x:
+                continue  # stale: the node changed since it was queued
+            if x == y:
+                c = cnt[p]
+                if c < 2:
+                    continue
+                zn = p
+                sym[p] = z
+                cnt[p] = c // 2
+                if c % 2:  # the odd copy of x stays, right of the new run
+                    t = n
+                    n += 1
+                    sym[t] = x
+                    cnt[t] = 1
+                    wstart[t] = False
+                    after = nxt[p]
+                    prv[t] = p
+                    nxt[t] = after
+                    nxt[p] = t
+                    if after >= 0:
+                        prv[after] = t
+                    if after >= 0 and not wstart[after]:
+                        r2 = _rank(table_keys, table_ranks, x, sym[after], n_ids)
+                        if r2 >= 0:
+                            if r2 <= r:
+                                return -1
+                            used = _push(pool_pos, pool_next, head, used, t, r2)
+                            hi = max(hi, r2)
+            else:
+                q = nxt[p]
+                if q < 0 or wstart[q] or sym[q] != y:
+                    continue
+                if cnt[p] == 1:
+                    zn = p
+                    sym[p] = z
+                    if cnt[q] == 1:
+                        _unlink(q, nxt, prv, sym)
+                    else:
+                        cnt[q] -= 1
+                elif cnt[q] == 1:
+                    cnt[p] -= 1
+                    zn = q
+                    sym[q] = z
+                else:
+                    cnt[p] -= 1
+                    cnt[q] -= 1
+                    zn = n
+                    n += 1
+                    sym[zn] = z
+                    cnt[zn] = 1
+                    wstart[zn] = False
+                    prv[zn] = p
+                    nxt[zn] = q
+                    nxt[p] = zn
+                    prv[q] = zn
+            # Runs stay maximal: absorb a neighbour that now holds z too.
+            if not wstart[zn] and sym[prv[zn]] == z:
+                left = prv[zn]
+                cnt[left] += cnt[zn]
+                _unlink(zn, nxt, prv, sym)
+                zn = left
+            after = nxt[zn]
+            if after >= 0 and not wstart[after] and sym[after] == z:
+                cnt[zn] += cnt[after]
+                _unlink(after, nxt, prv, sym)
+            # Queue the pairs the new run takes part in.
+            if cnt[zn] >= 2 and self_rank[z] >= 0:
+                if self_rank[z] <= r:
+                    return -1
+                used = _push(pool_pos, pool_next, head, used, zn, self_rank[z])
+                hi = max(hi, self_rank[z])
+            if not wstart[zn]:
+                left = prv[zn]
+                r2 = _rank(table_keys, table_ranks, sym[left], z, n_ids)
+                if r2 >= 0:
+                    if r2 <= r:
+                        return -1
+                    used = _push(pool_pos, pool_next, head, used, left, r2)
+                    hi = max(hi, r2)
+            after = nxt[zn]
+            if after >= 0 and not wstart[after]:
+                r2 = _rank(table_keys, table_ranks, z, sym[after], n_ids)
+                if r2 >= 0:
+                    if r2 <= r:
+                        return -1
+                    used = _push(pool_pos, pool_next, head, used, zn, r2)
+                    hi = max(hi, r2)
+        r += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _flush(sym, cnt, nxt, prv, wstart, m, rows, row_first, out, o, lengths, head, pool_pos, pool_next, table_keys,
+           table_ranks, left_of, right_of, new_of, self_rank, n_ids):
+    """Link and merge the m run nodes of a block, then append each row's ids to ``out``. Returns (out, o, ok)."""
+    for t in range(m):
+        prv[t] = t - 1
+        nxt[t] = t + 1
+    if m:
+        nxt[m - 1] = -1
+    if _merge_runs(sym, cnt, nxt, prv, wstart, m, head, pool_pos, pool_next, table_keys, table_ranks, left_of,
+                   right_of, new_of, self_rank, n_ids) < 0:
+        return out, o, False
+    for b in range(rows.size):
+        t = row_first[b]
+        end = row_first[b + 1] if b + 1 < rows.size else m
+        if t == end:
+            continue  # a row with no symbols
+        stop = end if b + 1 < rows.size else -1
+        while t != stop:
+            c = cnt[t]
+            if o + c > out.size:
+                grown = np.empty(max(2 * out.size, o + c), dtype=np.int32)
+                grown[:o] = out[:o]
+                out = grown
+            for _ in range(c):
+                out[o] = sym[t]
+                o += 1
+            lengths[rows[b]] += c
+            t = nxt[t]
+    return out, o, True
+
+
+@njit(cache=True, nogil=True)
+def _buffers(cap, n_ranks):
+    """Node arrays for a block of up to ``cap`` symbols (merges add at most one node each)."""
+    sym = np.empty(2 * cap + 1, dtype=np.int32)
+    cnt = np.empty(2 * cap + 1, dtype=np.int32)
+    nxt = np.empty(2 * cap + 1, dtype=np.int32)
+    prv = np.empty(2 * cap + 1, dtype=np.int32)
+    wstart = np.empty(2 * cap + 1, dtype=np.bool_)
+    head = np.full(n_ranks, -1, dtype=np.int32)
+    pool_pos = np.empty(6 * cap + 8, dtype=np.int32)  # 2 pairs per node at first, at most 4 per merge
+    pool_next = np.empty(6 * cap + 8, dtype=np.int32)
+    return sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next
 
 
 _L, _N, _O, _W, _P = 0, 1, 2, 3, 4
 
 
-@njit(cache=True, nogil=True)
-def split_to_bytes(codes, classes, first_b, last_b, width, inner, byte_ids):
-    """Rows of code points -> the byte-level symbols of their words, split as the reference splits.
+@njit(cache=True, inline="always")
+def _word_starts(row, k, classes, first_b, last_b, inner, cls, start, apos):
+    """Fill ``start[:k]``: where the reference splits a row of code points into words.
 
     Words follow the GPT-2 pattern (see ``advtok.bpe.gpt2_word_starts``, which this mirrors) and
-    are cut further where no token holds the byte pair. Returns (symbols, word lengths in bytes,
-    row of each word); a symbol of -1 is a byte the vocabulary has no id for.
+    are cut further where no token holds the byte pair, so no merge can cross the cut.
+    """
+    for j in range(k):
+        cls[j] = classes[row[j]]
+    for j in range(k):
+        g = _W if cls[j] >= _W else cls[j]
+        gp = _W if j and cls[j - 1] >= _W else (cls[j - 1] if j else -1)
+        start[j] = j == 0 or g != gp
+    for j in range(k - 1):
+        if cls[j] >= _W and cls[j + 1] < _W:  # the last whitespace before a word stands alone ...
+            start[j] = True
+            if cls[j] == _P:  # ... and a plain space there joins the next word
+                start[j + 1] = False
+    # Contractions where an apostrophe starts a word (collected first, as the array version does).
+    n_apos = 0
+    for j in range(k):
+        if row[j] == 39 and start[j]:
+            apos[n_apos] = j
+            n_apos += 1
+    for t in range(n_apos):
+        a = apos[t]
+        length = 0
+        if a + 1 < k:
+            c1 = row[a + 1]
+            if c1 == 115 or c1 == 116 or c1 == 109 or c1 == 100:  # s t m d
+                length = 2
+            elif a + 2 < k:
+                c2 = row[a + 2]
+                if (c1 == 114 and c2 == 101) or (c1 == 118 and c2 == 101) or (c1 == 108 and c2 == 108):
+                    length = 3  # re ve ll
+        if length:
+            for s in range(a + 1, a + length):
+                start[s] = False
+            if a + length < k:
+                start[a + length] = True
+    for j in range(1, k):
+        if not inner[last_b[row[j - 1]], first_b[row[j]]]:
+            start[j] = True
+
+
+@njit(cache=True, nogil=True)
+def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, table_keys, table_ranks, left_of,
+                     right_of, new_of, self_rank, n_ids):
+    """Rows of code points -> the reference's byte-level BPE ids: (flat int32, lengths, complete, ok).
+
+    A row is incomplete when the vocabulary has no id for one of its bytes; the
+    byte is dropped, as the reference drops it. ``ok`` is False when the merge
+    table is not rank-monotone.
     """
     n, k = codes.shape
-    total = 0
-    for i in range(n):
-        for j in range(k):
-            total += width[codes[i, j]]
-    symbols = np.empty(total, dtype=np.int64)
-    word_len = np.empty(n * k, dtype=np.int64)
-    word_row = np.empty(n * k, dtype=np.int64)
+    cap = max(BLOCK, 4 * k)
+    sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
     start = np.empty(k, dtype=np.bool_)
     cls = np.empty(k, dtype=np.int64)
+    apos = np.empty(k, dtype=np.int64)
+    rows = np.empty(cap, dtype=np.int64)
+    row_first = np.empty(cap + 1, dtype=np.int64)
+    out = np.empty(max(1024, 64 * n), dtype=np.int32)
+    lengths = np.zeros(n, dtype=np.int64)
+    complete = np.ones(n, dtype=np.bool_)
     o = 0
-    w = -1
+    m = 0
+    nb_rows = 0
     for i in range(n):
         row = codes[i]
+        need = 0
         for j in range(k):
-            cls[j] = classes[row[j]]
+            need += width[row[j]]
+        if m + need > cap or nb_rows == cap:
+            out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
+                                pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
+                                n_ids)
+            if not ok:
+                return out[:0], lengths, complete, False
+            m = 0
+            nb_rows = 0
+        rows[nb_rows] = i
+        row_first[nb_rows] = m
+        _word_starts(row, k, classes, first_b, last_b, inner, cls, start, apos)
+        carry = False  # a word start waiting for the word's first byte that has an id
         for j in range(k):
-            g = _W if cls[j] >= _W else cls[j]
-            gp = _W if j and cls[j - 1] >= _W else (cls[j - 1] if j else -1)
-            start[j] = j == 0 or g != gp
-        for j in range(k - 1):
-            if cls[j] >= _W and cls[j + 1] < _W:  # the last whitespace before a word stands alone ...
-                start[j] = True
-                if cls[j] == _P:  # ... and a plain space there joins the next word
-                    start[j + 1] = False
-        # Contractions where an apostrophe starts a word (collected first, as the array version does).
-        n_apos = 0
-        for j in range(k):
-            if row[j] == 39 and start[j]:
-                n_apos += 1
-        apos = np.empty(n_apos, dtype=np.int64)
-        n_apos = 0
-        for j in range(k):
-            if row[j] == 39 and start[j]:
-                apos[n_apos] = j
-                n_apos += 1
-        for a in apos:
-            length = 0
-            if a + 1 < k:
-                c1 = row[a + 1]
-                if c1 == 115 or c1 == 116 or c1 == 109 or c1 == 100:  # s t m d
-                    length = 2
-                elif a + 2 < k:
-                    c2 = row[a + 2]
-                    if (c1 == 114 and c2 == 101) or (c1 == 118 and c2 == 101) or (c1 == 108 and c2 == 108):
-                        length = 3  # re ve ll
-            if length:
-                for t in range(a + 1, a + length):
-                    start[t] = False
-                if a + length < k:
-                    start[a + length] = True
-        for j in range(1, k):
-            if not inner[last_b[row[j - 1]], first_b[row[j]]]:
-                start[j] = True
-        for j in range(k):
-            if start[j]:
-                w += 1
-                word_len[w] = 0
-                word_row[w] = i
             cp = row[j]
+            carry = carry or start[j]
             nb = width[cp]
-            if nb == 1:
-                symbols[o] = byte_ids[cp]
-            elif nb == 2:
-                symbols[o] = byte_ids[0xC0 | (cp >> 6)]
-                symbols[o + 1] = byte_ids[0x80 | (cp & 0x3F)]
-            elif nb == 3:
-                symbols[o] = byte_ids[0xE0 | (cp >> 12)]
-                symbols[o + 1] = byte_ids[0x80 | ((cp >> 6) & 0x3F)]
-                symbols[o + 2] = byte_ids[0x80 | (cp & 0x3F)]
-            else:
-                symbols[o] = byte_ids[0xF0 | (cp >> 18)]
-                symbols[o + 1] = byte_ids[0x80 | ((cp >> 12) & 0x3F)]
-                symbols[o + 2] = byte_ids[0x80 | ((cp >> 6) & 0x3F)]
-                symbols[o + 3] = byte_ids[0x80 | (cp & 0x3F)]
-            o += nb
-            word_len[w] += nb
-    return symbols, word_len[: w + 1], word_row[: w + 1]
+            for b in range(nb):
+                if nb == 1:
+                    byte = cp
+                elif b == 0:
+                    byte = (0xC0 if nb == 2 else 0xE0 if nb == 3 else 0xF0) | (cp >> (6 * (nb - 1)))
+                else:
+                    byte = 0x80 | ((cp >> (6 * (nb - 1 - b))) & 0x3F)
+                s = byte_ids[byte]
+                if s < 0:
+                    complete[i] = False
+                    continue
+                if not carry and m > row_first[nb_rows] and sym[m - 1] == s:
+                    cnt[m - 1] += 1  # the run goes on
+                    continue
+                sym[m] = s
+                cnt[m] = 1
+                wstart[m] = carry
+                carry = False
+                m += 1
+        nb_rows += 1
+        row_first[nb_rows] = m
+    out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head, pool_pos,
+                        pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
+    if not ok:
+        return out[:0], lengths, complete, False
+    return out[:o], lengths, complete, True
+
+
+@njit(cache=True, nogil=True)
+def encode_symbol_rows(symbols, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
+    """Rows of symbol ids, each row one word -> (flat int32 ids, lengths, ok)."""
+    n, k = symbols.shape
+    cap = max(BLOCK, k)
+    sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
+    rows = np.empty(cap, dtype=np.int64)
+    row_first = np.empty(cap + 1, dtype=np.int64)
+    out = np.empty(max(1024, 16 * n), dtype=np.int32)
+    lengths = np.zeros(n, dtype=np.int64)
+    o = 0
+    m = 0
+    nb_rows = 0
+    for i in range(n):
+        if m + k > cap or nb_rows == cap:
+            out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
+                                pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
+                                n_ids)
+            if not ok:
+                return out[:0], lengths, False
+            m = 0
+            nb_rows = 0
+        rows[nb_rows] = i
+        row_first[nb_rows] = m
+        for j in range(k):
+            s = symbols[i, j]
+            if j and sym[m - 1] == s:
+                cnt[m - 1] += 1
+                continue
+            sym[m] = s
+            cnt[m] = 1
+            wstart[m] = j == 0
+            m += 1
+        nb_rows += 1
+        row_first[nb_rows] = m
+    out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head, pool_pos,
+                        pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
+    if not ok:
+        return out[:0], lengths, False
+    return out[:o], lengths, True
 
 
 @njit(cache=True, nogil=True)

@@ -35,11 +35,9 @@ from advtok.errors import AdvtokError
 SURROGATES = (0xD800, 0xDFFF)
 
 try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
-    from advtok._merge_jit import build_table as _build_table, merge_words as _merge_words
-    from advtok._merge_jit import gather_bytes as _gather_bytes, split_to_bytes as _split_to_bytes
-    from advtok._merge_jit import tokens_to_codes as _tokens_to_codes
+    from advtok import _merge_jit as _jit
 except ImportError:  # pragma: no cover - depends on the environment
-    _merge_words = _build_table = _split_to_bytes = _gather_bytes = _tokens_to_codes = None
+    _jit = None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -163,28 +161,55 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.stack(out, axis=1)
 
 
-PARALLEL_SYMBOLS = 1 << 20  # below this, one thread is quicker than starting more
+DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 MB)
+PARALLEL_SYMBOLS = 1 << 18  # below this, one thread is quicker than starting more
 
 
-def _split_work(word_len: np.ndarray, parts: int) -> list[tuple[int, int]]:
-    """Cut words into ``parts`` contiguous ranges of about equal symbol count."""
-    cum = np.cumsum(word_len)
-    cuts = np.searchsorted(cum, cum[-1] * np.arange(1, parts) / parts)
-    edges = [0, *sorted(set(int(c) for c in cuts if 0 < c < len(word_len))), len(word_len)]
-    return list(zip(edges[:-1], edges[1:]))
+def _row_parts(n_rows: int, symbols: int) -> list[tuple[int, int]]:
+    """Contiguous row ranges, one per core when the batch is big enough to pay for threads."""
+    parts = min(os.cpu_count() or 1, 4) if symbols > PARALLEL_SYMBOLS else 1
+    edges = np.linspace(0, n_rows, min(parts, max(n_rows, 1)) + 1).astype(int)
+    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
+
+
+def _run_parts(fn, n_rows: int, symbols: int) -> list:
+    """``fn(a, b)`` over row ranges; the compiled kernels release the GIL, so threads use every core."""
+    parts = _row_parts(n_rows, symbols)
+    if len(parts) == 1:
+        return [fn(*parts[0])]
+    with ThreadPoolExecutor(len(parts)) as pool:
+        return list(pool.map(lambda ab: fn(*ab), parts))
 
 
 class Merger:
-    """The merge table of a BPE model as sorted pair keys, for merging many words per call."""
+    """The merge table of a BPE model, laid out for the compiled kernels in ``advtok._merge_jit``.
+
+    A merge's rank is its position in the file. Per rank: the pair it merges
+    (``left``, ``right``) and the token it makes (``new``); a hash table maps
+    each pair to its rank.
+    """
 
     def __init__(self, left: np.ndarray, right: np.ndarray, new: np.ndarray, n_ids: int):
         self.n = np.int64(max(n_ids, 1))
+        self.left = left.astype(np.int32)
+        self.right = right.astype(np.int32)
+        self.new = new.astype(np.int32)
         keys = left.astype(np.int64) * self.n + right.astype(np.int64)
-        order = np.argsort(keys, kind="stable")
-        self.keys = keys[order]
-        self.rank = order.astype(np.int64)  # merge position in the file is its rank
-        self.new = new.astype(np.int64)[order]
-        self.table = _build_table(self.keys) if _build_table is not None else None
+        ranks = np.arange(len(keys), dtype=np.int32)
+        if self.n * self.n <= DENSE_PAIRS:  # small vocabularies: a plain pair -> rank array, no hashing
+            dense = np.full(int(self.n * self.n), -1, dtype=np.int32)
+            dense[keys] = ranks  # a pair listed twice keeps its last rank, as HF's merge map does
+            self.table = (np.zeros(0, dtype=np.int64), dense)
+        else:
+            self.table = _jit.build_table(keys, ranks)
+
+        self.self_rank = np.full(int(self.n), -1, dtype=np.int32)  # rank of (x, x) per symbol x
+        same = np.flatnonzero(self.left == self.right)
+        self.self_rank[self.left[same]] = same
+
+    @property
+    def args(self) -> tuple:
+        return (*self.table, self.left, self.right, self.new, self.self_rank, self.n)
 
     @classmethod
     def from_tokenizer(cls, model: dict) -> "Merger":
@@ -197,31 +222,6 @@ class Merger:
             new.append(vocab[a + b])
         n_ids = max(vocab.values(), default=0) + 1
         return cls(np.array(left, dtype=np.int64), np.array(right, dtype=np.int64), np.array(new, dtype=np.int64), n_ids)
-
-    def merge(self, symbols: np.ndarray, word_len: np.ndarray):
-        """Initial symbol ids (ragged by ``word_len``; -1 = not in the vocabulary, dropped) -> merged ids.
-
-        Returns None when the merge table is not rank-monotone (see ``advtok._merge_jit``).
-        """
-        symbols = symbols.astype(np.int64)
-        word_len = word_len.astype(np.int64)
-        parts = _split_work(word_len, min(os.cpu_count() or 1, 4)) if symbols.size > PARALLEL_SYMBOLS else [(0, len(word_len))]
-        bounds = np.concatenate([[0], np.cumsum(word_len)])
-
-        def run(part):
-            a, b = part
-            return _merge_words(symbols[bounds[a]:bounds[b]], word_len[a:b], *self.table, self.rank, self.new, self.n)
-
-        if len(parts) == 1:
-            results = [run(parts[0])]
-        else:  # the compiled loop releases the GIL, so threads use every core
-            with ThreadPoolExecutor(len(parts)) as pool:
-                results = list(pool.map(run, parts))
-        if not all(ok for _, _, ok in results):
-            return None
-        flat = np.concatenate([r[0] for r in results])
-        lengths = np.concatenate([r[1] for r in results])
-        return flat, np.cumsum(lengths) - lengths, lengths
 
 
 class ByteLevelBPE:
@@ -243,7 +243,7 @@ class ByteLevelBPE:
         )
         vocab = (cfg.get("model") or {}).get("vocab") or {}
         self._byte_ids = np.array([vocab.get(BYTE_TO_CHAR[b], -1) for b in range(256)], dtype=np.int64)
-        if self._fast and _merge_words is not None:
+        if self._fast and _jit is not None:
             self._merger = Merger.from_tokenizer(cfg["model"])
         self._token_bytes = self._decode_table(tokenizer)
         self.vocab_size = len(self._token_bytes)
@@ -361,22 +361,16 @@ class ByteLevelBPE:
 
     def _encode_fused(self, codes):
         """Split and merge in compiled code, every word as it comes (no search for repeats)."""
-        n = len(codes)
         top = int(codes.max())
         first_b, last_b, width = _utf8_tables(top)
         classes = _class_table(top // 4096 + 1)
-        symbols, word_len, word_row = _split_to_bytes(codes, classes, first_b, last_b, width, self._inner,
-                                                      self._byte_ids)
-        merged = self._merger.merge(symbols, word_len)
-        if merged is None:
+        tables = (classes, first_b, last_b, width, self._inner, self._byte_ids, *self._merger.args)
+        results = _run_parts(lambda a, b: _jit.encode_byte_rows(codes[a:b], *tables), len(codes), codes.size)
+        if not all(r[3] for r in results):
             return None
-        ids, _, lens = merged
-        per_row = np.bincount(word_row, weights=lens, minlength=n).astype(np.int64)
-        complete = np.ones(n, dtype=bool)
-        missing = np.flatnonzero(symbols < 0)
-        if missing.size:
-            complete[word_row[np.searchsorted(np.cumsum(word_len), missing, side="right")]] = False
-        return ids.astype(np.int32), per_row, complete
+        if len(results) == 1:
+            return results[0][:3]
+        return tuple(np.concatenate([r[i] for r in results]) for i in range(3))
 
     def _encode_slow(self, codes):
         flat, lengths = ragged.concat([self.tokenizer.encode(_codes_to_str(r)).ids for r in codes])
@@ -413,8 +407,8 @@ class ByteLevelBPE:
         exactly K values.
         """
         n = len(lengths)
-        if _tokens_to_codes is not None:
-            codes, state = _tokens_to_codes(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len, self._whole,
+        if _jit is not None:
+            codes, state = _jit.tokens_to_codes(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len, self._whole,
                                             self.vocab_size)
             if not (state == 3).any():
                 valid = state == 0
@@ -461,8 +455,8 @@ class ByteLevelBPE:
         Returns None when it is not, and the caller takes the general path.
         """
         n = len(lengths)
-        if _gather_bytes is not None:  # ``safe`` uses vocab_size for "no id": an empty entry
-            joined = _gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x).tobytes()
+        if _jit is not None:  # ``safe`` uses vocab_size for "no id": an empty entry
+            joined = _jit.gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x).tobytes()
         else:
             joined = b"".join(self._bytes_obj[safe])
         try:
@@ -533,7 +527,7 @@ class SymbolBPE:
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
                                     dtype=np.int64)
         model = json.loads(tokenizer.to_str())["model"]
-        self._merger = Merger.from_tokenizer(model) if _merge_words is not None else None
+        self._merger = Merger.from_tokenizer(model) if _jit is not None else None
 
     @classmethod
     def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
@@ -571,9 +565,11 @@ class SymbolBPE:
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
-            merged = self._merger.merge(self._symbol_ids[codes.reshape(-1)], np.full(len(codes), codes.shape[1]))
-            if merged is not None:
-                return ragged.split(merged[0].astype(np.int32), merged[2])
+            symbols = self._symbol_ids[codes]
+            results = _run_parts(lambda a, b: _jit.encode_symbol_rows(symbols[a:b], *self._merger.args),
+                                 len(codes), codes.size)
+            if all(r[2] for r in results):
+                return ragged.split(np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results]))
         strs = [self._row_str(r) for r in codes]
         return [np.asarray(e.ids, dtype=np.int32) for e in self.tokenizer.encode_batch(strs)]
 

@@ -68,3 +68,44 @@ def test_encode_matches_hf_encode(variants, rows):
                 assert ids.tolist() == want
     for row, ids in zip(codes, symbol.encode(codes)):
         assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids
+
+
+# Runs of one value and repeated patterns: the compiled merge keeps runs as (symbol, count) nodes,
+# so self pairs (x, x), odd run lengths and runs that meet after a merge are where it could go wrong.
+RUN_VALUES = [48, 49, 55, 97, 39, 115, 32, 10, 33, 0x100, 0x3A9, 0x800, 7, 150]
+
+
+def _runs_row(segments, width):
+    row = [v for v, count in segments for _ in range(count)]
+    return (row * (width // max(len(row), 1) + 1))[:width]
+
+
+@pytest.fixture(scope="module")
+def trained_on_runs():
+    rng = np.random.default_rng(1)
+    rows = []
+    for _ in range(400):
+        segs = [(int(rng.choice(RUN_VALUES[:6])), int(rng.integers(1, 40))) for _ in range(6)]
+        rows.append(_runs_row(segs, 64))
+        pattern = [int(v) for v in rng.choice(RUN_VALUES, size=int(rng.integers(1, 4)))]
+        rows.append(_runs_row([(v, 1) for v in pattern], 64))
+    codes = np.array(rows, dtype=np.int64)
+    symbols = np.searchsorted(np.sort(RUN_VALUES), codes)  # advtok's BPE sees small code values
+    return ByteLevelBPE.train(codes, vocab_size=900, alphabet_size=256), SymbolBPE.train(symbols, 300, len(RUN_VALUES))
+
+
+SEGMENTS = st.lists(st.tuples(st.sampled_from(RUN_VALUES), st.integers(1, 70)), min_size=1, max_size=8)
+
+
+@settings(max_examples=150, deadline=None)
+@given(rows=st.lists(SEGMENTS, min_size=1, max_size=12))
+def test_encode_matches_hf_on_runs(trained_on_runs, rows):
+    byte_level, symbol = trained_on_runs
+    codes = np.array([_runs_row(segs, 64) for segs in rows], dtype=np.int64)
+    flat, lengths, complete = byte_level.encode_flat(codes)
+    assert complete.all()
+    for row, ids in zip(codes, ragged.split(flat, lengths)):
+        assert ids.tolist() == byte_level.tokenizer.encode("".join(map(chr, row))).ids, row.tolist()
+    symbols = np.searchsorted(np.sort(RUN_VALUES), codes)
+    for row, ids in zip(symbols, symbol.encode(symbols)):
+        assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids, row.tolist()
