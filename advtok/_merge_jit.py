@@ -82,6 +82,16 @@ def _push(pool_pos, pool_next, head, used, node, r):
 
 
 @njit(cache=True, inline="always")
+def _queue(pool_pos, pool_next, head, used, node, r2, r):
+    """Queue ``node`` under rank r2 (-1: no merge) while merging rank r; -1 once a rank does not come after r."""
+    if used < 0 or r2 < 0:
+        return used
+    if r2 <= r:
+        return -1
+    return _push(pool_pos, pool_next, head, used, node, r2)
+
+
+@njit(cache=True, inline="always")
 def _unlink(node, nxt, prv, sym):
     a, b = prv[node], nxt[node]
     if a >= 0:
@@ -147,11 +157,8 @@ def _merge_runs(sym, cnt, nxt, prv, wstart, n, head, pool_pos, pool_next, table_
                         prv[after] = t
                     if after >= 0 and not wstart[after]:
                         r2 = _rank(table_keys, table_ranks, x, sym[after], n_ids)
-                        if r2 >= 0:
-                            if r2 <= r:
-                                return -1
-                            used = _push(pool_pos, pool_next, head, used, t, r2)
-                            hi = max(hi, r2)
+                        used = _queue(pool_pos, pool_next, head, used, t, r2, r)
+                        hi = max(hi, r2)
             else:
                 q = nxt[p]
                 if q < 0 or wstart[q] or sym[q] != y:
@@ -190,27 +197,20 @@ def _merge_runs(sym, cnt, nxt, prv, wstart, n, head, pool_pos, pool_next, table_
                 cnt[zn] += cnt[after]
                 _unlink(after, nxt, prv, sym)
             # Queue the pairs the new run takes part in.
-            if cnt[zn] >= 2 and self_rank[z] >= 0:
-                if self_rank[z] <= r:
-                    return -1
-                used = _push(pool_pos, pool_next, head, used, zn, self_rank[z])
+            if cnt[zn] >= 2:
+                used = _queue(pool_pos, pool_next, head, used, zn, self_rank[z], r)
                 hi = max(hi, self_rank[z])
             if not wstart[zn]:
-                left = prv[zn]
-                r2 = _rank(table_keys, table_ranks, sym[left], z, n_ids)
-                if r2 >= 0:
-                    if r2 <= r:
-                        return -1
-                    used = _push(pool_pos, pool_next, head, used, left, r2)
-                    hi = max(hi, r2)
+                r2 = _rank(table_keys, table_ranks, sym[prv[zn]], z, n_ids)
+                used = _queue(pool_pos, pool_next, head, used, prv[zn], r2, r)
+                hi = max(hi, r2)
             after = nxt[zn]
             if after >= 0 and not wstart[after]:
                 r2 = _rank(table_keys, table_ranks, z, sym[after], n_ids)
-                if r2 >= 0:
-                    if r2 <= r:
-                        return -1
-                    used = _push(pool_pos, pool_next, head, used, zn, r2)
-                    hi = max(hi, r2)
+                used = _queue(pool_pos, pool_next, head, used, zn, r2, r)
+                hi = max(hi, r2)
+            if used < 0:
+                return -1
         r += 1
     return n
 
