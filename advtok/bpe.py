@@ -321,12 +321,15 @@ class ByteLevelBPE:
         may merge across the gap). Its ids are not the reference's; callers
         refuse such rows.
         """
-        codes = np.asarray(codes, dtype=np.int64)
+        codes = np.asarray(codes)
+        if codes.dtype not in (np.int32, np.int64):
+            codes = codes.astype(np.int64)
         n, k = codes.shape
         if n == 0:
             return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
-        bad = (codes >= SURROGATES[0]) & (codes <= SURROGATES[1]) | (codes > 0x10FFFF)
-        if bad.any():
+        top = int(codes.max())
+        bad = ((codes >= SURROGATES[0]) & (codes <= SURROGATES[1]) | (codes > 0x10FFFF)) if top >= SURROGATES[0] else None
+        if bad is not None and bad.any():
             row = int(np.argwhere(bad)[0, 0])
             raise AdvtokError(
                 f"chunk {row} quantizes to code {int(codes[bad][0])}, which has no character (UTF-16 "
@@ -525,7 +528,7 @@ class SymbolBPE:
         self._off = np.cumsum(self._len) - self._len
         self._flat = np.fromiter((v for p in pieces for v in p), dtype=np.int64, count=int(self._len.sum()))
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
-                                    dtype=np.int64)
+                                    dtype=np.int32)
         model = json.loads(tokenizer.to_str())["model"]
         self._merger = Merger.from_tokenizer(model) if _jit is not None else None
 
@@ -561,7 +564,11 @@ class SymbolBPE:
         return _codes_to_str(row + cls.BASE)
 
     def encode(self, codes: np.ndarray) -> list[np.ndarray]:
-        codes = np.asarray(codes, dtype=np.int64)
+        return ragged.split(*self.encode_flat(codes))
+
+    def encode_flat(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, K) codes in [0, alphabet) -> (flat int32 ids, per-row lengths)."""
+        codes = np.asarray(codes)
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
@@ -569,9 +576,12 @@ class SymbolBPE:
             results = _run_parts(lambda a, b: _jit.encode_symbol_rows(symbols[a:b], *self._merger.args),
                                  len(codes), codes.size)
             if all(r[2] for r in results):
-                return ragged.split(np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results]))
-        strs = [self._row_str(r) for r in codes]
-        return [np.asarray(e.ids, dtype=np.int32) for e in self.tokenizer.encode_batch(strs)]
+                if len(results) == 1:
+                    return results[0][:2]
+                return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
+        strs = [self._row_str(r) for r in np.asarray(codes, dtype=np.int64)]
+        flat, lengths = ragged.concat([e.ids for e in self.tokenizer.encode_batch(strs)])
+        return flat.astype(np.int32), lengths
 
     def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
         """Ragged ids -> (codes (N, K), valid (N,), reasons); every token is whole symbols."""

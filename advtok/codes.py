@@ -4,6 +4,7 @@ A code sees chunks already normalized to [-1, 1], shape (N, H, D), and knows
 nothing of raw units; ``advtok.tokenizer.Tokenizer`` adds normalization.
 Every code has the same three calls:
 
+    encode_flat(x)                   -> (flat int32 ids, lengths (N,), values clipped by the code range)
     encode(x)                        -> list of N int32 id arrays
     decode(flat, lengths, H, D)      -> (x (N, H, D) float64, valid (N,), reasons)
     clipped(x)                       -> how many values the code range clipped
@@ -21,14 +22,27 @@ from advtok.errors import AdvtokError
 from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
 from advtok.vlm import IntegerText
 
+try:  # one-pass loops, the `speed` extra
+    from advtok import _codes_jit as _jit
+except ImportError:  # pragma: no cover - depends on the environment
+    _jit = None
+
 
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
     """Map code id i onto ``tail_end - 1 - i``, the tail of a VLM vocabulary (its own inverse)."""
     return ids if tail_end is None else (tail_end - 1 - ids).astype(ids.dtype)
 
 
+class _Encodes:
+    """``encode`` as the ragged split of ``encode_flat``."""
+
+    def encode(self, x: np.ndarray) -> list[np.ndarray]:
+        flat, lengths, _ = self.encode_flat(x)
+        return ragged.split(flat, lengths)
+
+
 @dataclass(frozen=True, eq=False)
-class FastCode:
+class FastCode(_Encodes):
     """FAST: DCT along time, ``round(coef * scale)``, frequency-major flatten, BPE.
 
     ``compat`` reproduces the reference processor: values below ``min_token``
@@ -48,22 +62,30 @@ class FastCode:
     def vocab_size(self) -> int:
         return self.bpe.vocab_size
 
-    def _quantized(self, x: np.ndarray) -> np.ndarray:
+    def _quantized(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+        """Codes ``round(DCT(x) * scale) - min_token`` (N, H*D), clipped to the alphabet, and how many were clipped.
+
+        ``compat`` clips below only, as the reference does.
+        """
         n, h, d = x.shape
-        coef = Pipeline((DCT(), Quantize(self.scale), FrequencyMajor(h, d))).forward(x)
-        return coef.astype(np.int64) - self.min_token
+        high = -1 if self.compat else self.alphabet_size - 1
+        coef = DCT().forward(x)
+        if _jit is not None:
+            v, below, above, _ = _jit.quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), self.min_token,
+                                               high)
+            return v, below + above
+        v = Pipeline((Quantize(self.scale), FrequencyMajor(h, d))).forward(coef).astype(np.int64) - self.min_token
+        clipped = (v < 0) | (v > high) if high >= 0 else v < 0
+        return np.clip(v, 0, high if high >= 0 else None), int(clipped.sum())
 
     def clipped(self, x: np.ndarray) -> int:
-        v = self._quantized(x)
-        if self.compat:
-            return int((v < 0).sum())
-        return int(((v < 0) | (v >= self.alphabet_size)).sum())
+        return self._quantized(x)[1]
 
-    def encode(self, x: np.ndarray) -> list[np.ndarray]:
-        v = self._quantized(x)
+    def encode_flat(self, x: np.ndarray):
+        v, clipped = self._quantized(x)
         if not self.compat:
-            return [_tail(ids, self.tail_end) for ids in self.bpe.encode(np.clip(v, 0, self.alphabet_size - 1))]
-        v = np.maximum(v, 0)
+            flat, lengths = self.bpe.encode_flat(v)
+            return _tail(flat, self.tail_end), lengths, clipped
         # The reference vocabulary may lack the bytes of a value never seen in fitting, and its
         # BPE then drops that value without a word; advtok refuses such rows instead.
         flat, lengths, complete = self.bpe.encode_flat(v)
@@ -75,7 +97,7 @@ class FastCode:
                 f"in all; its rounded coefficients span {int(v[i].min()) + self.min_token}..{int(v[i].max()) + self.min_token})"
                 ". The input is outside what the tokenizer was fitted on: normalize it as the fitting data was, "
                 "or refit on data like it")
-        return [_tail(ids, self.tail_end) for ids in ragged.split(flat, lengths)]
+        return _tail(flat, self.tail_end), lengths, clipped
 
     def decode(self, flat, lengths, h: int, d: int):
         codes, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d)
@@ -85,7 +107,7 @@ class FastCode:
 
 
 @dataclass(frozen=True, eq=False)
-class BinsCode:
+class BinsCode(_Encodes):
     """Action Bins: one id per scalar, timestep-major, decoded to bin centers."""
 
     bins: int
@@ -98,9 +120,10 @@ class BinsCode:
     def clipped(self, x: np.ndarray) -> int:
         return 0  # normalization already clipped to [-1, 1]; the bins cover it
 
-    def encode(self, x: np.ndarray) -> list[np.ndarray]:
-        ids = UniformBins(self.bins).forward(x.reshape(x.shape[0], -1)).astype(np.int32)
-        return list(_tail(ids, self.tail_end))
+    def encode_flat(self, x: np.ndarray):
+        ids = UniformBins(self.bins).forward(x.reshape(-1)).astype(np.int32)
+        n = x.shape[0]
+        return _tail(ids, self.tail_end), np.full(n, ids.size // max(n, 1), dtype=np.int64), 0
 
     def decode(self, flat, lengths, h: int, d: int):
         k = h * d
@@ -126,7 +149,7 @@ class BinsCode:
 
 
 @dataclass(frozen=True, eq=False)
-class Vla0Code:
+class Vla0Code(_Encodes):
     """VLA-0: integers 0..B as text, timestep-major, one separator between values."""
 
     text: IntegerText
@@ -142,9 +165,10 @@ class Vla0Code:
     def clipped(self, x: np.ndarray) -> int:
         return 0
 
-    def encode(self, x: np.ndarray) -> list[np.ndarray]:
-        ints = Integers(self.b).forward(x.reshape(x.shape[0], -1))
-        return self.text.encode(list(ints))
+    def encode_flat(self, x: np.ndarray):
+        ints = Integers(self.b).forward(x.reshape(-1))
+        n = x.shape[0]
+        return (*self.text.encode_flat(ints, np.full(n, ints.size // max(n, 1), dtype=np.int64)), 0)
 
     def decode(self, flat, lengths, h: int, d: int):
         k = h * d
@@ -166,7 +190,7 @@ class Vla0Code:
 
 
 @dataclass(frozen=True, eq=False)
-class TextualFastCode:
+class TextualFastCode(_Encodes):
     """Textual FAST: FAST ids written as decimal text, read by the VLM's own tokenizer."""
 
     fast: FastCode
@@ -179,8 +203,9 @@ class TextualFastCode:
     def clipped(self, x: np.ndarray) -> int:
         return self.fast.clipped(x)
 
-    def encode(self, x: np.ndarray) -> list[np.ndarray]:
-        return self.text.encode(self.fast.encode(x))
+    def encode_flat(self, x: np.ndarray):
+        flat, lengths, clipped = self.fast.encode_flat(x)
+        return (*self.text.encode_flat(flat, lengths), clipped)
 
     def decode(self, flat, lengths, h: int, d: int):
         n = len(lengths)

@@ -39,7 +39,11 @@ def concat(seqs) -> tuple[np.ndarray, np.ndarray]:
 
 def pad(seqs: list[np.ndarray], pad_id: int, length: int | None = None, side: str = "right"):
     """Stack sequences into (N, L) int32 padded with ``pad_id``; returns (ids, lengths)."""
-    flat, lengths = concat(seqs)
+    return pad_flat(*concat(seqs), pad_id, length, side)
+
+
+def pad_flat(flat: np.ndarray, lengths: np.ndarray, pad_id: int, length: int | None = None, side: str = "right"):
+    """``pad`` for ragged (flat, lengths)."""
     L = int(lengths.max(initial=0)) if length is None else int(length)
     if len(lengths) and lengths.max() > L:
         from advtok.errors import AdvtokError

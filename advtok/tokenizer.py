@@ -153,24 +153,30 @@ class Tokenizer:
         Values clipped by normalization or by the code range are counted and
         reported with a ``ClipWarning``; nothing is clipped silently.
         """
+        flat, lengths = self.encode_flat(chunks)
+        return ragged.split(flat, lengths)
+
+    def encode_flat(self, chunks) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``encode``, as one flat int32 array of all ids and the (N,) lengths."""
         x = self._check_chunks(chunks)
         z, counts = self._normalized(x)
         if counts.any():
             dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
             warnings.warn(ClipWarning(
                 f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
-                "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=2)
-        out = self.code.clipped(z)
+                "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=3)
+        flat, lengths, out = self.code.encode_flat(z)
         if out:
             warnings.warn(ClipWarning(f"{out} quantized values fell outside the code range and were clipped to it; "
-                                      "the input is outside the range the tokenizer was fitted on"), stacklevel=2)
-        return self.code.encode(z)
+                                      "the input is outside the range the tokenizer was fitted on"), stacklevel=3)
+        return flat, lengths
 
     def encode_padded(self, chunks, pad_id: int | None = None, length: int | None = None, side: str = "right"):
         """Encode and pad to (N, L) int32; returns (ids, lengths). L is the longest unless given."""
         if side not in ("left", "right"):
             raise AdvtokError(f"side must be 'left' or 'right'; got {side!r}")
-        return ragged.pad(self.encode(chunks), self.pad_id if pad_id is None else pad_id, length, side)
+        flat, lengths = self.encode_flat(chunks)
+        return ragged.pad_flat(flat, lengths, self.pad_id if pad_id is None else pad_id, length, side)
 
     # -- decode --------------------------------------------------------------------------
     def decode(self, ids, *, horizon: int | None = None, action_dim: int | None = None,

@@ -28,6 +28,11 @@ from advtok import ragged
 from advtok.bpe import BYTE_TO_CHAR
 from advtok.errors import AdvtokError, require
 
+try:  # one-pass text rendering, the `speed` extra
+    from advtok import _codes_jit
+except ImportError:  # pragma: no cover - depends on the environment
+    _codes_jit = None
+
 QWEN_NAME = "qwen2.5"
 QWEN_PATTERN = (
     r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
@@ -242,11 +247,18 @@ class IntegerText:
 
     def encode(self, rows: list[np.ndarray]) -> list[np.ndarray]:
         """Ragged integer rows (each value in 0..max_value) -> VLM ids per row."""
+        return ragged.split(*self.encode_flat(*ragged.concat(rows)))
+
+    def encode_flat(self, vals: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``encode`` on ragged rows (values, per-row counts): (flat int32 ids, per-row lengths)."""
         tbl = self._tbl
-        vals, counts = ragged.concat(rows)
         if tbl is None or (vals.size and (vals.min() < 0 or vals.max() > self.max_value)):
-            return [np.asarray(ids, dtype=np.int32) for ids in self.vlm.encode_batch([self.render(r) for r in rows])]
+            rows = ragged.split(vals, counts)
+            out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))
+            return out.astype(np.int32), lengths
         flat, off, lens, sep = tbl
+        if _codes_jit is not None:
+            return _codes_jit.text_ids(vals, counts, flat, off, lens, sep)
         # Append the separator as a pseudo-entry, interleave it between values, then gather.
         sep_key = len(lens)
         t_flat = np.concatenate([flat, sep])
@@ -262,9 +274,9 @@ class IntegerText:
             keep[:] = False
         keys = keys[keep]
         ids, klen = ragged.gather(t_flat, t_off, t_len, keys)
-        per_key_row = np.repeat(np.arange(len(rows)), np.maximum(2 * counts - 1, 0))
-        per_row = np.bincount(per_key_row, weights=klen, minlength=len(rows)).astype(np.int64)
-        return ragged.split(ids.astype(np.int32), per_row)
+        per_key_row = np.repeat(np.arange(len(counts)), np.maximum(2 * counts - 1, 0))
+        per_row = np.bincount(per_key_row, weights=klen, minlength=len(counts)).astype(np.int64)
+        return ids.astype(np.int32), per_row
 
     def _digit_codes(self):
         """id -> 0..9 for digits, 10 for the separator, -1 otherwise; None unless every digit is one token."""
