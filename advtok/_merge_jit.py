@@ -440,17 +440,17 @@ def gather_bytes(ids, table, offsets, lengths):
 
 
 @njit(cache=True, nogil=True)
-def tokens_to_codes(flat, lengths, k, cp_flat, cp_off, cp_len, whole, n_vocab):
-    """Ragged ids -> (codes (N, K), state (N,)) through each token's own code points.
+def tokens_to_codes(flat, starts, lengths, k, cp_flat, cp_off, cp_len, whole, n_vocab, offset, scale, out):
+    """Ragged ids -> ``out[i] = (code points + offset) / scale`` (N, K), through each token's own code points.
 
-    state: 0 valid; 1 an id out of range; 2 wrong number of values; 3 a token that is not whole
-    UTF-8 characters (the caller decodes that row from bytes instead).
+    Returns the state per row: 0 valid; 1 an id out of range; 2 wrong number
+    of values; 3 a token that is not whole UTF-8 characters (the caller decodes
+    that row from bytes instead). Rows that are not valid hold zeros.
     """
     n = lengths.size
-    codes = np.zeros((n, k), dtype=np.int64)
     state = np.zeros(n, dtype=np.int64)
-    o = 0
     for i in range(n):
+        o = starts[i]
         count = 0
         for t in range(lengths[i]):
             tid = flat[o + t]
@@ -461,11 +461,15 @@ def tokens_to_codes(flat, lengths, k, cp_flat, cp_off, cp_len, whole, n_vocab):
                 state[i] = 3
                 break
             s = cp_off[tid]
-            for j in range(cp_len[tid]):
-                if count < k:
-                    codes[i, count] = cp_flat[s + j]
-                count += 1
+            c = cp_len[tid]
+            if count + c > k:
+                count += c
+                break
+            for j in range(c):
+                out[i, count + j] = (cp_flat[s + j] + offset) / scale
+            count += c
         if state[i] == 0 and count != k:
             state[i] = 2
-        o += lengths[i]
-    return codes, state
+        if state[i] != 0:
+            out[i] = 0
+    return state

@@ -401,26 +401,49 @@ class ByteLevelBPE:
         return tok_flat, np.cumsum(tok_len) - tok_len, tok_len, np.array(word_ok, dtype=bool)
 
     # -- decoding -------------------------------------------------------------------------
-    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
-        """Ragged ids -> (codes (N, K) int64, valid (N,), reasons); invalid rows hold zeros.
+    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int, dequant: tuple[int, float] | None = None):
+        """Ragged ids -> (codes (N, K), valid (N,), reasons); invalid rows hold zeros.
 
-        All rows are decoded at once: token bytes are gathered into one buffer
-        and UTF-8 decoded in a single call. A row is valid when its ids are in
-        range, its bytes are well-formed UTF-8 on their own, and it yields
-        exactly K values.
+        With ``dequant=(offset, scale)`` the codes come back as float64
+        ``(code + offset) / scale``, written in the same pass. A row is valid
+        when its ids are in range, its bytes are well-formed UTF-8 on their own,
+        and it yields exactly K values.
         """
-        n = len(lengths)
+        if dequant is not None:
+            offset, scale = dequant
+            if _jit is not None:
+                out = np.empty((len(lengths), k), dtype=np.float64)
+                got = self._decode_compiled(flat, lengths, k, offset, scale, out)
+                if got is not None:
+                    return got
+            codes, valid, reasons = self.decode(flat, lengths, k)
+            return np.where(valid[:, None], (codes + offset) / scale, 0.0), valid, reasons
         if _jit is not None:
-            codes, state = _jit.tokens_to_codes(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len, self._whole,
-                                            self.vocab_size)
-            if not (state == 3).any():
-                valid = state == 0
-                reasons: list[str | None] = [None] * n
-                offsets = np.concatenate([[0], np.cumsum(lengths)])
-                for i in np.flatnonzero(~valid).tolist():
-                    reasons[i] = self._why_invalid(flat[offsets[i] : offsets[i + 1]], k)
-                codes[~valid] = 0
-                return codes, valid, reasons
+            got = self._decode_compiled(flat, lengths, k, 0, 1, np.empty((len(lengths), k), dtype=np.int64))
+            if got is not None:
+                return got
+        return self._decode_bytes(flat, lengths, k)
+
+    def _decode_compiled(self, flat, lengths, k, offset, scale, out):
+        """Rows of whole-character tokens, straight to their code points; None when some token is not."""
+        n = len(lengths)
+        flat = np.asarray(flat)
+        starts = np.cumsum(lengths) - lengths
+        tables = (self._cp_flat, self._cp_off, self._cp_len, self._whole, self.vocab_size, offset, scale)
+        states = _run_parts(lambda a, b: _jit.tokens_to_codes(flat, starts[a:b], lengths[a:b], k, *tables, out[a:b]),
+                            n, out.size)
+        state = states[0] if len(states) == 1 else np.concatenate(states)
+        if (state == 3).any():
+            return None
+        valid = state == 0
+        reasons: list[str | None] = [None] * n
+        for i in np.flatnonzero(~valid).tolist():
+            reasons[i] = self._why_invalid(flat[starts[i] : starts[i] + lengths[i]], k)
+        return out, valid, reasons
+
+    def _decode_bytes(self, flat, lengths, k):
+        """Every row through its bytes: one gather and one UTF-8 decode for the whole batch."""
+        n = len(lengths)
         row_of = np.repeat(np.arange(n), lengths)
         in_range = (flat >= 0) & (flat < self.vocab_size)
         valid = np.bincount(row_of[~in_range], minlength=n) == 0
@@ -583,8 +606,11 @@ class SymbolBPE:
         flat, lengths = ragged.concat([e.ids for e in self.tokenizer.encode_batch(strs)])
         return flat.astype(np.int32), lengths
 
-    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int):
-        """Ragged ids -> (codes (N, K), valid (N,), reasons); every token is whole symbols."""
+    def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int, dequant: tuple[int, float] | None = None):
+        """Ragged ids -> (codes (N, K), valid (N,), reasons); every token is whole symbols.
+
+        ``dequant=(offset, scale)`` gives float64 ``(code + offset) / scale`` instead (zeros where invalid).
+        """
         n = len(lengths)
         row_of = np.repeat(np.arange(n), lengths)
         bad = (flat < 0) | (flat >= self.vocab_size)
@@ -607,6 +633,8 @@ class SymbolBPE:
             out = seq[(seq < 0) | (seq >= self.vocab_size)]
             reasons[i] = (f"id {int(out[0])} is outside the vocabulary 0..{self.vocab_size - 1}" if out.size
                           else f"decodes to {int(count[i])} values, expected {k}")
+        if dequant is not None:
+            return np.where(valid[:, None], (codes + dequant[0]) / dequant[1], 0.0), valid, reasons
         return codes, valid, reasons
 
     def to_str(self) -> str:

@@ -100,10 +100,10 @@ class FastCode(_Encodes):
         return _tail(flat, self.tail_end), lengths, clipped
 
     def decode(self, flat, lengths, h: int, d: int):
-        codes, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d)
-        coef = FrequencyMajor(h, d).inverse(codes + self.min_token)
-        x = Pipeline((DCT(), Quantize(self.scale))).inverse(coef)
-        return x, valid, reasons
+        # Codes come back as (code + min_token) / scale: the inverse of Quantize, in the decoding pass.
+        coef, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d,
+                                               dequant=(self.min_token, float(self.scale)))
+        return DCT().inverse(FrequencyMajor(h, d).inverse(coef), overwrite=True), valid, reasons
 
 
 @dataclass(frozen=True, eq=False)

@@ -184,10 +184,16 @@ class DCT:
     """
 
     def forward(self, x):
-        return fft.dct(x, axis=-2, norm="ortho")
+        return fft.dct(x, axis=-2, norm="ortho", workers=_workers(x))
 
-    def inverse(self, y):
-        return fft.idct(y, axis=-2, norm="ortho")
+    def inverse(self, y, overwrite: bool = False):
+        """``overwrite=True`` lets the transform reuse ``y``'s memory (a caller's own temporary)."""
+        return fft.idct(y, axis=-2, norm="ortho", workers=_workers(y), overwrite_x=overwrite)
+
+
+def _workers(x) -> int:
+    """Threads for a batched transform: every core for big batches (each 1-D transform is the same either way)."""
+    return -1 if np.size(x) >= 1 << 16 else 1
 
 
 @dataclass(frozen=True)
