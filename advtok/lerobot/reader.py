@@ -274,17 +274,20 @@ def _action_dim(src: LeRobotSource, arrow_type) -> int:
     for f in src.files:
         if f.rows:
             col = _parquet_file(f.path).read_row_group(0, columns=[src.action_key]).column(0)
-            lengths = _pc().list_value_length(col.combine_chunks())
+            lengths = list_lengths(col.combine_chunks())
             if len(lengths):
-                return int(lengths[0].as_py() or 0)
+                return int(lengths[0])
     raise DatasetError(f"{src.root / 'data'}: every data file is empty; nothing to tokenize.")
 
 
-def _pc():
-    _pa()
-    import pyarrow.compute as pc
+def list_lengths(arr) -> np.ndarray:
+    """Row lengths of a (large) list array, from its offsets.
 
-    return pc
+    ``pyarrow.compute`` would do the same, but importing it costs 75 ms per
+    process, more than reading a small data file.
+    """
+    offsets = to_numpy(arr.offsets)
+    return np.diff(offsets)
 
 
 def _compare_with_info(src: LeRobotSource) -> None:
@@ -332,7 +335,7 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
 
 def actions_from_column(column, action_dim: int, path: Path | str, key: str = "action") -> np.ndarray:
     """Convert an arrow list column of floats into a float64 (rows, D) array, checking it."""
-    pa, pc = _pa(), _pc()
+    pa = _pa()
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     n = len(arr)
     if arr.null_count:
@@ -346,14 +349,15 @@ def actions_from_column(column, action_dim: int, path: Path | str, key: str = "a
                 "expected one action size for the whole dataset."
             )
     else:
-        lengths = to_numpy(pc.list_value_length(arr))
+        lengths = list_lengths(arr)
         bad = np.flatnonzero(lengths != action_dim)
         if len(bad):
             raise DatasetError(
                 f"{path}: {key!r} row {int(bad[0])} has {int(lengths[bad[0]])} values; expected {action_dim} in every row. "
                 "Repair or drop the ragged rows."
             )
-        values = pc.list_flatten(arr)
+        offsets = arr.offsets  # lengths are all D, so the values are one contiguous run (flatten imports pyarrow.compute)
+        values = arr.values.slice(offsets[0].as_py(), n * action_dim)
     if values.null_count:
         raise DatasetError(f"{path}: {key!r} holds {values.null_count} null values; drop or repair those frames.")
     out = np.asarray(to_numpy(values), dtype=np.float64).reshape(n, action_dim)
