@@ -32,7 +32,7 @@ class Scheme(str, Enum):
 
 
 STAGES = {"read": "reading actions", "fit": "fitting the code", "evaluate": "round trip",
-          "tokenize": "tokenizing files", "write": "writing files", "copy": "copying other files"}
+          "tokenize": "tokenizing files", "write": "writing files", "encode": "encoding files", "copy": "copying other files"}
 
 
 @contextmanager

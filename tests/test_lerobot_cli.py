@@ -127,7 +127,7 @@ def test_existing_out_is_refused_unless_overwrite(tmp_path, tiny_tok, capsys):
     _one_error_line(capsys, "outside the source dataset")
 
 
-def test_workers_give_identical_files(tmp_path, tiny_tok):
+def test_workers_give_identical_files(tmp_path, tiny_tok, monkeypatch):
     # Split the fixture's episodes over several files (a v2.1-like layout of the same data is not needed:
     # any multi-file dataset exercises the process pool).
     ds = _copy(tmp_path)
@@ -143,6 +143,14 @@ def test_workers_give_identical_files(tmp_path, tiny_tok):
     h1, h2 = tree_hash(one), tree_hash(two)
     h1.pop("meta/advtok.json"), h2.pop("meta/advtok.json")  # it records nothing per run but is free to
     assert h1 == h2 and sum(k.startswith("data/") for k in h1) == 4
+    # Token arrays held in memory between the stages, or spilled to token files: the same files.
+    from advtok.lerobot import writer
+
+    monkeypatch.setattr(writer, "TOKENS_IN_MEMORY", 0)
+    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(tmp_path / "w0")]) == 0
+    h0 = tree_hash(tmp_path / "w0")
+    h0.pop("meta/advtok.json")
+    assert h0 == h1
 
 
 def test_fast_artifact_encodes_as_textual_fast(tmp_path, tiny_tok):
@@ -168,7 +176,7 @@ def test_killed_run_leaves_nothing_that_looks_finished(tmp_path):
     partial = None
     while time.monotonic() < deadline and proc.poll() is None:
         found = [p for p in tmp_path.iterdir() if p.name.startswith(".enc.advtok-partial-")]
-        if found and len(list(found[0].rglob("*.npz"))) >= 20:
+        if found and len(list((found[0] / "data").rglob("*.parquet"))) >= 5:  # killed while writing data files
             partial = found[0]
             break
         time.sleep(0.01)

@@ -53,6 +53,7 @@ def test_every_frame_decodes_to_its_chunk(root, scheme):
     tok = advtok.load(out / "meta" / "advtok_tokenizer")
     assert tok.scheme == scheme and tok.pad_id == pad_id
 
+    clipped_norm, clipped_code = np.zeros(src.action_dim, dtype=np.int64), 0
     for f in src.files:
         table = pq.read_table(out / f.rel)
         original = pq.read_table(f.path)
@@ -70,9 +71,21 @@ def test_every_frame_decodes_to_its_chunk(root, scheme):
         start, stop = frame_bounds([(e.start, e.stop) for e in f.episodes], f.rows)
         idx, expected_pads = chunk_index(start, stop, HORIZON)
         assert (pads == expected_pads).all()
+        # the writer encodes per row and gathers; the ids and clip counts are the core's own for each chunk
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            expected = tok.encode(actions[idx])
+        assert (lengths == [len(e) for e in expected]).all(), f.rel
+        assert (tokens[np.arange(L)[None, :] < lengths[:, None]] == np.concatenate(expected)).all(), f.rel
+        clips = tok.clip_counts(actions[idx])
+        clipped_norm += clips["normalization"]
+        clipped_code += clips["code_range"]
         decoded = tok.decode(tokens, lengths=lengths)
         ok, err, bound = _within_bound(tok, decoded, actions[idx])
         assert ok, f"{f.rel}: round-trip error {err:.4g} exceeds the {scheme} bound {bound:.4g}"
+
+    assert meta["stats"]["clipped_normalization"] == clipped_norm.tolist()
+    assert meta["stats"]["clipped_code_range"] == clipped_code
 
     # every other file is a byte copy
     src_hash, out_hash = _SOURCE_HASHES[root.name], tree_hash(out)

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq  # noqa: E402
 from _lerobot_common import DATA, FIXTURE, action_key, needs_shared, shared_datasets  # noqa: E402
 from advtok.errors import DatasetError  # noqa: E402
 from advtok.lerobot import DatasetWarning, chunk_index, full_window_starts, horizon_steps, open_dataset, read_actions  # noqa: E402
-from advtok.lerobot.chunks import frame_bounds  # noqa: E402
+from advtok.lerobot.chunks import frame_bounds, row_multiplicity  # noqa: E402
 
 
 @needs_shared()
@@ -60,6 +60,18 @@ def test_chunks_follow_lerobot_delta_timestamps():
     assert pad.tolist() == [0, 1, 2, 0, 0, 1, 2]
     assert full_window_starts([(0, 3), (3, 7)], horizon=3).tolist() == [0, 3, 4]
     assert full_window_starts([(0, 3), (3, 7)], horizon=3, stride=2).tolist() == [0, 3]
+
+
+def test_row_multiplicity_counts_each_row_in_every_chunk():
+    # Clip counts over chunk values are computed per row with these weights: they must be exact.
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        lengths = rng.integers(1, 15, size=rng.integers(1, 6))
+        horizon = int(rng.integers(1, 12))
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
+        episodes, rows = list(zip(bounds[:-1], bounds[1:])), int(bounds[-1])
+        idx, _ = chunk_index(*frame_bounds(episodes, rows), horizon)
+        assert (row_multiplicity(episodes, rows, horizon) == np.bincount(idx.ravel(), minlength=rows)).all()
 
 
 def test_horizon_in_seconds_uses_fps():

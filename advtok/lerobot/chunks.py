@@ -60,6 +60,27 @@ def frame_bounds(episodes: Iterable[tuple[int, int]], rows: int) -> tuple[np.nda
     return start, stop
 
 
+def row_multiplicity(episodes: Iterable[tuple[int, int]], rows: int, horizon: int) -> np.ndarray:
+    """How many times each row appears in the chunks of all frames (rows,).
+
+    Row ``r`` of an episode ``[s, e)`` appears ``min(r - s + 1, H)`` times, and
+    the last row, which fills the padded steps too, ``m * H - m * (m - 1) / 2``
+    times with ``m = min(e - s, H)``. Counting per row is how a count over chunk
+    values (what was clipped) is had without building every chunk.
+
+    >>> row_multiplicity([(0, 4)], 4, horizon=2).tolist()
+    [1, 2, 2, 3]
+    """
+    out = np.zeros(rows, dtype=np.int64)
+    for s, e in episodes:
+        if e <= s:
+            continue
+        out[s:e] = np.minimum(np.arange(1, e - s + 1), horizon)
+        m = min(e - s, horizon)
+        out[e - 1] = m * horizon - m * (m - 1) // 2
+    return out
+
+
 def chunk_index(start: np.ndarray, stop: np.ndarray, horizon: int, rows: slice | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Row indices (n, H) of each frame's chunk and its padded-step count (n,).
 

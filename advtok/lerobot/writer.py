@@ -13,10 +13,16 @@ keep all their columns and gain
 all declared in ``meta/info.json`` features, plus ``meta/advtok.json`` and a copy of
 the tokenizer artifact in ``meta/advtok_tokenizer/``.
 
-The work is split into two pure functions of one data file, so a distributed
+The work is split into pure functions of one data file, so a distributed
 engine could run them: ``tokenize_file`` (file in, token file + small summary
-out) and ``write_file`` (file + its tokens + the global L in, data file out).
-The output is built in a hidden folder next to ``out`` and renamed at the end.
+out) and ``write_file`` (file + its tokens + the global L in, data file out);
+for codes whose L is known beforehand (Action Bins), ``encode_file`` does both
+in one pass. The output is built in a hidden folder next to ``out`` and
+renamed at the end.
+
+Where the time goes is the parquet reading and writing and the core's encode:
+every action is normalized once (not H times, once per chunk it is in), and
+row-wise codes encode every row once and gather the chunks.
 
 >>> result = encode_dataset("fixtures/tiny-lerobot", "/tmp/tiny-tok", "/tmp/tiny-tokens")  # doctest: +SKIP
 """
@@ -36,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from advtok.errors import AdvtokError, DatasetError, require
-from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds
+from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import (
     ADDED_COLUMNS,
     ADVTOK_META,
@@ -51,6 +57,7 @@ from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, op
 Progress = Callable[[str, int, int], None]
 PARTIAL_MARK = ".advtok-partial-"
 FLOATS_PER_BATCH = 1 << 19  # 4 MB of float64 chunk values per encode batch: the BPE stage needs ~50x that
+TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
 
 
 @dataclass(frozen=True)
@@ -128,55 +135,188 @@ def _tokenizer(path: str):
     return tok
 
 
-def tokenize_file(job: FileJob) -> FileSummary:
-    """Tokenize the chunk of every frame of one data file; write ``job.scratch`` (.npz).
-
-    A pure function of the file and the tokenizer: the token file holds the flat
-    ids, the per-frame lengths and the per-frame padded-step counts.
-    """
-    pa = _pa()
+def _read(path: str, columns: list[str] | None = None):
+    """A data file's footer and its table (only ``columns``, or all of them)."""
     import pyarrow.parquet as pq
 
-    t0 = time.perf_counter()
-    tok = _tokenizer(job.tokenizer_dir)
     try:
-        column = pq.read_table(job.src, columns=[job.action_key]).column(job.action_key)
+        pf = pq.ParquetFile(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
+        return pf, pf.read(columns=columns)
     except Exception as exc:
-        raise DatasetError(f"{job.src}: column {job.action_key!r} could not be read ({_short(exc)}); restore this file.") from None
+        what = f"column {columns[0]!r}" if columns else "the data"
+        raise DatasetError(f"{path}: {what} could not be read ({_short(exc)}); restore this file.") from None
+
+
+@dataclass
+class _Tokens:
+    """One file's token columns before padding: flat ids, per-frame lengths and padded steps."""
+
+    flat: np.ndarray  # int32
+    lengths: np.ndarray  # int32 (rows,)
+    pad_steps: np.ndarray  # int32 (rows,)
+    clipped_normalization: np.ndarray  # int64 (D,), counted over chunk values
+    clipped_code_range: int
+
+    def summary(self, job: FileJob, t0: float) -> FileSummary:
+        lengths = self.lengths
+        return FileSummary(
+            rel=job.rel, rows=job.rows, max_len=int(lengths.max(initial=0)), total_tokens=int(lengths.sum()),
+            padded_frames=int((self.pad_steps > 0).sum()), clipped_normalization=self.clipped_normalization.tolist(),
+            clipped_code_range=self.clipped_code_range, seconds=time.perf_counter() - t0,
+        )
+
+
+# Codes whose ids for a chunk are its steps' ids in time order, each step's from its own values alone
+# (Action Bins: one id per scalar, timestep-major). Their steps are encoded once per row and gathered.
+ROW_WISE_SCHEMES = ("bins",)
+
+
+def _chunk_count(count, rows: np.ndarray, weight: np.ndarray, horizon: int, of_rows=None):
+    """An elementwise ``count`` summed over every chunk's values, computed from the rows.
+
+    Row r occurs ``weight[r]`` times in the chunks; most rows occur exactly H
+    times, so this counts all rows H times and corrects for the few that occur
+    more (episode ends) or less (episode starts). ``of_rows`` is ``count(rows)``
+    when the caller has it already.
+    """
+    total = horizon * (count(rows) if of_rows is None else of_rows)
+    more, less = weight > horizon, weight < horizon
+    if more.any():
+        total = total + count(np.repeat(rows[more], weight[more] - horizon, axis=0))
+    if less.any():
+        total = total - count(np.repeat(rows[less], horizon - weight[less], axis=0))
+    return total
+
+
+def _normalized_rows(tok, actions: np.ndarray, job: FileJob) -> tuple[np.ndarray, np.ndarray]:
+    """The file's actions normalized once per row, and what normalizing every chunk would clip, per dim.
+
+    Normalization is elementwise, so gathering chunks from normalized rows gives
+    exactly the values ``Tokenizer.encode`` normalizes, at 1/H of the work.
+    Clipping is counted over chunk values, as encoding the chunks counts it.
+    """
+    norm = tok.normalizer
+    if norm is None:  # as Tokenizer.encode: the input as it is
+        return actions, np.zeros(job.action_dim, dtype=np.int64)
+    z, counts = norm.normalize_counted(actions)
+    if np.any(counts):
+        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
+        counts = _chunk_count(lambda r: np.asarray(norm.clip_counts(r), dtype=np.int64), actions, weight, job.horizon,
+                              of_rows=np.asarray(counts, dtype=np.int64))
+    return z, np.asarray(counts, dtype=np.int64)
+
+
+def _tokens(job: FileJob, column) -> _Tokens:
+    """Encode the chunk of every frame of one file from its action column.
+
+    The chunks go straight to the tokenizer's code (``tok.code.encode``) after one
+    normalization per row (``tok.normalizer``): the same stages and values as
+    ``Tokenizer.encode`` on each chunk (tests/test_lerobot_pipeline.py checks
+    the ids are identical), without normalizing every action H times.
+    """
+    tok = _tokenizer(job.tokenizer_dir)
     actions = actions_from_column(column, job.action_dim, job.src, job.action_key)
-    del column
+    z, clipped_norm = _normalized_rows(tok, actions, job)
+    del actions
     start, stop = frame_bounds(job.episodes, job.rows)
+    if tok.scheme in ROW_WISE_SCHEMES:
+        return _row_wise_tokens(job, tok, z, start, stop, clipped_norm)
     batch = max(256, FLOATS_PER_BATCH // max(1, job.horizon * job.action_dim))
     flat_parts, len_parts, pad_parts = [], [], []
-    clipped_norm = np.zeros(job.action_dim, dtype=np.int64)
     clipped_code = 0
     for a in range(0, job.rows, batch):
         idx, pad = chunk_index(start, stop, job.horizon, slice(a, min(job.rows, a + batch)))
-        chunks = actions[idx]
+        chunks = z[idx]
         try:
-            with warnings.catch_warnings():  # clipping is counted and reported in the summary instead
-                warnings.simplefilter("ignore")
-                ids = tok.encode(chunks)
-            clips = tok.clip_counts(chunks)
+            ids = tok.code.encode(chunks)
+            clipped_code += int(tok.code.clipped(chunks))
         except AdvtokError as exc:
             raise DatasetError(f"{job.src}: rows {a}..{a + len(idx) - 1} could not be tokenized: {exc}") from None
-        clipped_norm += np.asarray(clips.get("normalization", 0), dtype=np.int64)
-        clipped_code += int(clips.get("code_range", 0))
-        lens = np.fromiter((len(x) for x in ids), dtype=np.int32, count=len(ids))
-        flat_parts.append(np.concatenate(ids).astype(np.int32) if len(ids) else np.zeros(0, np.int32))
-        len_parts.append(lens)
+        len_parts.append(np.fromiter(map(len, ids), dtype=np.int32, count=len(ids)))
+        flat_parts.append(np.concatenate(ids).astype(np.int32, copy=False) if ids else np.zeros(0, np.int32))
         pad_parts.append(pad)
-    flat = np.concatenate(flat_parts) if flat_parts else np.zeros(0, np.int32)
-    lengths = np.concatenate(len_parts) if len_parts else np.zeros(0, np.int32)
-    pads = np.concatenate(pad_parts) if pad_parts else np.zeros(0, np.int32)
-    Path(job.scratch).parent.mkdir(parents=True, exist_ok=True)
-    with open(job.scratch, "wb") as fh:
-        np.savez(fh, flat=flat, lengths=lengths, pad_steps=pads)
-    return FileSummary(
-        rel=job.rel, rows=job.rows, max_len=int(lengths.max(initial=0)), total_tokens=int(lengths.sum()),
-        padded_frames=int((pads > 0).sum()), clipped_normalization=clipped_norm.tolist(),
-        clipped_code_range=clipped_code, seconds=time.perf_counter() - t0,
-    )
+
+    def cat(parts):
+        return np.concatenate(parts) if len(parts) != 1 else parts[0]
+
+    empty = [np.zeros(0, np.int32)]
+    return _Tokens(cat(flat_parts or empty), cat(len_parts or empty), cat(pad_parts or empty),
+                   clipped_norm, clipped_code)
+
+
+def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm) -> _Tokens:
+    """Tokens of a row-wise code: every row's D ids once, then each chunk's rows gathered (H x fewer encodes)."""
+    rows, d = z.shape
+    try:
+        step_ids = tok.code.encode(z[None])[0].astype(np.int32, copy=False).reshape(rows, d) if rows else np.zeros((0, d), np.int32)
+        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
+        clipped_code = int(_chunk_count(lambda r: int(tok.code.clipped(r[None])), z, weight, job.horizon)) if rows else 0
+    except AdvtokError as exc:
+        raise DatasetError(f"{job.src}: could not be tokenized: {exc}") from None
+    idx, pad = chunk_index(start, stop, job.horizon)
+    flat = step_ids[idx].reshape(-1)
+    lengths = np.full(rows, job.horizon * d, dtype=np.int32)
+    return _Tokens(flat, lengths, pad, clipped_norm, clipped_code)
+
+
+def _tokenize(job: FileJob) -> _Tokens:
+    _, table = _read(job.src, [job.action_key])
+    return _tokens(job, table.column(job.action_key))
+
+
+def tokenize_file(job: FileJob) -> FileSummary:
+    """Tokenize the chunk of every frame of one data file; write ``job.scratch`` (.npy).
+
+    A pure function of the file and the tokenizer: the token file holds the
+    per-frame lengths, the per-frame padded-step counts and the flat ids.
+    """
+    t0 = time.perf_counter()
+    tokens = _tokenize(job)
+    _save_scratch(job.scratch, tokens, job.rows)
+    return tokens.summary(job, t0)
+
+
+def _save_scratch(scratch: str, tokens: _Tokens, rows: int) -> None:
+    Path(scratch).parent.mkdir(parents=True, exist_ok=True)
+    with open(scratch, "wb") as fh:
+        np.save(fh, np.concatenate([[rows], tokens.lengths, tokens.pad_steps, tokens.flat]).astype(np.int32))
+
+
+def _load_scratch(scratch: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    with open(scratch, "rb") as fh:
+        data = np.load(fh)
+    rows = int(data[0])
+    return data[1 + 2 * rows :], data[1 : 1 + rows], data[1 + rows : 1 + 2 * rows]
+
+
+class _TokenStore:
+    """Both stages in this process: token arrays stay in memory up to ``budget`` bytes, beyond it in token files.
+
+    Writing and reading back a token file per data file costs more than a small
+    file's whole tokenization; a large dataset still never holds more than the budget.
+    """
+
+    def __init__(self, budget: int):
+        self.budget, self.held, self.kept = budget, 0, {}
+
+    def tokenize(self, job: FileJob) -> FileSummary:
+        t0 = time.perf_counter()
+        tokens = _tokenize(job)
+        size = tokens.flat.nbytes + tokens.lengths.nbytes + tokens.pad_steps.nbytes
+        if self.held + size <= self.budget:
+            self.kept[job.scratch] = (tokens, size)
+            self.held += size
+        else:
+            _save_scratch(job.scratch, tokens, job.rows)
+        return tokens.summary(job, t0)
+
+    def write(self, args) -> int:
+        src, scratch, dst, length, pad_id = args
+        if scratch not in self.kept:
+            return write_file(*args)
+        tokens, size = self.kept.pop(scratch)
+        self.held -= size
+        return _write_rows(_open(src), None, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
 
 
 def _hf_metadata(meta: dict | None, length: int) -> dict | None:
@@ -208,12 +348,51 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> in
     Row groups, column order, types and compression of the source are kept;
     returns the number of rows written.
     """
+    flat, lengths, pads = _load_scratch(scratch)
+    return _write_rows(_open(src), None, dst, flat, lengths, pads, length, pad_id)
+
+
+def _open(src: str):
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(src)
+    except Exception as exc:
+        raise DatasetError(f"{src}: not a readable parquet file ({_short(exc)}); restore this file.") from None
+
+
+def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary:
+    """Tokenize one data file and write ``dst`` in one pass, for codes whose length L is known beforehand.
+
+    Every sequence must have exactly ``length`` ids (Action Bins: H x D); the
+    file is read once and no token file is written.
+    """
+    t0 = time.perf_counter()
+    pf, table = _read(job.src)
+    tokens = _tokens(job, table.column(job.action_key))
+    bad = np.flatnonzero(tokens.lengths != length)
+    if bad.size:
+        raise AdvtokError(f"{job.src}: frame {int(bad[0])} has {int(tokens.lengths[bad[0]])} tokens, expected {length}; "
+                          "this code's length is not fixed")
+    _write_rows(pf, table, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+    return tokens.summary(job, t0)
+
+
+def _padded(flat: np.ndarray, lengths: np.ndarray, length: int, pad_id: int) -> np.ndarray:
+    """Sequences (flat + lengths) as (n, length) int32, right-padded with ``pad_id``."""
+    n = len(lengths)
+    if flat.size == n * length:  # every sequence is full: nothing to pad
+        return flat.reshape(n, length)
+    out = np.full((n, length), pad_id, dtype=np.int32)
+    out[np.arange(length)[None, :] < lengths[:, None]] = flat  # a row-major mask walks flat in order
+    return out
+
+
+def _write_rows(pf, table, dst: str, flat, lengths, pads, length: int, pad_id: int) -> int:
+    """Write the source rows (``table``, or ``pf``'s row groups read one at a time) plus the token columns."""
     pa = _pa()
     import pyarrow.parquet as pq
 
-    with np.load(scratch) as z:
-        flat, lengths, pads = z["flat"], z["lengths"], z["pad_steps"]
-    pf = pq.ParquetFile(src)
     md = pf.metadata
     compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
     compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
@@ -229,24 +408,34 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> in
     row = 0
     with pq.ParquetWriter(dst, out_schema, compression=compression) as writer:
         for g in range(max(1, md.num_row_groups)):
-            table = pf.read_row_group(g) if md.num_row_groups else schema.empty_table()
-            n = table.num_rows
-            lens = lengths[row : row + n]
-            padded = np.full((n, length), pad_id, dtype=np.int32)
-            seg = flat[offsets[row] : offsets[row + n]]
-            if seg.size:
-                r = np.repeat(np.arange(n), lens)
-                c = np.arange(seg.size) - np.repeat(np.cumsum(lens) - lens, lens)
-                padded[r, c] = seg
-            tokens = pa.FixedSizeListArray.from_arrays(pa.array(padded.reshape(-1), pa.int32()), length)
-            columns = list(table.columns) + [tokens, pa.array(lens, pa.int32()), pa.array(pads[row : row + n], pa.int32())]
+            if not md.num_row_groups:
+                part = schema.empty_table()
+            elif table is None:
+                part = pf.read_row_group(g)
+            else:
+                part = table.slice(row, md.row_group(g).num_rows)
+            n = part.num_rows
+            padded = _padded(flat[offsets[row] : offsets[row + n]], lengths[row : row + n], length, pad_id)
+            tokens = pa.FixedSizeListArray.from_arrays(_int32(padded.reshape(-1)), length)
+            columns = list(part.columns) + [tokens, _int32(lengths[row : row + n]), _int32(pads[row : row + n])]
             writer.write_table(pa.Table.from_arrays(columns, schema=out_schema), row_group_size=max(1, n))
             row += n
     return row
 
 
+def _int32(values: np.ndarray):
+    """An arrow int32 array viewing a numpy array (``pa.array`` would import pandas: 0.4 s per process)."""
+    pa = _pa()
+    values = np.ascontiguousarray(values, dtype=np.int32)
+    return pa.Array.from_buffers(pa.int32(), len(values), [None, pa.py_buffer(values)])
+
+
 def _write_job(args) -> int:
     return write_file(*args)
+
+
+def _encode_job(args) -> FileSummary:
+    return encode_file(*args)
 
 
 # --------------------------------------------------------------------------- the whole dataset
@@ -370,17 +559,23 @@ def encode_dataset(
             FileJob(
                 src=str(f.path), rel=f.rel, action_key=action_key, action_dim=src.action_dim,
                 episodes=tuple((e.start, e.stop) for e in f.episodes), rows=f.rows, horizon=H,
-                tokenizer_dir=str(tok_copy), scratch=str(scratch / f"{n:06d}.npz"),
+                tokenizer_dir=str(tok_copy), scratch=str(scratch / f"{n:06d}.npy"),
             )
             for n, f in enumerate(src.files)
         ]
-        _TOKENIZERS[str(tok_copy)] = tok  # this process has it loaded already
-        with _pool(workers, len(jobs), str(tok_copy)) as pool:
-            summaries = _run(tokenize_file, jobs, pool, "tokenize", progress)
-            L = max(1, max((s.max_len for s in summaries), default=1))
-            writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-            _run(_write_job, writes, pool, "write", progress)
-        shutil.rmtree(scratch)
+        _TOKENIZERS[str(tok_copy)] = tok  # this process has it loaded already (and forked workers inherit it)
+        fixed = _fixed_length(tok, H, src.action_dim)
+        with _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None) as pool:
+            if fixed:  # L is known before any file is read: one pass, each file read once
+                L = fixed
+                summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], pool, "encode", progress)
+            else:  # L is the longest sequence: tokenize every file, then write
+                store = _TokenStore(TOKENS_IN_MEMORY) if pool is None else None
+                summaries = _run(store.tokenize if store else tokenize_file, jobs, pool, "tokenize", progress)
+                L = max(1, max((s.max_len for s in summaries), default=1))
+                writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
+                _run(store.write if store else _write_job, writes, pool, "write", progress)
+        shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress)
         frames = src.total_frames
         total_tokens = sum(s.total_tokens for s in summaries)
@@ -454,6 +649,11 @@ def _version() -> str:
         return getattr(advtok, "__version__", "unknown")
 
 
+def _fixed_length(tok, horizon: int, action_dim: int) -> int | None:
+    """L when every chunk's sequence has the same length whatever the actions (Action Bins: H x D ids)."""
+    return horizon * action_dim if tok.scheme == "bins" else None
+
+
 def _init_worker(tokenizer_dir: str) -> None:
     warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
     # One thread per worker: the processes already use every core, and oversubscribing them costs time.
@@ -462,15 +662,25 @@ def _init_worker(tokenizer_dir: str) -> None:
 
 
 @contextmanager
-def _pool(workers: int, jobs: int, tokenizer_dir: str):
-    """One process pool for both stages (spawn, not fork: the tokenizers library's threads do not survive a fork)."""
+def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
+    """One process pool for both stages.
+
+    A spawned worker starts an interpreter, imports advtok and loads the
+    tokenizer (about 1 s, which is more than the whole work of a small dataset).
+    With ``fork`` (and where the platform has it) workers are forked instead and
+    inherit the loaded tokenizer. Callers pass ``fork`` only for tokenizers
+    without a VLM tokenizer: the tokenizers library's threads do not survive a
+    fork, so those still spawn. advtok's own threads (the BPE stage's) live only
+    inside one encode call, so none is running when the pool forks.
+    """
     if workers <= 1 or jobs <= 1:
         yield None
         return
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context("spawn"),
+    method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
+    with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context(method),
                                 initializer=_init_worker, initargs=(tokenizer_dir,)) as pool:
         yield pool
 
