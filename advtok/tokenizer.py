@@ -7,9 +7,7 @@ reference folders that record none).
 
 from __future__ import annotations
 
-import array
 import hashlib
-import itertools
 import json
 import math
 import warnings
@@ -294,12 +292,15 @@ def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
             lengths = np.fromiter((s.size for s in ids), dtype=np.int64, count=len(ids))
             return np.concatenate(ids).astype(np.int64, copy=False), lengths
     if ids and all(type(s) is list for s in ids):  # e.g. ids read back from JSON
-        try:  # array('q') takes Python ints only: a float or a string falls through to the checks below
-            flat = np.frombuffer(array.array("q", itertools.chain.from_iterable(ids)), dtype=np.int64)
-        except (TypeError, OverflowError):
+        joined: list = []
+        for s in ids:
+            joined += s
+        try:  # Python ints give int64; a float, a string or a huge number gives another dtype (checked below)
+            flat = np.array(joined)
+        except (TypeError, ValueError, OverflowError):
             flat = None
-        if flat is not None:
-            return flat, np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
+        if flat is not None and flat.dtype.kind == "i" and flat.ndim == 1:
+            return flat.astype(np.int64, copy=False), np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
     try:
         arrs = [np.asarray(s) for s in ids]
     except (TypeError, ValueError) as exc:
