@@ -168,6 +168,8 @@ PARALLEL_SYMBOLS = 1 << 18  # below this, one thread is quicker than starting mo
 def _row_parts(n_rows: int, symbols: int) -> list[tuple[int, int]]:
     """Contiguous row ranges, one per core when the batch is big enough to pay for threads."""
     parts = min(os.cpu_count() or 1, 4) if symbols > PARALLEL_SYMBOLS else 1
+    if parts == 1:
+        return [(0, n_rows)]
     edges = np.linspace(0, n_rows, min(parts, max(n_rows, 1)) + 1).astype(int)
     return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
 
@@ -232,6 +234,7 @@ class ByteLevelBPE:
         self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
         cfg = json.loads(tokenizer.to_str())
         self._merger = None
+        self._tables: dict[int, tuple] = {}
         pre = cfg.get("pre_tokenizer") or {}
         self._fast = (
             cfg.get("normalizer") is None
@@ -339,7 +342,7 @@ class ByteLevelBPE:
         if not self._fast:
             return self._encode_slow(codes)
         if self._merger is not None:
-            fused = self._encode_fused(codes)
+            fused = self._encode_fused(codes, top)
             if fused is not None:
                 return fused
         starts2d = gpt2_word_starts(codes)
@@ -362,18 +365,24 @@ class ByteLevelBPE:
         complete = np.bincount(row, weights=~word_ok[inverse], minlength=n) == 0
         return ids.astype(np.int32), per_row, complete
 
-    def _encode_fused(self, codes):
+    def _encode_fused(self, codes, top: int):
         """Split and merge in compiled code, every word as it comes (no search for repeats)."""
-        top = int(codes.max())
-        first_b, last_b, width = _utf8_tables(top)
-        classes = _class_table(top // 4096 + 1)
-        tables = (classes, first_b, last_b, width, self._inner, self._byte_ids, *self._merger.args)
+        tables = self._fused_tables(max(top, 255).bit_length())
         results = _run_parts(lambda a, b: _jit.encode_byte_rows(codes[a:b], *tables), len(codes), codes.size)
         if not all(r[3] for r in results):
             return None
         if len(results) == 1:
             return results[0][:3]
         return tuple(np.concatenate([r[i] for r in results]) for i in range(3))
+
+    def _fused_tables(self, bits: int) -> tuple:
+        """Lookup tables of the compiled encoder for code points below 2**bits (immutable, kept per size)."""
+        if bits not in self._tables:
+            top = (1 << bits) - 1
+            first_b, last_b, width = _utf8_tables(top)
+            self._tables[bits] = (_class_table(top // 4096 + 1), first_b, last_b, width, self._inner, self._byte_ids,
+                                  *self._merger.args)
+        return self._tables[bits]
 
     def _encode_slow(self, codes):
         flat, lengths = ragged.concat([self.tokenizer.encode(_codes_to_str(r)).ids for r in codes])

@@ -23,7 +23,7 @@ from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, Uni
 from advtok.vlm import IntegerText
 
 try:  # one-pass loops, the `speed` extra
-    from advtok import _codes_jit as _jit
+    from advtok import _kernels as _jit
 except ImportError:  # pragma: no cover - depends on the environment
     _jit = None
 

@@ -13,12 +13,18 @@ running the inverses in reverse; nobody writes a decode chain by hand.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Protocol, Sequence
 
 import numpy as np
 from scipy import fft
 
 from advtok.errors import AdvtokError
+
+try:  # one-pass normalization, the `speed` extra
+    from advtok import _kernels as _jit
+except ImportError:  # pragma: no cover - depends on the environment
+    _jit = None
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
@@ -119,6 +125,7 @@ class Normalizer:
         span = self.high - self.low
         return span <= 1e-12 * np.maximum(1.0, np.maximum(np.abs(self.low), np.abs(self.high)))
 
+    @cached_property
     def _affine(self):
         const = self.constant
         half = np.where(const, 1.0, (self.high - self.low) / 2.0)
@@ -131,8 +138,13 @@ class Normalizer:
 
     def normalize_counted(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``normalize`` plus how many values per dim it clipped (see ``clip_counts``)."""
-        mid, half, const = self._affine()
-        x = np.asarray(x, dtype=np.float64)
+        mid, half, const = self._affine
+        x = np.asarray(x)
+        if _jit is not None and x.ndim >= 1 and x.shape[-1] == self.action_dim and x.dtype.kind in "fiu":
+            tol = 1e-9 * np.maximum(1.0, np.abs(self.low))
+            z, counts = _jit.normalize(x.reshape(-1, self.action_dim), mid, half, const, self.low, tol)
+            return z.reshape(x.shape), counts
+        x = x.astype(np.float64, copy=False)
         z = (x - mid) / half
         flat_x, flat_z = x.reshape(-1, self.action_dim), z.reshape(-1, self.action_dim)
         outside = np.where(const, np.abs(flat_x - self.low) > 1e-9 * np.maximum(1.0, np.abs(self.low)),
@@ -141,7 +153,7 @@ class Normalizer:
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
         """[-1, 1] back to raw units; constant dims restore their constant."""
-        mid, half, const = self._affine()
+        mid, half, const = self._affine
         return np.where(const, self.low, np.asarray(y, dtype=np.float64) * half + mid)
 
     def clip_counts(self, x: np.ndarray) -> np.ndarray:

@@ -36,6 +36,11 @@ import numpy as np
 
 from advtok.errors import AdvtokError, ShapeError, require
 
+try:  # the one-pass row layout, the `speed` extra
+    from advtok import _kernels
+except ImportError:  # pragma: no cover - depends on the environment
+    _kernels = None
+
 __all__ = [
     "Framing",
     "VerifyBatch",
@@ -247,7 +252,7 @@ def _prompt_array(prompt_ids) -> np.ndarray:
     return prompt.astype(np.int64, copy=False)
 
 
-def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> list[np.ndarray]:
+def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[np.ndarray, np.ndarray]:
     scheme = getattr(tokenizer, "scheme", None)
     in_vlm_space = bool((getattr(tokenizer, "params", None) or {}).get("tail_end"))
     if text_framing and id_map is None and scheme in ("fast", "bins") and not in_vlm_space:
@@ -257,34 +262,37 @@ def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> list[np
             f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), fit with tail_end=, use textual-fast, "
             f"or give the framing as ids."
         )
-    ids = tokenizer.encode(chunks)
+    if hasattr(tokenizer, "encode_flat"):
+        flat, lengths = tokenizer.encode_flat(chunks)
+    else:  # any object with advtok's ``encode``
+        from advtok import ragged
+
+        flat, lengths = ragged.concat(tokenizer.encode(chunks))
+    flat = flat.astype(np.int64)
     if id_map is None:
-        return ids  # 1-D integer arrays; _layout casts them once, in one concatenate
+        return flat, lengths
     if isinstance(id_map, (int, np.integer)):
-        return [np.asarray(a, dtype=np.int64) + int(id_map) for a in ids]
+        return flat + int(id_map), lengths
     if not callable(id_map):
         raise AdvtokError(
             f"id_map must be None, an int offset or a function of an id array; got {type(id_map).__name__}."
         )
-    out = []
-    for a in ids:
-        mapped = np.asarray(id_map(np.asarray(a, dtype=np.int64)), dtype=np.int64)
-        if mapped.shape != np.shape(a) or (mapped.size and mapped.min() < 0):
-            raise AdvtokError(
-                f"id_map must return one non-negative id per input id; for {np.shape(a)} ids it returned "
-                f"shape {mapped.shape}, min {mapped.min() if mapped.size else 'n/a'}."
-            )
-        out.append(mapped)
-    return out
+    mapped = np.asarray(id_map(flat), dtype=np.int64)  # elementwise, so all candidates' ids in one call
+    if mapped.shape != flat.shape or (mapped.size and mapped.min() < 0):
+        raise AdvtokError(
+            f"id_map must return one non-negative id per input id; for {flat.shape} ids it returned "
+            f"shape {mapped.shape}, min {mapped.min() if mapped.size else 'n/a'}."
+        )
+    return mapped, lengths
 
 
 def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=None):
-    """Lay out rows; returns the arrays of a VerifyBatch (as a dict)."""
+    """Lay out rows; ``actions`` is (flat ids, per-candidate lengths). Returns the arrays of a VerifyBatch."""
     if padding_side not in ("left", "right"):
         raise AdvtokError(f"padding_side must be 'left' or 'right'; got {padding_side!r}.")
+    flat, act_len = actions
     P, n_pre, n_suf = len(prompt), len(prefix), len(suffix)
-    M = len(actions)
-    act_len = np.fromiter((len(a) for a in actions), dtype=np.int64, count=M)
+    M = len(act_len)
     if M and act_len.min() == 0:
         raise AdvtokError("A candidate encoded to zero action tokens; there is nothing to score.")
     seq_len = P + n_pre + act_len + n_suf
@@ -303,30 +311,34 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
             "The first scored token has no token before it to predict it from: prompt_ids is empty and "
             "the framing has no prefix. Start the prompt with at least one token (e.g. BOS)."
         )
-    starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
-    col = np.arange(L, dtype=np.int64)
-    s2 = starts[:, None]
-    attention = (col >= s2) & (col < (starts + seq_len)[:, None])
-    # Each row's real tokens are contiguous and in order, so the rows laid back to back fill
-    # the attention mask's True cells in row-major order: one concatenate, one masked store.
     head = np.concatenate([prompt, prefix])
-    pieces = []
-    for a in actions:
-        pieces += (head, a, suffix)
-    input_ids = np.full((M, L), pad_id, dtype=np.int64)
-    input_ids[attention] = np.concatenate(pieces)
-    lo = (starts + lo_in)[:, None]
-    n_loss = P + n_pre + act_len + hi_extra - lo_in
-    loss_mask = (col >= lo) & (col < lo + n_loss[:, None])
+    if _kernels is not None:
+        input_ids, attention, loss_mask, position_ids, starts = _kernels.layout_rows(
+            head, flat, act_len, suffix, int(pad_id), padding_side == "left", lo_in, hi_extra, L)
+    else:
+        starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
+        col = np.arange(L, dtype=np.int64)
+        s2 = starts[:, None]
+        attention = (col >= s2) & (col < (starts + seq_len)[:, None])
+        # Each row's real tokens are contiguous and in order, so the rows laid back to back fill
+        # the attention mask's True cells in row-major order: one concatenate, one masked store.
+        pieces = []
+        for a in np.split(flat, np.cumsum(act_len)[:-1]):
+            pieces += (head, a, suffix)
+        input_ids = np.full((M, L), pad_id, dtype=np.int64)
+        input_ids[attention] = np.concatenate(pieces)
+        attention = attention.astype(np.int64)
+        lo = (starts + lo_in)[:, None]
+        loss_mask = (col >= lo) & (col < (starts + P + n_pre + act_len + hi_extra)[:, None])
+        position_ids = np.maximum(col - s2, 0)
     rows, cols = np.nonzero(loss_mask)
-    position_ids = np.maximum(col - s2, 0)
     return dict(
         input_ids=input_ids,
-        attention_mask=attention.astype(np.int64),
+        attention_mask=attention,
         loss_mask=loss_mask,
         position_ids=position_ids,
-        lengths=n_loss.astype(np.int64),
-        action_lengths=act_len,
+        lengths=(P + n_pre + act_len + hi_extra - lo_in).astype(np.int64),
+        action_lengths=act_len.astype(np.int64),
         seq_lengths=seq_len.astype(np.int64),
         starts=starts.astype(np.int64),
         prompt_length=int(P),

@@ -29,9 +29,9 @@ from advtok.bpe import BYTE_TO_CHAR
 from advtok.errors import AdvtokError, require
 
 try:  # one-pass text rendering, the `speed` extra
-    from advtok import _codes_jit
+    from advtok import _kernels
 except ImportError:  # pragma: no cover - depends on the environment
-    _codes_jit = None
+    _kernels = None
 
 QWEN_NAME = "qwen2.5"
 QWEN_PATTERN = (
@@ -257,8 +257,8 @@ class IntegerText:
             out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))
             return out.astype(np.int32), lengths
         flat, off, lens, sep = tbl
-        if _codes_jit is not None:
-            return _codes_jit.text_ids(vals, counts, flat, off, lens, sep)
+        if _kernels is not None:
+            return _kernels.text_ids(vals, counts, flat, off, lens, sep)
         # Append the separator as a pseudo-entry, interleave it between values, then gather.
         sep_key = len(lens)
         t_flat = np.concatenate([flat, sep])

@@ -109,6 +109,22 @@ def test_padding_to_the_longest_candidate(fast_tok, data, side):
     assert b.lengths.tolist() == lens
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+@pytest.mark.parametrize("loss", ["actions", "actions+suffix", "all"])
+def test_compiled_layout_equals_the_array_layout(fast_tok, data, side, loss, monkeypatch):
+    """The one-pass layout (speed extra) and the array code it replaces give the same batch."""
+    import advtok.verify as verify
+
+    cands, _ = _varlen(fast_tok, data)
+    framing = Framing([300], [301, 302], loss=loss)
+    compiled = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
+    monkeypatch.setattr(verify, "_kernels", None)
+    plain = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
+    for name in ("input_ids", "attention_mask", "loss_mask", "position_ids", "lengths", "starts", "seq_lengths"):
+        a, b = getattr(compiled, name), getattr(plain, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+
+
 @pytest.mark.parametrize("loss, extra", [("actions", (0, 0)), ("actions+suffix", (0, 2)), ("all", (1, 2))])
 def test_framing_loss_choices(bins_tok, loss, extra):
     cands = np.zeros((1, H, D))

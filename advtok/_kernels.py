@@ -1,0 +1,133 @@
+"""Compiled inner loops outside the BPE (numba, the ``speed`` extra); each caller keeps an array fallback.
+
+Each function does in one pass what the array version does in several, with
+the same arithmetic: the same float type for ``coef * scale``, the same
+round-half-to-even, the same division on the way back.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def normalize(x, mid, half, const, low, tol):
+    """(F, D) raw frames -> float64 ``clip((x - mid) / half, -1, 1)``, constant dims 0, and clip counts per dim.
+
+    A constant dim counts a value that is more than ``tol`` away from its constant.
+    """
+    f, d = x.shape
+    out = np.empty((f, d), dtype=np.float64)
+    counts = np.zeros(d, dtype=np.int64)
+    for i in range(f):
+        for j in range(d):
+            v = np.float64(x[i, j])
+            if const[j]:
+                if abs(v - low[j]) > tol[j]:
+                    counts[j] += 1
+                out[i, j] = 0.0
+                continue
+            z = (v - mid[j]) / half[j]
+            if z > 1.0 or z < -1.0:
+                if abs(z) > 1.0 + 1e-12:
+                    counts[j] += 1
+                z = 1.0 if z > 0 else -1.0
+            out[i, j] = z
+    return out, counts
+
+
+@njit(cache=True, nogil=True)
+def quantize(coef, scale, offset, high):
+    """(N, H, D) DCT coefficients -> (N, H*D) int32 ``rint(coef * scale) - offset``, clipped to [0, high].
+
+    ``scale`` has the coefficients' float type. ``high`` < 0 means no upper
+    clip. Returns (codes, values clipped below, values clipped above, largest code).
+    """
+    n = coef.shape[0]
+    k = coef.shape[1] * coef.shape[2]
+    flat = coef.reshape(n, k)
+    out = np.empty((n, k), dtype=np.int32)
+    below = 0
+    above = 0
+    top = 0
+    for i in range(n):
+        for j in range(k):
+            v = np.int64(np.rint(flat[i, j] * scale)) - offset
+            if v < 0:
+                below += 1
+                v = 0
+            elif high >= 0 and v > high:
+                above += 1
+                v = high
+            if v > top:
+                top = v
+            out[i, j] = v
+    return out, below, above, top
+
+
+@njit(cache=True, nogil=True)
+def text_ids(vals, counts, t_flat, t_off, t_len, sep):
+    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values. (flat int32, lengths)."""
+    total = 0
+    for v in vals:
+        total += t_len[v]
+    for c in counts:
+        if c > 1:
+            total += (c - 1) * sep.size
+    out = np.empty(total, dtype=np.int32)
+    lengths = np.zeros(counts.size, dtype=np.int64)
+    o = 0
+    j = 0
+    for i in range(counts.size):
+        start = o
+        for t in range(counts[i]):
+            if t:
+                for s in sep:
+                    out[o] = s
+                    o += 1
+            v = vals[j]
+            j += 1
+            for s in range(t_off[v], t_off[v] + t_len[v]):
+                out[o] = t_flat[s]
+                o += 1
+        lengths[i] = o - start
+    return out, lengths
+
+
+@njit(cache=True, nogil=True)
+def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, width):
+    """Rows ``head + actions[m] + suffix`` padded to ``width`` (left or right), with their masks.
+
+    Returns input_ids, attention_mask (int64), loss_mask (True on ``[lo_in, len - n_suf + hi_extra)`` of
+    each row's own tokens), position_ids (``max(col - start, 0)``) and each row's start column.
+    """
+    m_rows = act_len.size
+    ids = np.full((m_rows, width), pad_id, dtype=np.int64)
+    attention = np.zeros((m_rows, width), dtype=np.int64)
+    loss = np.zeros((m_rows, width), dtype=np.bool_)
+    position = np.empty((m_rows, width), dtype=np.int64)
+    starts = np.empty(m_rows, dtype=np.int64)
+    o = 0
+    for m in range(m_rows):
+        seq = head.size + act_len[m] + suffix.size
+        s = width - seq if left else 0
+        starts[m] = s
+        c = s
+        for v in head:
+            ids[m, c] = v
+            c += 1
+        for t in range(act_len[m]):
+            ids[m, c] = flat[o + t]
+            c += 1
+        o += act_len[m]
+        for v in suffix:
+            ids[m, c] = v
+            c += 1
+        for c in range(s, s + seq):
+            attention[m, c] = 1
+        for c in range(s + lo_in, s + head.size + act_len[m] + hi_extra):
+            loss[m, c] = True
+        for c in range(width):
+            position[m, c] = max(c - s, 0)
+    return ids, attention, loss, position, starts
