@@ -124,3 +124,34 @@ def test_quantiles_come_from_the_frames_not_lerobots_averaged_stats():
     np.testing.assert_allclose(tok.normalizer.high, q99)
     lerobot_q01 = np.array(json.loads((root / "meta" / "stats.json").read_text())["action"]["q01"])
     assert np.abs(lerobot_q01 - q01).max() > 1.0
+
+
+@pytest.mark.parametrize("root", shared_datasets() + [FIXTURE], ids=lambda p: p.name)
+def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_path, monkeypatch):
+    # The writer appends the token columns after the source's column chunks and writes a new footer;
+    # the source's bytes up to its footer are the output's first bytes. Where that cannot be done it
+    # decodes and rewrites the file: both ways give the same table.
+    from advtok.lerobot import writer
+    from advtok.lerobot.parquet_append import Unsupported, footer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        out = encoded(root, "fast")
+        src = open_dataset(root, action_key=action_key(root))
+    for f in src.files:
+        data = f.path.read_bytes()
+        start = footer(data)[1]
+        assert (out / f.rel).read_bytes()[:start] == data[:start], f.rel
+
+    def refuse(*args):
+        raise Unsupported("test")
+
+    monkeypatch.setattr(writer, "append_columns", refuse)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        writer.encode_dataset(root, fitted(root, "fast"), tmp_path / "rewritten")
+    for f in src.files:
+        spliced, rewritten = pq.ParquetFile(out / f.rel), pq.ParquetFile(tmp_path / "rewritten" / f.rel)
+        assert spliced.schema_arrow.equals(rewritten.schema_arrow, check_metadata=True), f.rel
+        assert spliced.read().equals(rewritten.read()), f.rel
+        assert spliced.metadata.num_row_groups == rewritten.metadata.num_row_groups

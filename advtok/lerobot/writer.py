@@ -29,6 +29,7 @@ row-wise codes encode every row once and gather the chunks.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -52,6 +53,7 @@ from advtok.lerobot.layouts import (
     TOKENIZER_DIR,
     TOKENS_COLUMN,
 )
+from advtok.lerobot.parquet_append import Unsupported, append_columns
 from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, open_dataset
 
 Progress = Callable[[str, int, int], None]
@@ -316,7 +318,7 @@ class _TokenStore:
             return write_file(*args)
         tokens, size = self.kept.pop(scratch)
         self.held -= size
-        return _write_rows(_open(src), None, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+        return _write_rows(_open(src), src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
 
 
 def _hf_metadata(meta: dict | None, length: int) -> dict | None:
@@ -349,7 +351,7 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> in
     returns the number of rows written.
     """
     flat, lengths, pads = _load_scratch(scratch)
-    return _write_rows(_open(src), None, dst, flat, lengths, pads, length, pad_id)
+    return _write_rows(_open(src), src, dst, flat, lengths, pads, length, pad_id)
 
 
 def _open(src: str):
@@ -364,17 +366,18 @@ def _open(src: str):
 def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary:
     """Tokenize one data file and write ``dst`` in one pass, for codes whose length L is known beforehand.
 
-    Every sequence must have exactly ``length`` ids (Action Bins: H x D); the
-    file is read once and no token file is written.
+    Every sequence must have exactly ``length`` ids (Action Bins: H x D); only
+    the action column is read, and no token file is written.
     """
     t0 = time.perf_counter()
-    pf, table = _read(job.src)
+    pf, table = _read(job.src, [job.action_key])
     tokens = _tokens(job, table.column(job.action_key))
+    del table
     bad = np.flatnonzero(tokens.lengths != length)
     if bad.size:
         raise AdvtokError(f"{job.src}: frame {int(bad[0])} has {int(tokens.lengths[bad[0]])} tokens, expected {length}; "
                           "this code's length is not fixed")
-    _write_rows(pf, table, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+    _write_rows(pf, job.src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
     return tokens.summary(job, t0)
 
 
@@ -388,8 +391,14 @@ def _padded(flat: np.ndarray, lengths: np.ndarray, length: int, pad_id: int) -> 
     return out
 
 
-def _write_rows(pf, table, dst: str, flat, lengths, pads, length: int, pad_id: int) -> int:
-    """Write the source rows (``table``, or ``pf``'s row groups read one at a time) plus the token columns."""
+def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id: int) -> int:
+    """Write ``dst``: the data file ``src`` (opened as ``pf``) with the token columns appended.
+
+    The source's column chunks are copied as bytes and only the new columns are
+    encoded (``parquet_append``); a file that cannot take appended columns that
+    way is rewritten instead, row group by row group. Either way the row groups,
+    column order, types and compression of the source are kept.
+    """
     pa = _pa()
     import pyarrow.parquet as pq
 
@@ -397,30 +406,63 @@ def _write_rows(pf, table, dst: str, flat, lengths, pads, length: int, pad_id: i
     compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
     compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
     schema = pf.schema_arrow
-    new_fields = [
+    new_schema = pa.schema([
         pa.field(TOKENS_COLUMN, pa.list_(pa.int32(), length)),
         pa.field(TOKEN_LEN_COLUMN, pa.int32()),
         pa.field(PAD_STEPS_COLUMN, pa.int32()),
-    ]
-    out_schema = pa.schema(list(schema) + new_fields, metadata=_hf_metadata(schema.metadata, length))
+    ])
+    out_schema = pa.schema(list(schema) + list(new_schema), metadata=_hf_metadata(schema.metadata, length))
     offsets = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)])
+
+    def token_columns(row: int, n: int) -> list:
+        padded = _padded(flat[offsets[row] : offsets[row + n]], lengths[row : row + n], length, pad_id)
+        return [pa.FixedSizeListArray.from_arrays(_int32(padded.reshape(-1)), length),
+                _int32(lengths[row : row + n]), _int32(pads[row : row + n])]
+
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
-    row = 0
+    sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
+    if sizes:
+        new = io.BytesIO()
+        with pq.ParquetWriter(new, new_schema, compression=compression) as writer:
+            row = 0
+            for n in sizes:
+                writer.write_table(pa.Table.from_arrays(token_columns(row, n), schema=new_schema), row_group_size=max(1, n))
+                row += n
+        try:
+            append_columns(src, new.getvalue(), _empty_file(out_schema), dst)
+            check = pq.ParquetFile(dst).metadata
+            if check.num_rows == md.num_rows and check.num_columns == md.num_columns + 3:
+                return md.num_rows
+        except (Unsupported, IndexError, OSError, ValueError):
+            pass
+    row = 0  # the general way: decode and re-encode every row group
     with pq.ParquetWriter(dst, out_schema, compression=compression) as writer:
         for g in range(max(1, md.num_row_groups)):
-            if not md.num_row_groups:
-                part = schema.empty_table()
-            elif table is None:
-                part = pf.read_row_group(g)
-            else:
-                part = table.slice(row, md.row_group(g).num_rows)
+            part = pf.read_row_group(g) if md.num_row_groups else schema.empty_table()
             n = part.num_rows
-            padded = _padded(flat[offsets[row] : offsets[row + n]], lengths[row : row + n], length, pad_id)
-            tokens = pa.FixedSizeListArray.from_arrays(_int32(padded.reshape(-1)), length)
-            columns = list(part.columns) + [tokens, _int32(lengths[row : row + n]), _int32(pads[row : row + n])]
+            columns = list(part.columns) + token_columns(row, n)
             writer.write_table(pa.Table.from_arrays(columns, schema=out_schema), row_group_size=max(1, n))
             row += n
     return row
+
+
+_EMPTY_FILES: dict[bytes, bytes] = {}
+
+
+def _empty_file(schema) -> bytes:
+    """A parquet file of no rows with ``schema`` (its footer holds the metadata pyarrow writes for it).
+
+    The files of one dataset share their schema, so it is made once per process.
+    """
+    import pyarrow.parquet as pq
+
+    key = schema.serialize().to_pybytes()
+    if key not in _EMPTY_FILES:
+        buf = io.BytesIO()
+        pq.ParquetWriter(buf, schema).close()
+        _EMPTY_FILES.clear()  # one schema at a time is all a run needs
+        _EMPTY_FILES[key] = buf.getvalue()
+    return _EMPTY_FILES[key]
 
 
 def _int32(values: np.ndarray):
