@@ -68,9 +68,14 @@ def quantize(coef, scale, offset, high):
 
 @njit(cache=True, nogil=True)
 def text_ids(vals, counts, t_flat, t_off, t_len, sep):
-    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values. (flat int32, lengths)."""
+    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values. (flat int32, lengths).
+
+    Returns None when a value has no table entry (the caller renders those rows as text).
+    """
     total = 0
     for v in vals:
+        if v < 0 or v >= t_len.size:
+            return None
         total += t_len[v]
     for c in counts:
         if c > 1:

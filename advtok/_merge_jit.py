@@ -319,14 +319,24 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
     table is not rank-monotone.
     """
     n, k = codes.shape
-    cap = max(BLOCK, 4 * k)
+    needs = np.empty(n, dtype=np.int64)  # bytes per row
+    total = 0
+    longest = 0
+    for i in range(n):
+        need = 0
+        for j in range(k):
+            need += width[codes[i, j]]
+        needs[i] = need
+        total += need
+        longest = max(longest, need)
+    cap = max(min(BLOCK, total), longest, 1)  # small batches touch small buffers
     sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
     start = np.empty(k, dtype=np.bool_)
     cls = np.empty(k, dtype=np.int64)
     apos = np.empty(k, dtype=np.int64)
-    rows = np.empty(cap, dtype=np.int64)
-    row_first = np.empty(cap + 1, dtype=np.int64)
-    out = np.empty(max(1024, 64 * n), dtype=np.int32)
+    rows = np.empty(min(cap, n) + 1, dtype=np.int64)
+    row_first = np.empty(min(cap, n) + 2, dtype=np.int64)
+    out = np.empty(max(256, total // 2), dtype=np.int32)
     lengths = np.zeros(n, dtype=np.int64)
     complete = np.ones(n, dtype=np.bool_)
     o = 0
@@ -334,10 +344,8 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
     nb_rows = 0
     for i in range(n):
         row = codes[i]
-        need = 0
-        for j in range(k):
-            need += width[row[j]]
-        if m + need > cap or nb_rows == cap:
+        need = needs[i]
+        if m + need > cap or nb_rows == rows.size:
             out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
                                 pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
                                 n_ids)
@@ -385,17 +393,17 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
 def encode_symbol_rows(symbols, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
     """Rows of symbol ids, each row one word -> (flat int32 ids, lengths, ok)."""
     n, k = symbols.shape
-    cap = max(BLOCK, k)
+    cap = max(min(BLOCK, n * k), k, 1)
     sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
-    rows = np.empty(cap, dtype=np.int64)
-    row_first = np.empty(cap + 1, dtype=np.int64)
-    out = np.empty(max(1024, 16 * n), dtype=np.int32)
+    rows = np.empty(min(cap, n) + 1, dtype=np.int64)
+    row_first = np.empty(min(cap, n) + 2, dtype=np.int64)
+    out = np.empty(max(256, n * k // 2), dtype=np.int32)
     lengths = np.zeros(n, dtype=np.int64)
     o = 0
     m = 0
     nb_rows = 0
     for i in range(n):
-        if m + k > cap or nb_rows == cap:
+        if m + k > cap or nb_rows == rows.size:
             out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
                                 pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
                                 n_ids)

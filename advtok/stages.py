@@ -268,6 +268,8 @@ class Integers:
 
 def check_finite(x: np.ndarray, what: str = "chunks") -> None:
     """Raise naming the first chunk and dim holding NaN or inf."""
+    if x.dtype.kind in "iu" or np.isfinite(x).all():
+        return
     bad = ~np.isfinite(x)
     if bad.any():
         from advtok.errors import NonFiniteError

@@ -114,7 +114,7 @@ class Tokenizer:
             x = np.asarray(chunks)
         except Exception as exc:
             raise ShapeError(f"chunks must be a numeric array (N, H, D) or (H, D); got {type(chunks).__name__}") from exc
-        if x.dtype == object or not (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer)):
+        if x.dtype.kind not in "fiu":
             raise ShapeError(f"chunks must be a numeric array (N, H, D) or (H, D); got dtype {x.dtype}")
         if x.ndim == 2:
             x = x[None]
@@ -130,7 +130,7 @@ class Tokenizer:
         if h == 0 or d == 0:
             raise ShapeError(f"chunks must have at least one step and one dim; got shape {x.shape}")
         check_finite(x)
-        if np.issubdtype(x.dtype, np.integer):
+        if x.dtype.kind != "f":
             x = x.astype(np.float64)
         return x
 

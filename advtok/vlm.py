@@ -252,13 +252,15 @@ class IntegerText:
     def encode_flat(self, vals: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Like ``encode`` on ragged rows (values, per-row counts): (flat int32 ids, per-row lengths)."""
         tbl = self._tbl
+        if tbl is not None and _kernels is not None:
+            got = _kernels.text_ids(vals, counts, *tbl)
+            if got is not None:
+                return got
         if tbl is None or (vals.size and (vals.min() < 0 or vals.max() > self.max_value)):
             rows = ragged.split(vals, counts)
             out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))
             return out.astype(np.int32), lengths
         flat, off, lens, sep = tbl
-        if _kernels is not None:
-            return _kernels.text_ids(vals, counts, flat, off, lens, sep)
         # Append the separator as a pseudo-entry, interleave it between values, then gather.
         sep_key = len(lens)
         t_flat = np.concatenate([flat, sep])
