@@ -7,12 +7,15 @@ In one run it measures
    token columns: ``lerobot.datasets.dataset_tools.add_features`` with a callable that
    tokenizes one frame's chunk at a time (its documented per-frame interface). Both
    produce the same ``action.tokens`` / ``action.token_len`` / ``action.pad_steps``
-   values (checked);
+   values (checked). The baseline's note splits its time per frame into the
+   per-frame ``tok.encode`` call and lerobot itself (loading, calling the
+   callables, writing);
 2. frames/s and peak RSS (the encode process plus its workers) of ``advtok encode``
    on generated v3.0 datasets of 0.5M and 5M frames.
 
 Run:  python benchmarks/bench_lerobot.py            (about 10 minutes on 2 cores)
       python benchmarks/bench_lerobot.py --quick    (one repeat, 0.1M and 1M frames)
+      python benchmarks/bench_lerobot.py --cases lingzu-humanoid-50 --skip-generated   (part 1 on lingzu only)
 
 Needs lerobot for the baseline (``bash tests/install-heavy.sh``); without it the
 baseline rows are skipped. Targets: >= 50x lerobot's path, time linear in frames,
@@ -173,8 +176,13 @@ def strip_videos(src: Path, dst_root: Path, repo_id: str) -> Path:
     return dst
 
 
-def lerobot_add_features(dataset_dir: Path, repo_id: str, tok_dir: Path, key: str, length: int, out: Path) -> float:
-    """lerobot's own path: LeRobotDataset + add_features with per-frame callables. Returns seconds."""
+def lerobot_add_features(dataset_dir: Path, repo_id: str, tok_dir: Path, key: str, length: int, out: Path) -> tuple[float, float]:
+    """lerobot's own path: LeRobotDataset + add_features with per-frame callables.
+
+    Returns the seconds of the whole path and the part of them spent inside the
+    per-frame ``tok.encode`` calls (the rest is lerobot itself: loading, calling
+    the callables, writing).
+    """
     import advtok
     from lerobot.datasets.dataset_tools import add_features
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -189,6 +197,7 @@ def lerobot_add_features(dataset_dir: Path, repo_id: str, tok_dir: Path, key: st
     bounds = {int(e): (int(s), int(t)) for e, s, t in
               zip(eps["episode_index"], eps["dataset_from_index"], eps["dataset_to_index"])}
     memo: dict = {}
+    in_encode = [0.0]
 
     def tokens_of(row, ep_idx, frame_in_ep):
         start, stop = bounds[int(ep_idx)]
@@ -196,7 +205,9 @@ def lerobot_add_features(dataset_dir: Path, repo_id: str, tok_dir: Path, key: st
         rows = np.minimum(i + np.arange(HORIZON), stop - 1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            t = time.perf_counter()
             ids = tok.encode(actions[rows])[0]
+            in_encode[0] += time.perf_counter() - t
         padded = np.full(length, tok.pad_id, dtype=np.int32)
         padded[: len(ids)] = ids
         memo[i] = (len(ids), max(0, i + HORIZON - stop))
@@ -214,7 +225,7 @@ def lerobot_add_features(dataset_dir: Path, repo_id: str, tok_dir: Path, key: st
         "action.token_len": (len_of, {"dtype": "int32", "shape": (1,), "names": None}),
         "action.pad_steps": (pad_of, {"dtype": "int32", "shape": (1,), "names": None}),
     }, output_dir=out, repo_id=repo_id + "_tokens")
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, in_encode[0]
 
 
 def same_columns(a: Path, b: Path) -> bool:
@@ -245,9 +256,12 @@ def _baseline(stripped, repo_id, tok, key, enc, out, repeats, frames, what):
         runs.append(lerobot_add_features(stripped, repo_id, tok, key, json.loads((enc / "meta/advtok.json").read_text())["token_length"], out))
     same = same_columns(enc, out)
     shutil.rmtree(out, ignore_errors=True)
-    sec = statistics.median(runs)
+    sec, in_encode = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+    split = (f"per frame {sec / frames * 1e6:.0f} us: {in_encode / frames * 1e6:.0f} us in tok.encode, "
+             f"{(sec - in_encode) / frames * 1e6:.0f} us lerobot itself")
     return {"what": what, "frames": frames, "sec": sec, "wall": float("nan"), "fps": frames / sec, "rss": 0,
-            "note": f"{len(runs)} runs; " + ("same token columns" if same else "COLUMNS DIFFER"), "ratio": None}
+            "note": f"{len(runs)} runs; " + ("same token columns" if same else "COLUMNS DIFFER") + "; " + split,
+            "ratio": None}
 
 
 def main() -> None:
@@ -260,6 +274,9 @@ def main() -> None:
     parser.add_argument("--schemes", nargs="+", default=["fast", "bins"])
     parser.add_argument("--baseline-repeats", type=int, default=1, help="lerobot's path is slow: 1 run by default")
     parser.add_argument("--scratch", type=Path, default=None, help="working folder (default: a temp folder)")
+    parser.add_argument("--cases", nargs="+", default=[LARGEST, "six-dim-50k"], help="datasets of part 1")
+    parser.add_argument("--skip-generated", action="store_true", help="leave out part 2 (0.5M / 5M generated frames)")
+    parser.add_argument("--skip-baseline", action="store_true", help="leave out lerobot's path (advtok rows only)")
     args = parser.parse_args()
     repeats = 1 if args.quick else args.repeats
     sizes = [100_000, 1_000_000] if args.quick else [500_000, 5_000_000]
@@ -284,7 +301,9 @@ def main() -> None:
     # 1. the largest shared dataset and a 6-dim 50k-frame dataset: advtok encode vs lerobot add_features
     cases = []
     src = SHARED / LARGEST
-    if src.is_dir():
+    if LARGEST not in args.cases:
+        pass
+    elif src.is_dir():
         cases.append((LARGEST, strip_videos(src, work / "lerobot-root", f"advtok/{LARGEST}"), "actions"))
     else:
         print(f"{src} is absent: skipping the shared-dataset rows", file=sys.stderr)
@@ -292,9 +311,10 @@ def main() -> None:
     import make_fixture
 
     six = work / "lerobot-root" / "advtok" / "six-dim-50k"
-    if not six.exists():
-        make_fixture.make(six, episodes=125, frames=400)
-    cases.append(("six-dim-50k", six, "action"))
+    if "six-dim-50k" in args.cases:
+        if not six.exists():
+            make_fixture.make(six, episodes=125, frames=400)
+        cases.append(("six-dim-50k", six, "action"))
     for name, ds, key in cases:
         frames = json.loads((ds / "meta/info.json").read_text())["total_frames"]
         for scheme in args.schemes:
@@ -306,7 +326,7 @@ def main() -> None:
                 for w in group:
                     group[w].append(run_encode_cli(ds, tok, enc, w))
             mine = [_row(f"advtok encode {scheme}, {name}, workers={w}", frames, r) for w, r in group.items()]
-            if lerobot_error:
+            if lerobot_error or args.skip_baseline:
                 rows.extend(mine)
                 continue
             base = _baseline(ds, f"advtok/{ds.name}", tok, key, enc, work / f"lerobot-out-{name}-{scheme}",
@@ -316,16 +336,18 @@ def main() -> None:
             rows.extend(mine + [base])
 
     # 2. generated datasets, sizes interleaved
-    gen_tok = work / "tok-generated"
-    data = {n: generate(work / f"gen-{n}", n) for n in sizes}
-    fit(data[sizes[0]], gen_tok, max_chunks=50_000)
-    gen_runs = {n: [] for n in sizes}
-    for _ in range(repeats):
-        for n in sizes:
-            gen_runs[n].append(run_encode_cli(data[n], gen_tok, work / f"enc-gen-{n}", args.gen_workers))
-            shutil.rmtree(work / f"enc-gen-{n}", ignore_errors=True)
-    gen = [_row(f"advtok encode fast, generated, workers={args.gen_workers}", n, gen_runs[n]) for n in sizes]
-    rows.extend(gen)
+    gen = []
+    if not args.skip_generated:
+        gen_tok = work / "tok-generated"
+        data = {n: generate(work / f"gen-{n}", n) for n in sizes}
+        fit(data[sizes[0]], gen_tok, max_chunks=50_000)
+        gen_runs = {n: [] for n in sizes}
+        for _ in range(repeats):
+            for n in sizes:
+                gen_runs[n].append(run_encode_cli(data[n], gen_tok, work / f"enc-gen-{n}", args.gen_workers))
+                shutil.rmtree(work / f"enc-gen-{n}", ignore_errors=True)
+        gen = [_row(f"advtok encode fast, generated, workers={args.gen_workers}", n, gen_runs[n]) for n in sizes]
+        rows.extend(gen)
 
     print()
     print(f"load average at the end: {os.getloadavg()[0]:.1f} (2 cores); H={HORIZON}; "
