@@ -84,3 +84,42 @@ def test_docstring_examples_run(module):
     mod = importlib.import_module(module)
     result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
     assert result.failed == 0 and result.attempted > 0
+
+
+@pytest.mark.parametrize("scheme, compat", [("fast", "pi-fast"), ("fast", None), ("textual-fast", None), ("vla0", None),
+                                            ("bins", None)])
+def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypatch):
+    """Without the speed extra, normalization, quantization, text rendering and decoding are array code:
+    the same ids, the same clip counts, the same decoded chunks."""
+    import advtok.bpe
+    import advtok.codes
+    import advtok.stages
+    import advtok.vlm
+
+    kw = {"vlm_tokenizer": qwen} if scheme in ("textual-fast", "vla0") else {}
+    if compat:
+        kw.update(compat=compat, normalization="quantile")
+    tok = advtok.fit(RAW, scheme=scheme, **kw)
+    # Beyond the fitted range, so both paths count clipping (compat refuses codes it has no bytes for).
+    x = RAW * (1.0 if compat else 1.5)
+
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", advtok.errors.ClipWarning)
+            flat, lengths = tok.encode_flat(x)
+            return flat, lengths, tok.clip_counts(x), tok.decode(tok.encode(x))
+
+    compiled = run()
+    for module, name in ((advtok.codes, "_jit"), (advtok.stages, "_jit"), (advtok.vlm, "_kernels"),
+                         (advtok.bpe, "_jit")):
+        monkeypatch.setattr(module, name, None)
+    fast = getattr(tok.code, "fast", tok.code)
+    if hasattr(fast, "bpe"):  # built with the compiled merge table; without numba there is none
+        monkeypatch.setattr(fast.bpe, "_merger", None)
+    plain = run()
+    np.testing.assert_array_equal(compiled[0], plain[0])
+    np.testing.assert_array_equal(compiled[1], plain[1])
+    np.testing.assert_array_equal(compiled[2]["normalization"], plain[2]["normalization"])
+    assert compiled[2]["code_range"] == plain[2]["code_range"]
+    assert compiled[2]["normalization"].sum() > 0 or compat
+    np.testing.assert_allclose(compiled[3], plain[3], rtol=0, atol=1e-12)
