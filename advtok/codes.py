@@ -103,7 +103,7 @@ class FastCode(_Encodes):
         # Codes come back as (code + min_token) / scale: the inverse of Quantize, in the decoding pass.
         coef, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d,
                                                dequant=(self.min_token, float(self.scale)))
-        return DCT().inverse(FrequencyMajor(h, d).inverse(coef), overwrite=True), valid, reasons
+        return DCT().inverse(FrequencyMajor(h, d).inverse(coef)), valid, reasons
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ running the inverses in reverse; nobody writes a decode chain by hand.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import Protocol, Sequence
 
 import numpy as np
@@ -198,9 +198,19 @@ class DCT:
     def forward(self, x):
         return fft.dct(x, axis=-2, norm="ortho", workers=_workers(x))
 
-    def inverse(self, y, overwrite: bool = False):
-        """``overwrite=True`` lets the transform reuse ``y``'s memory (a caller's own temporary)."""
-        return fft.idct(y, axis=-2, norm="ortho", workers=_workers(y), overwrite_x=overwrite)
+    def inverse(self, y):
+        """The inverse as one batched product with the (H, H) inverse-DCT matrix: about twice as fast
+        as a strided transform per chunk, and equal to it within float64 rounding."""
+        y = np.asarray(y, dtype=np.float64)
+        return np.matmul(_idct_matrix(y.shape[-2]), y)
+
+
+@lru_cache(maxsize=64)
+def _idct_matrix(h: int) -> np.ndarray:
+    """C with ``idct(y, axis=0, norm="ortho") == C @ y``: the inverse transform of each unit vector."""
+    c = fft.idct(np.eye(h), axis=0, norm="ortho")
+    c.flags.writeable = False
+    return c
 
 
 def _workers(x) -> int:
