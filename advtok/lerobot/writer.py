@@ -211,7 +211,7 @@ def _normalized_rows(tok, actions: np.ndarray, job: FileJob) -> tuple[np.ndarray
 def _tokens(job: FileJob, column) -> _Tokens:
     """Encode the chunk of every frame of one file from its action column.
 
-    The chunks go straight to the tokenizer's code (``tok.code.encode``) after one
+    The chunks go straight to the tokenizer's code (``tok.code.encode_flat``) after one
     normalization per row (``tok.normalizer``): the same stages and values as
     ``Tokenizer.encode`` on each chunk (tests/test_lerobot_pipeline.py checks
     the ids are identical), without normalizing every action H times.
@@ -229,13 +229,13 @@ def _tokens(job: FileJob, column) -> _Tokens:
     for a in range(0, job.rows, batch):
         idx, pad = chunk_index(start, stop, job.horizon, slice(a, min(job.rows, a + batch)))
         chunks = z[idx]
-        try:
-            ids = tok.code.encode(chunks)
-            clipped_code += int(tok.code.clipped(chunks))
+        try:  # ids, lengths and the code-range clip count from one quantization
+            flat, lens, clipped = tok.code.encode_flat(chunks)
         except AdvtokError as exc:
             raise DatasetError(f"{job.src}: rows {a}..{a + len(idx) - 1} could not be tokenized: {exc}") from None
-        len_parts.append(np.fromiter(map(len, ids), dtype=np.int32, count=len(ids)))
-        flat_parts.append(np.concatenate(ids).astype(np.int32, copy=False) if ids else np.zeros(0, np.int32))
+        clipped_code += int(clipped)
+        len_parts.append(np.asarray(lens, dtype=np.int32))
+        flat_parts.append(np.asarray(flat, dtype=np.int32))
         pad_parts.append(pad)
 
     def cat(parts):
@@ -250,7 +250,7 @@ def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm
     """Tokens of a row-wise code: every row's D ids once, then each chunk's rows gathered (H x fewer encodes)."""
     rows, d = z.shape
     try:
-        step_ids = tok.code.encode(z[None])[0].astype(np.int32, copy=False).reshape(rows, d) if rows else np.zeros((0, d), np.int32)
+        step_ids = np.asarray(tok.code.encode_flat(z[None])[0], dtype=np.int32).reshape(rows, d) if rows else np.zeros((0, d), np.int32)
         weight = row_multiplicity(job.episodes, job.rows, job.horizon)
         clipped_code = int(_chunk_count(lambda r: int(tok.code.clipped(r[None])), z, weight, job.horizon)) if rows else 0
     except AdvtokError as exc:
