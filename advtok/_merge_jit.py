@@ -390,9 +390,9 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
 
 
 @njit(cache=True, nogil=True)
-def encode_symbol_rows(symbols, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
-    """Rows of symbol ids, each row one word -> (flat int32 ids, lengths, ok)."""
-    n, k = symbols.shape
+def encode_symbol_rows(codes, symbol_ids, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
+    """Rows of codes, each row one word of the symbols ``symbol_ids[code]`` -> (flat int32 ids, lengths, ok)."""
+    n, k = codes.shape
     cap = max(min(BLOCK, n * k), k, 1)
     sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
     rows = np.empty(min(cap, n) + 1, dtype=np.int64)
@@ -414,7 +414,7 @@ def encode_symbol_rows(symbols, table_keys, table_ranks, left_of, right_of, new_
         rows[nb_rows] = i
         row_first[nb_rows] = m
         for j in range(k):
-            s = symbols[i, j]
+            s = symbol_ids[codes[i, j]]
             if j and sym[m - 1] == s:
                 cnt[m - 1] += 1
                 continue

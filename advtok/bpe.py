@@ -604,8 +604,7 @@ class SymbolBPE:
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
-            symbols = self._symbol_ids[codes]
-            results = _run_parts(lambda a, b: _jit.encode_symbol_rows(symbols[a:b], *self._merger.args),
+            results = _run_parts(lambda a, b: _jit.encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
                                  len(codes), codes.size)
             if all(r[2] for r in results):
                 if len(results) == 1:
