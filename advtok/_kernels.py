@@ -12,32 +12,6 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def normalize(x, mid, half, const, low, tol):
-    """(F, D) raw frames -> float64 ``clip((x - mid) / half, -1, 1)``, constant dims 0, and clip counts per dim.
-
-    A constant dim counts a value that is more than ``tol`` away from its constant.
-    """
-    f, d = x.shape
-    out = np.empty((f, d), dtype=np.float64)
-    counts = np.zeros(d, dtype=np.int64)
-    for i in range(f):
-        for j in range(d):
-            v = np.float64(x[i, j])
-            if const[j]:
-                if abs(v - low[j]) > tol[j]:
-                    counts[j] += 1
-                out[i, j] = 0.0
-                continue
-            z = (v - mid[j]) / half[j]
-            if z > 1.0 or z < -1.0:
-                if abs(z) > 1.0 + 1e-12:
-                    counts[j] += 1
-                z = 1.0 if z > 0 else -1.0
-            out[i, j] = z
-    return out, counts
-
-
-@njit(cache=True, nogil=True)
 def quantize(coef, scale, offset, high):
     """(N, H, D) DCT coefficients -> (N, H*D) int32 ``rint(coef * scale) - offset``, clipped to [0, high].
 

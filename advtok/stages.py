@@ -21,11 +21,6 @@ from scipy import fft
 
 from advtok.errors import AdvtokError
 
-try:  # one-pass normalization, the `speed` extra
-    from advtok import _kernels as _jit
-except ImportError:  # pragma: no cover - depends on the environment
-    _jit = None
-
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
 
@@ -127,10 +122,16 @@ class Normalizer:
 
     @cached_property
     def _affine(self):
+        """mid, half, constant mask, and the per-dim limit on |z| beyond which a value counts as clipped.
+
+        A constant dim maps x to ``x - low`` (mid = low, half = 1), so its limit is the tolerance around
+        its constant.
+        """
         const = self.constant
         half = np.where(const, 1.0, (self.high - self.low) / 2.0)
         mid = np.where(const, self.low, (self.high + self.low) / 2.0)
-        return mid, half, const
+        limit = np.where(const, 1e-9 * np.maximum(1.0, np.abs(self.low)), 1.0 + 1e-12)
+        return mid, half, const, limit
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """Raw (..., D) to [-1, 1], clipped; constant dims become 0."""
@@ -138,22 +139,19 @@ class Normalizer:
 
     def normalize_counted(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``normalize`` plus how many values per dim it clipped (see ``clip_counts``)."""
-        mid, half, const = self._affine
-        x = np.asarray(x)
-        if _jit is not None and x.ndim >= 1 and x.shape[-1] == self.action_dim and x.dtype.kind in "fiu":
-            tol = 1e-9 * np.maximum(1.0, np.abs(self.low))
-            z, counts = _jit.normalize(x.reshape(-1, self.action_dim), mid, half, const, self.low, tol)
-            return z.reshape(x.shape), counts
-        x = x.astype(np.float64, copy=False)
-        z = (x - mid) / half
-        flat_x, flat_z = x.reshape(-1, self.action_dim), z.reshape(-1, self.action_dim)
-        outside = np.where(const, np.abs(flat_x - self.low) > 1e-9 * np.maximum(1.0, np.abs(self.low)),
-                           np.abs(flat_z) > 1.0 + 1e-12)
-        return np.where(const, 0.0, np.clip(z, -1.0, 1.0)), outside.sum(axis=0)
+        mid, half, const, limit = self._affine
+        z = np.subtract(x, mid, dtype=np.float64)
+        z /= half
+        over = np.abs(z) > limit
+        counts = over.reshape(-1, self.action_dim).sum(axis=0) if over.any() else np.zeros(self.action_dim, np.int64)
+        np.clip(z, -1.0, 1.0, out=z)
+        if const.any():
+            z[..., const] = 0.0
+        return z, counts
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
         """[-1, 1] back to raw units; constant dims restore their constant."""
-        mid, half, const = self._affine
+        mid, half, const, _ = self._affine
         return np.where(const, self.low, np.asarray(y, dtype=np.float64) * half + mid)
 
     def clip_counts(self, x: np.ndarray) -> np.ndarray:

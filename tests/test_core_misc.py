@@ -89,11 +89,10 @@ def test_docstring_examples_run(module):
 @pytest.mark.parametrize("scheme, compat", [("fast", "pi-fast"), ("fast", None), ("textual-fast", None), ("vla0", None),
                                             ("bins", None)])
 def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypatch):
-    """Without the speed extra, normalization, quantization, text rendering and decoding are array code:
+    """Without the speed extra, quantization, text rendering and decoding are array code:
     the same ids, the same clip counts, the same decoded chunks."""
     import advtok.bpe
     import advtok.codes
-    import advtok.stages
     import advtok.vlm
 
     kw = {"vlm_tokenizer": qwen} if scheme in ("textual-fast", "vla0") else {}
@@ -110,8 +109,7 @@ def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypa
             return flat, lengths, tok.clip_counts(x), tok.decode(tok.encode(x))
 
     compiled = run()
-    for module, name in ((advtok.codes, "_jit"), (advtok.stages, "_jit"), (advtok.vlm, "_kernels"),
-                         (advtok.bpe, "_jit")):
+    for module, name in ((advtok.codes, "_jit"), (advtok.vlm, "_kernels"), (advtok.bpe, "_jit")):
         monkeypatch.setattr(module, name, None)
     fast = getattr(tok.code, "fast", tok.code)
     if hasattr(fast, "bpe"):  # built with the compiled merge table; without numba there is none
