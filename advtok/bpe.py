@@ -22,14 +22,13 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
 from __future__ import annotations
 
 import json
-import os
-from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
 from advtok import ragged
+from advtok._parallel import run_parts as _run_parts
 from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
@@ -162,27 +161,6 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
 
 
 DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 MB)
-PARALLEL_SYMBOLS = 1 << 18  # below this, one thread is quicker than starting more
-
-
-def _row_parts(n_rows: int, symbols: int) -> list[tuple[int, int]]:
-    """Contiguous row ranges, one per core when the batch is big enough to pay for threads."""
-    parts = min(os.cpu_count() or 1, 4) if symbols > PARALLEL_SYMBOLS else 1
-    if parts == 1:
-        return [(0, n_rows)]
-    edges = np.linspace(0, n_rows, min(parts, max(n_rows, 1)) + 1).astype(int)
-    return list(zip(edges[:-1].tolist(), edges[1:].tolist()))
-
-
-def _run_parts(fn, n_rows: int, symbols: int) -> list:
-    """``fn(a, b)`` over row ranges; the compiled kernels release the GIL, so threads use every core."""
-    parts = _row_parts(n_rows, symbols)
-    if len(parts) == 1:
-        return [fn(*parts[0])]
-    with ThreadPoolExecutor(len(parts)) as pool:
-        return list(pool.map(lambda ab: fn(*ab), parts))
-
-
 class Merger:
     """The merge table of a BPE model, laid out for the compiled kernels in ``advtok._merge_jit``.
 

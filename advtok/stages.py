@@ -19,6 +19,7 @@ from typing import Protocol, Sequence
 import numpy as np
 from scipy import fft
 
+from advtok._parallel import run_parts
 from advtok.errors import AdvtokError
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
@@ -200,7 +201,12 @@ class DCT:
         """The inverse as one batched product with the (H, H) inverse-DCT matrix: about twice as fast
         as a strided transform per chunk, and equal to it within float64 rounding."""
         y = np.asarray(y, dtype=np.float64)
-        return np.matmul(_idct_matrix(y.shape[-2]), y)
+        c = _idct_matrix(y.shape[-2])
+        if y.ndim != 3:
+            return np.matmul(c, y)
+        out = np.empty_like(y)
+        run_parts(lambda a, b: np.matmul(c, y[a:b], out=out[a:b]), len(y), y.size)
+        return out
 
 
 @lru_cache(maxsize=64)
