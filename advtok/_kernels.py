@@ -42,14 +42,15 @@ def quantize(coef, scale, offset, high):
 
 @njit(cache=True, nogil=True)
 def text_ids(vals, counts, t_flat, t_off, t_len, sep):
-    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values. (flat int32, lengths).
+    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values.
 
-    Returns None when a value has no table entry (the caller renders those rows as text).
+    Returns (flat int32, lengths, ok); ok is False when a value has no table entry (the caller then
+    renders the rows as text).
     """
     total = 0
     for v in vals:
         if v < 0 or v >= t_len.size:
-            return None
+            return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), False
         total += t_len[v]
     for c in counts:
         if c > 1:
@@ -71,7 +72,7 @@ def text_ids(vals, counts, t_flat, t_off, t_len, sep):
                 out[o] = t_flat[s]
                 o += 1
         lengths[i] = o - start
-    return out, lengths
+    return out, lengths, True
 
 
 @njit(cache=True, nogil=True)
@@ -79,7 +80,8 @@ def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, widt
     """Rows ``head + actions[m] + suffix`` padded to ``width`` (left or right), with their masks.
 
     Returns input_ids, attention_mask (int64), loss_mask (True on ``[lo_in, len - n_suf + hi_extra)`` of
-    each row's own tokens), position_ids (``max(col - start, 0)``) and each row's start column.
+    each row's own tokens), position_ids (``max(col - start, 0)``), each row's start column, and the
+    loss mask's (row, column) pairs in row-major order.
     """
     m_rows = act_len.size
     ids = np.full((m_rows, width), pad_id, dtype=np.int64)
@@ -87,7 +89,13 @@ def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, widt
     loss = np.zeros((m_rows, width), dtype=np.bool_)
     position = np.empty((m_rows, width), dtype=np.int64)
     starts = np.empty(m_rows, dtype=np.int64)
+    n_loss = 0
+    for m in range(m_rows):
+        n_loss += head.size - lo_in + act_len[m] + hi_extra
+    loss_rows = np.empty(n_loss, dtype=np.int64)
+    loss_cols = np.empty(n_loss, dtype=np.int64)
     o = 0
+    t_loss = 0
     for m in range(m_rows):
         seq = head.size + act_len[m] + suffix.size
         s = width - seq if left else 0
@@ -107,6 +115,9 @@ def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, widt
             attention[m, c] = 1
         for c in range(s + lo_in, s + head.size + act_len[m] + hi_extra):
             loss[m, c] = True
+            loss_rows[t_loss] = m
+            loss_cols[t_loss] = c
+            t_loss += 1
         for c in range(width):
             position[m, c] = max(c - s, 0)
-    return ids, attention, loss, position, starts
+    return ids, attention, loss, position, starts, loss_rows, loss_cols

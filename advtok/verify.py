@@ -313,7 +313,7 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
         )
     head = np.concatenate([prompt, prefix])
     if _kernels is not None:
-        input_ids, attention, loss_mask, position_ids, starts = _kernels.layout_rows(
+        input_ids, attention, loss_mask, position_ids, starts, rows, cols = _kernels.layout_rows(
             head, flat, act_len, suffix, int(pad_id), padding_side == "left", lo_in, hi_extra, L)
     else:
         starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
@@ -331,7 +331,7 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
         lo = (starts + lo_in)[:, None]
         loss_mask = (col >= lo) & (col < (starts + P + n_pre + act_len + hi_extra)[:, None])
         position_ids = np.maximum(col - s2, 0)
-    rows, cols = np.nonzero(loss_mask)
+        rows, cols = np.nonzero(loss_mask)
     return dict(
         input_ids=input_ids,
         attention_mask=attention,

@@ -253,9 +253,9 @@ class IntegerText:
         """Like ``encode`` on ragged rows (values, per-row counts): (flat int32 ids, per-row lengths)."""
         tbl = self._tbl
         if tbl is not None and _kernels is not None:
-            got = _kernels.text_ids(vals, counts, *tbl)
-            if got is not None:
-                return got
+            out, lengths, ok = _kernels.text_ids(vals, counts, *tbl)
+            if ok:
+                return out, lengths
         if tbl is None or (vals.size and (vals.min() < 0 or vals.max() > self.max_value)):
             rows = ragged.split(vals, counts)
             out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))

@@ -120,7 +120,8 @@ def test_compiled_layout_equals_the_array_layout(fast_tok, data, side, loss, mon
     compiled = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
     monkeypatch.setattr(verify, "_kernels", None)
     plain = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
-    for name in ("input_ids", "attention_mask", "loss_mask", "position_ids", "lengths", "starts", "seq_lengths"):
+    for name in ("input_ids", "attention_mask", "loss_mask", "position_ids", "lengths", "starts", "seq_lengths",
+                 "_loss_rows", "_loss_cols"):
         a, b = getattr(compiled, name), getattr(plain, name)
         assert a.dtype == b.dtype and np.array_equal(a, b), name
 
