@@ -249,7 +249,11 @@ def _flush(sym, cnt, nxt, prv, wstart, m, rows, row_first, out, o, lengths, head
 
 @njit(cache=True, nogil=True)
 def _buffers(cap, n_ranks):
-    """Node arrays for a block of up to ``cap`` symbols (merges add at most one node each)."""
+    """Node arrays for a block of up to ``cap`` symbols.
+
+    A block of s symbols has at most s nodes to start with and at most s - 1 merges, each adding
+    at most one node and queueing at most four pairs.
+    """
     sym = np.empty(2 * cap + 1, dtype=np.int32)
     cnt = np.empty(2 * cap + 1, dtype=np.int32)
     nxt = np.empty(2 * cap + 1, dtype=np.int32)
@@ -340,19 +344,22 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
     lengths = np.zeros(n, dtype=np.int64)
     complete = np.ones(n, dtype=np.bool_)
     o = 0
-    m = 0
+    m = 0  # nodes in the block
+    filled = 0  # symbols in the block: the buffers' bounds hold for up to `cap` of them
     nb_rows = 0
     for i in range(n):
         row = codes[i]
         need = needs[i]
-        if m + need > cap or nb_rows == rows.size:
+        if filled + need > cap or nb_rows == rows.size:
             out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
                                 pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
                                 n_ids)
             if not ok:
                 return out[:0], lengths, complete, False
             m = 0
+            filled = 0
             nb_rows = 0
+        filled += need
         rows[nb_rows] = i
         row_first[nb_rows] = m
         _word_starts(row, k, classes, first_b, last_b, inner, cls, start, apos)
@@ -400,17 +407,20 @@ def encode_symbol_rows(codes, symbol_ids, table_keys, table_ranks, left_of, righ
     out = np.empty(max(256, n * k // 2), dtype=np.int32)
     lengths = np.zeros(n, dtype=np.int64)
     o = 0
-    m = 0
+    m = 0  # nodes in the block
+    filled = 0  # symbols in the block (at most `cap`)
     nb_rows = 0
     for i in range(n):
-        if m + k > cap or nb_rows == rows.size:
+        if filled + k > cap or nb_rows == rows.size:
             out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
                                 pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
                                 n_ids)
             if not ok:
                 return out[:0], lengths, False
             m = 0
+            filled = 0
             nb_rows = 0
+        filled += k
         rows[nb_rows] = i
         row_first[nb_rows] = m
         for j in range(k):

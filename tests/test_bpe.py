@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -109,3 +113,28 @@ def test_encode_matches_hf_on_runs(trained_on_runs, rows):
     symbols = np.searchsorted(np.sort(RUN_VALUES), codes)
     for row, ids in zip(symbols, symbol.encode(symbols)):
         assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids, row.tolist()
+
+
+def test_many_rows_of_one_run(trained_on_runs):
+    """Thousands of rows that are one long run each: a block must be sized by symbols, not by run nodes."""
+    byte_level, symbol = trained_on_runs
+    for value, width in ((55, 127), (55, 63), (0x100, 64)):  # odd lengths leave a copy at every level
+        codes = np.full((4000, width), value, dtype=np.int64)
+        flat, lengths, complete = byte_level.encode_flat(codes)
+        want = byte_level.tokenizer.encode(chr(value) * width).ids
+        assert complete.all() and (lengths == len(want)).all()
+        assert np.array_equal(flat.reshape(4000, -1), np.tile(want, (4000, 1)))
+    symbols = np.full((4000, 127), 2, dtype=np.int64)
+    want = symbol.tokenizer.encode(SymbolBPE._row_str(symbols[0])).ids
+    assert all(ids.tolist() == want for ids in symbol.encode(symbols))
+
+
+@pytest.mark.skipif(os.environ.get("NUMBA_BOUNDSCHECK") == "1", reason="already running with bounds checks")
+def test_compiled_merge_stays_in_bounds(tmp_path):
+    """The run-heavy tests again, compiled with numba's bounds checks: the buffers' sizes must hold."""
+    pytest.importorskip("numba")
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", __file__,
+                           "-k", "many_rows or runs"], env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    assert " passed" in proc.stdout
