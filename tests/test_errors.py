@@ -183,3 +183,21 @@ def test_fast_integer_parser_agrees_with_the_text_parser(qwen):
                 np.testing.assert_array_equal(a, b)
 
     check()
+
+
+def test_a_killed_save_leaves_a_hidden_folder_that_the_next_save_removes(tmp_path):
+    """A partial folder whose process is gone is removed by the next save to the same path; a live one stays."""
+    import subprocess
+    import sys
+
+    from advtok.atomic import PARTIAL_MARK
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f".tok{PARTIAL_MARK}{int(dead.stdout)}"
+    (stale / "half").mkdir(parents=True)
+    live = tmp_path / f".tok{PARTIAL_MARK}1"  # pid 1 is always running
+    live.mkdir()
+    tok = advtok.fit(np.random.default_rng(0).normal(size=(50, 4, 2)), scheme="bins", bins=8)
+    tok.save(tmp_path / "tok")
+    assert not stale.exists() and live.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, "tok"])

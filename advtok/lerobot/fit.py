@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from advtok.atomic import partial_dir
 from advtok.errors import DatasetError
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
 from advtok.lerobot.reader import open_dataset, read_actions
@@ -168,9 +169,7 @@ def fit_dataset(
     clips = tok.clip_counts(chunks)
     progress("evaluate", 1, 1)
 
-    tmp = out.parent / f".{out.name}.advtok-partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = partial_dir(out)  # also removes the partial folders of killed runs
     try:
         tok.save(tmp)
         (tmp / FIT_INFO).write_text(json.dumps({

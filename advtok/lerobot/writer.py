@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from advtok.atomic import partial_dir
 from advtok.errors import AdvtokError, DatasetError, require
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import (
@@ -57,7 +58,6 @@ from advtok.lerobot.parquet_append import Unsupported, append_columns
 from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, open_dataset
 
 Progress = Callable[[str, int, int], None]
-PARTIAL_MARK = ".advtok-partial-"
 FLOATS_PER_BATCH = 1 << 19  # 4 MB of float64 chunk values per encode batch: the BPE stage needs ~50x that
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
 
@@ -493,24 +493,6 @@ def _check_out(src: LeRobotSource, out: Path, overwrite: bool) -> None:
         raise DatasetError(f"{out}: exists and is not a folder; choose another --out.")
 
 
-def _clean_stale(out: Path) -> None:
-    """Remove partial outputs of earlier runs of ours that were killed (their pid is gone)."""
-    for p in out.parent.glob(f".{out.name}{PARTIAL_MARK}*"):
-        try:
-            pid = int(p.name.rsplit("-", 1)[1])
-        except ValueError:
-            continue
-        try:
-            os.kill(pid, 0)
-            alive = pid != os.getpid()
-        except ProcessLookupError:
-            alive = False
-        except PermissionError:
-            alive = True
-        if not alive:
-            shutil.rmtree(p, ignore_errors=True)
-
-
 def _resolve_tokenizer(tok_dir: Path, scheme: str | None, vlm_tokenizer: str | None):
     """Load the artifact and apply --scheme / --vlm-tokenizer where the artifact allows it.
 
@@ -584,11 +566,7 @@ def encode_dataset(
         raise DatasetError(f"{tok_dir}: the tokenizer records no horizon; pass --horizon.")
     pad_id = int(tok.pad_id)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _clean_stale(out)
-    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = partial_dir(out)  # also removes the partial folders of killed runs
     scratch = tmp / ".advtok-scratch"
     try:
         (tmp / "meta").mkdir(parents=True)
