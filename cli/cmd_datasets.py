@@ -145,7 +145,7 @@ def encode(
     t = Table(title=f"advtok encode: {result.scheme}, H={result.horizon}", show_header=False)
     t.add_column(style="bold")
     t.add_column()
-    t.add_row("dataset", f"{result.dataset} ({result.codebase_version}, {result.frames} frames, {result.files} files)")
+    t.add_row("dataset", f"{result.dataset} ({result.codebase_version}, {result.frames} frames, {result.files} file{'' if result.files == 1 else 's'})")
     t.add_row("tokens per frame", f"mean {result.tokens_per_frame['mean']:.1f}, padded to L={result.token_length} with id {result.pad_id}")
     t.add_row("frames past episode end", str(result.padded_frames))
     cl = result.clipped
