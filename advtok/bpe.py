@@ -8,8 +8,9 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
     characters with ``chr``, a GPT-2 regex splits them into words, every word
     is UTF-8 encoded and merged byte-level. Encoding here reproduces its ids
     exactly, with the split and the merge compiled (``advtok._merge_jit``, the
-    ``speed`` extra) over the whole batch; without numba the split runs as
-    array code and each distinct word goes through HF tokenizers once.
+    ``speed`` extra) over the whole batch and threaded over rows; without
+    numba the split runs as array code and each distinct word goes through HF
+    tokenizers once.
     Decoding checks what the reference does not: ids out of range, byte
     sequences that are not UTF-8, and the wrong number of values.
 
@@ -161,12 +162,15 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
 
 
 DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 MB)
+
+
 class Merger:
     """The merge table of a BPE model, laid out for the compiled kernels in ``advtok._merge_jit``.
 
     A merge's rank is its position in the file. Per rank: the pair it merges
-    (``left``, ``right``) and the token it makes (``new``); a hash table maps
-    each pair to its rank.
+    (``left``, ``right``) and the token it makes (``new``). A dense array (small
+    vocabularies) or a hash table maps each pair to its rank, and ``self_rank``
+    gives each symbol's ``(x, x)`` merge.
     """
 
     def __init__(self, left: np.ndarray, right: np.ndarray, new: np.ndarray, n_ids: int):
@@ -182,7 +186,6 @@ class Merger:
             self.table = (np.zeros(0, dtype=np.int64), dense)
         else:
             self.table = _jit.build_table(keys, ranks)
-
         self.self_rank = np.full(int(self.n), -1, dtype=np.int32)  # rank of (x, x) per symbol x
         same = np.flatnonzero(self.left == self.right)
         self.self_rank[self.left[same]] = same
