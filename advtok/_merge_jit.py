@@ -322,17 +322,37 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
     byte is dropped, as the reference drops it. ``ok`` is False when the merge
     table is not rank-monotone.
     """
+    needs = np.empty(codes.shape[0], dtype=np.int64)  # bytes per row
+    for i in range(codes.shape[0]):
+        need = 0
+        for j in range(codes.shape[1]):
+            need += width[codes[i, j]]
+        needs[i] = need
+    return _encode_rows(codes, needs, True, np.zeros(0, dtype=codes.dtype), classes, first_b, last_b, width, inner, byte_ids,
+                        table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
+
+
+@njit(cache=True, nogil=True)
+def encode_symbol_rows(codes, symbol_ids, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
+    """Rows of codes, each row one word of the symbols ``symbol_ids[code]`` -> (flat int32 ids, lengths, ok)."""
+    needs = np.full(codes.shape[0], codes.shape[1], dtype=np.int64)
+    none = np.zeros(0, dtype=np.int64)
+    out, lengths, _, ok = _encode_rows(codes, needs, False, symbol_ids, none.astype(np.int8), none.astype(np.uint8),
+                                       none.astype(np.uint8), none, np.zeros((0, 0), dtype=np.bool_), none,
+                                       table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
+    return out, lengths, ok
+
+
+@njit(cache=True, nogil=True)
+def _encode_rows(codes, needs, byte_level, symbol_ids, classes, first_b, last_b, width, inner, byte_ids, table_keys,
+                 table_ranks, left_of, right_of, new_of, self_rank, n_ids):
+    """Both encoders: rows become run nodes (``needs[i]`` symbols at most), merged a block at a time."""
     n, k = codes.shape
-    needs = np.empty(n, dtype=np.int64)  # bytes per row
     total = 0
     longest = 0
     for i in range(n):
-        need = 0
-        for j in range(k):
-            need += width[codes[i, j]]
-        needs[i] = need
-        total += need
-        longest = max(longest, need)
+        total += needs[i]
+        longest = max(longest, needs[i])
     cap = max(min(BLOCK, total), longest, 1)  # small batches touch small buffers
     sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
     start = np.empty(k, dtype=np.bool_)
@@ -347,98 +367,70 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, ta
     m = 0  # nodes in the block
     filled = 0  # symbols in the block: the buffers' bounds hold for up to `cap` of them
     nb_rows = 0
-    for i in range(n):
-        row = codes[i]
-        need = needs[i]
-        if filled + need > cap or nb_rows == rows.size:
+    for i in range(n + 1):
+        if i == n or filled + needs[i] > cap or nb_rows == rows.size:
             out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
                                 pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
                                 n_ids)
             if not ok:
                 return out[:0], lengths, complete, False
+            if i == n:
+                break
             m = 0
             filled = 0
             nb_rows = 0
-        filled += need
+        filled += needs[i]
         rows[nb_rows] = i
         row_first[nb_rows] = m
-        _word_starts(row, k, classes, first_b, last_b, inner, cls, start, apos)
-        carry = False  # a word start waiting for the word's first byte that has an id
-        for j in range(k):
-            cp = row[j]
-            carry = carry or start[j]
-            nb = width[cp]
-            for b in range(nb):
-                if nb == 1:
-                    byte = cp
-                elif b == 0:
-                    byte = (0xC0 if nb == 2 else 0xE0 if nb == 3 else 0xF0) | (cp >> (6 * (nb - 1)))
-                else:
-                    byte = 0x80 | ((cp >> (6 * (nb - 1 - b))) & 0x3F)
-                s = byte_ids[byte]
-                if s < 0:
-                    complete[i] = False
-                    continue
-                if not carry and m > row_first[nb_rows] and sym[m - 1] == s:
+        if byte_level:
+            m = _byte_nodes(codes[i], k, m, classes, first_b, last_b, width, inner, byte_ids, cls, start, apos, sym,
+                            cnt, wstart, complete, i)
+        else:
+            for j in range(k):
+                s = symbol_ids[codes[i, j]]
+                if j and sym[m - 1] == s:
                     cnt[m - 1] += 1  # the run goes on
                     continue
                 sym[m] = s
                 cnt[m] = 1
-                wstart[m] = carry
-                carry = False
+                wstart[m] = j == 0
                 m += 1
         nb_rows += 1
         row_first[nb_rows] = m
-    out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head, pool_pos,
-                        pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
-    if not ok:
-        return out[:0], lengths, complete, False
     return out[:o], lengths, complete, True
 
 
-@njit(cache=True, nogil=True)
-def encode_symbol_rows(codes, symbol_ids, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
-    """Rows of codes, each row one word of the symbols ``symbol_ids[code]`` -> (flat int32 ids, lengths, ok)."""
-    n, k = codes.shape
-    cap = max(min(BLOCK, n * k), k, 1)
-    sym, cnt, nxt, prv, wstart, head, pool_pos, pool_next = _buffers(cap, left_of.size)
-    rows = np.empty(min(cap, n) + 1, dtype=np.int64)
-    row_first = np.empty(min(cap, n) + 2, dtype=np.int64)
-    out = np.empty(max(256, n * k // 2), dtype=np.int32)
-    lengths = np.zeros(n, dtype=np.int64)
-    o = 0
-    m = 0  # nodes in the block
-    filled = 0  # symbols in the block (at most `cap`)
-    nb_rows = 0
-    for i in range(n):
-        if filled + k > cap or nb_rows == rows.size:
-            out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head,
-                                pool_pos, pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank,
-                                n_ids)
-            if not ok:
-                return out[:0], lengths, False
-            m = 0
-            filled = 0
-            nb_rows = 0
-        filled += k
-        rows[nb_rows] = i
-        row_first[nb_rows] = m
-        for j in range(k):
-            s = symbol_ids[codes[i, j]]
-            if j and sym[m - 1] == s:
-                cnt[m - 1] += 1
+@njit(cache=True, inline="always")
+def _byte_nodes(row, k, m, classes, first_b, last_b, width, inner, byte_ids, cls, start, apos, sym, cnt, wstart,
+                complete, i):
+    """Append the run nodes of one row's UTF-8 bytes, split into words as the reference splits; returns m."""
+    first = m
+    _word_starts(row, k, classes, first_b, last_b, inner, cls, start, apos)
+    carry = False  # a word start waiting for the word's first byte that has an id
+    for j in range(k):
+        cp = row[j]
+        carry = carry or start[j]
+        nb = width[cp]
+        for b in range(nb):
+            if nb == 1:
+                byte = cp
+            elif b == 0:
+                byte = (0xC0 if nb == 2 else 0xE0 if nb == 3 else 0xF0) | (cp >> (6 * (nb - 1)))
+            else:
+                byte = 0x80 | ((cp >> (6 * (nb - 1 - b))) & 0x3F)
+            s = byte_ids[byte]
+            if s < 0:
+                complete[i] = False
+                continue
+            if not carry and m > first and sym[m - 1] == s:
+                cnt[m - 1] += 1  # the run goes on
                 continue
             sym[m] = s
             cnt[m] = 1
-            wstart[m] = j == 0
+            wstart[m] = carry
+            carry = False
             m += 1
-        nb_rows += 1
-        row_first[nb_rows] = m
-    out, o, ok = _flush(sym, cnt, nxt, prv, wstart, m, rows[:nb_rows], row_first, out, o, lengths, head, pool_pos,
-                        pool_next, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids)
-    if not ok:
-        return out[:0], lengths, False
-    return out[:o], lengths, True
+    return m
 
 
 @njit(cache=True, nogil=True)
