@@ -34,6 +34,7 @@ from typing import Any, Callable, Sequence, Union
 
 import numpy as np
 
+from advtok import ragged
 from advtok.errors import AdvtokError, ShapeError, require
 
 try:  # the one-pass row layout, the `speed` extra
@@ -265,8 +266,6 @@ def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[n
     if hasattr(tokenizer, "encode_flat"):
         flat, lengths = tokenizer.encode_flat(chunks)
     else:  # any object with advtok's ``encode``
-        from advtok import ragged
-
         flat, lengths = ragged.concat(tokenizer.encode(chunks))
     flat = flat.astype(np.int64)
     if id_map is None:
