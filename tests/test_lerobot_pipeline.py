@@ -155,3 +155,43 @@ def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_pat
         assert spliced.schema_arrow.equals(rewritten.schema_arrow, check_metadata=True), f.rel
         assert spliced.read().equals(rewritten.read()), f.rel
         assert spliced.metadata.num_row_groups == rewritten.metadata.num_row_groups
+
+
+def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkeypatch):
+    # In one process the writer encodes small files in groups, in batches that cross file borders.
+    # Every file must still get exactly its own ids, lengths, padded steps and clip counts. A
+    # compat code fitted on part of the data clips the rest below its smallest code, so the
+    # per-file clip counts of a shared batch are exercised too.
+    from advtok.lerobot import writer
+
+    rng = np.random.default_rng(3)
+    horizon, dim, sizes = 4, 3, [23, 5, 40, 17, 1, 31]
+    tok = advtok.fit(rng.uniform(-1, 1, (3000, horizon, dim)), "fast", compat="pi-fast", vocab_size=300)
+    tok.save(tmp_path / "tok")
+    files, jobs = [], []
+    for n, rows in enumerate(sizes):
+        # Smooth paths that sink to -1 in later files: a DC code below any the fit saw, clipped.
+        z = np.clip(np.cumsum(rng.normal(0, 0.05, (rows, dim)), axis=0) - 0.3 * n, -1, 1)
+        half = rows // 2
+        job = writer.FileJob(src=f"file-{n}", rel=f"file-{n}", action_key="a", action_dim=dim,
+                             episodes=((0, half), (half, rows)) if half else ((0, rows),), rows=rows, horizon=horizon,
+                             tokenizer_dir=str(tmp_path / "tok"), scratch="")
+        start, stop = writer.frame_bounds(job.episodes, rows)
+        files.append(writer._Rows(job, z, np.zeros(dim, dtype=np.int64), start, stop))
+        jobs.append(job)
+    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 60 * horizon * dim)
+    groups = writer._groups(jobs)
+    assert [len(g) for g in groups] == [2, 3, 1]  # consecutive files, up to one batch of chunk values
+    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 256 * horizon * dim)
+    together = writer._tokens(files)  # one batch of all 117 rows
+    monkeypatch.setattr(writer, "MIN_BATCH_ROWS", 1)
+    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 10 * horizon * dim)
+    small = writer._tokens(files)  # 10-row batches: several per file, and one around file 4's single row
+    assert sum(t.clipped_code_range for t in together) > 0
+    for n, f in enumerate(files):
+        alone = writer._tokens([f])[0]
+        direct = tok.code.encode_flat(f.z[writer.chunk_index(f.start, f.stop, horizon)[0]])
+        for got in (together[n], small[n]):
+            assert np.array_equal(got.flat, alone.flat) and np.array_equal(got.flat, direct[0]), n
+            assert np.array_equal(got.lengths, direct[1]) and np.array_equal(got.pad_steps, alone.pad_steps), n
+            assert got.clipped_code_range == alone.clipped_code_range == direct[2], n

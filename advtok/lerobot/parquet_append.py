@@ -303,10 +303,12 @@ _KV: dict[bytes, list | None] = {}
 
 def _key_values(full: bytes):
     """The key-value metadata field of the file ``full`` (parsed once per file: a run's files share it)."""
-    if full not in _KV:
+    kv = _KV.get(full, _KV)
+    if kv is _KV:  # a local, not a second lookup: writer threads may clear the cache between the two
+        kv = _read_struct(footer(full)[0], 0, _FULL)[0].get(_FMD_KV)
         _KV.clear()
-        _KV[full] = _read_struct(footer(full)[0], 0, _FULL)[0].get(_FMD_KV)
-    return _KV[full]
+        _KV[full] = kv
+    return kv
 
 
 def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> bytes:

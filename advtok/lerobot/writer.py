@@ -58,7 +58,10 @@ from advtok.lerobot.parquet_append import Unsupported, append_columns
 from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, open_dataset
 
 Progress = Callable[[str, int, int], None]
-FLOATS_PER_BATCH = 1 << 19  # 4 MB of float64 chunk values per encode batch: the BPE stage needs ~50x that
+FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
+# The appended token columns: zstd makes them smaller than snappy and writes faster (benchmarks/bench_lerobot.py).
+TOKEN_COMPRESSION = "zstd"
+MIN_BATCH_ROWS = 256
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
 
 
@@ -208,42 +211,94 @@ def _normalized_rows(tok, actions: np.ndarray, job: FileJob) -> tuple[np.ndarray
     return z, np.asarray(counts, dtype=np.int64)
 
 
-def _tokens(job: FileJob, column) -> _Tokens:
-    """Encode the chunk of every frame of one file from its action column.
+@dataclass
+class _Rows:
+    """One file's actions normalized once per row, and where every frame's chunk starts and stops."""
+
+    job: FileJob
+    z: np.ndarray  # (rows, D)
+    clipped_normalization: np.ndarray  # int64 (D,), counted over chunk values
+    start: np.ndarray
+    stop: np.ndarray
+
+
+def _rows(job: FileJob, column) -> _Rows:
+    tok = _tokenizer(job.tokenizer_dir)
+    actions = actions_from_column(column, job.action_dim, job.src, job.action_key)
+    z, clipped_norm = _normalized_rows(tok, actions, job)
+    start, stop = frame_bounds(job.episodes, job.rows)
+    return _Rows(job, z, clipped_norm, start, stop)
+
+
+def _cat(parts: list[np.ndarray], dtype=np.int32) -> np.ndarray:
+    if not parts:
+        return np.zeros(0, dtype)
+    return np.concatenate(parts) if len(parts) != 1 else parts[0]
+
+
+def _tokens(files: list[_Rows]) -> list[_Tokens]:
+    """Encode the chunk of every frame of some files of one dataset.
 
     The chunks go straight to the tokenizer's code (``tok.code.encode_flat``) after one
     normalization per row (``tok.normalizer``): the same stages and values as
     ``Tokenizer.encode`` on each chunk (tests/test_lerobot_pipeline.py checks
-    the ids are identical), without normalizing every action H times.
+    the ids are identical), without normalizing every action H times. Batches
+    run across file boundaries: a dataset of many small files (one per episode
+    is common) then makes a few large encode calls, whose compiled loops thread
+    over rows, instead of one small call per file.
     """
-    tok = _tokenizer(job.tokenizer_dir)
-    actions = actions_from_column(column, job.action_dim, job.src, job.action_key)
-    z, clipped_norm = _normalized_rows(tok, actions, job)
-    del actions
-    start, stop = frame_bounds(job.episodes, job.rows)
+    tok = _tokenizer(files[0].job.tokenizer_dir)
     if tok.scheme in ROW_WISE_SCHEMES:
-        return _row_wise_tokens(job, tok, z, start, stop, clipped_norm)
-    batch = max(256, FLOATS_PER_BATCH // max(1, job.horizon * job.action_dim))
-    flat_parts, len_parts, pad_parts = [], [], []
-    clipped_code = 0
-    for a in range(0, job.rows, batch):
-        idx, pad = chunk_index(start, stop, job.horizon, slice(a, min(job.rows, a + batch)))
-        chunks = z[idx]
+        return [_row_wise_tokens(f.job, tok, f.z, f.start, f.stop, f.clipped_normalization) for f in files]
+    horizon, dim = files[0].job.horizon, files[0].job.action_dim
+    z = _cat([f.z for f in files], np.float64)
+    first = np.cumsum([0] + [f.job.rows for f in files])  # each file's first frame in z
+    batch = max(MIN_BATCH_ROWS, FLOATS_PER_BATCH // max(1, horizon * dim))
+    flat_parts, len_parts, clipped = [], [], np.zeros(len(files), dtype=np.int64)
+    pads: list[list[np.ndarray]] = [[] for _ in files]
+    for a in range(0, int(first[-1]), batch):
+        b = min(int(first[-1]), a + batch)
+        parts = _batch_index(files, first, a, b, horizon)  # (file, its index rows (n, H) into z)
+        for n, _, pad in parts:
+            pads[n].append(pad)
         try:  # ids, lengths and the code-range clip count from one quantization
-            flat, lens, clipped = tok.code.encode_flat(chunks)
-        except AdvtokError as exc:
-            raise DatasetError(f"{job.src}: rows {a}..{a + len(idx) - 1} could not be tokenized: {exc}") from None
-        clipped_code += int(clipped)
+            flat, lens, n_clipped = tok.code.encode_flat(z[_cat([i for _, i, _ in parts], np.int64)])
+        except AdvtokError:
+            _raise_for_file(tok, z, parts, first, files)
+            raise
         len_parts.append(np.asarray(lens, dtype=np.int32))
         flat_parts.append(np.asarray(flat, dtype=np.int32))
-        pad_parts.append(pad)
+        if n_clipped:  # rare (compat codes only): count again per file, so each summary is its own
+            for n, i, _ in parts:
+                clipped[n] += int(n_clipped) if len(parts) == 1 else int(tok.code.clipped(z[i]))
+    flat, lengths = _cat(flat_parts), _cat(len_parts)
+    ends = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)])[first]
+    return [_Tokens(flat[ends[n] : ends[n + 1]], lengths[first[n] : first[n + 1]], _cat(pads[n]),
+                    f.clipped_normalization, int(clipped[n]))
+            for n, f in enumerate(files)]
 
-    def cat(parts):
-        return np.concatenate(parts) if len(parts) != 1 else parts[0]
 
-    empty = [np.zeros(0, np.int32)]
-    return _Tokens(cat(flat_parts or empty), cat(len_parts or empty), cat(pad_parts or empty),
-                   clipped_norm, clipped_code)
+def _batch_index(files: list[_Rows], first: np.ndarray, a: int, b: int, horizon: int) -> list:
+    """(file number, chunk rows into the joined z, padded steps) for the frames a..b-1 of the joined files."""
+    parts = []
+    for n in range(int(np.searchsorted(first, a, side="right")) - 1, len(files)):
+        lo, hi = max(a, first[n]), min(b, first[n + 1])
+        if lo >= hi:
+            break
+        idx, pad = chunk_index(files[n].start, files[n].stop, horizon, slice(int(lo - first[n]), int(hi - first[n])))
+        parts.append((n, idx + first[n], pad))
+    return parts
+
+
+def _raise_for_file(tok, z: np.ndarray, parts: list, first: np.ndarray, files: list[_Rows]) -> None:
+    """Encode a failed batch file by file, to name the file (and its frames) that cannot be tokenized."""
+    for n, idx, _ in parts:
+        try:
+            tok.code.encode_flat(z[idx])
+        except AdvtokError as exc:
+            lo = int(idx[0, 0] - first[n])
+            raise DatasetError(f"{files[n].job.src}: frames {lo}..{lo + len(idx) - 1} could not be tokenized: "
+                               f"{exc}") from None
 
 
 def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm) -> _Tokens:
@@ -261,9 +316,12 @@ def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm
     return _Tokens(flat, lengths, pad, clipped_norm, clipped_code)
 
 
-def _tokenize(job: FileJob) -> _Tokens:
-    _, table = _read(job.src, [job.action_key])
-    return _tokens(job, table.column(job.action_key))
+def _tokenize(jobs: list[FileJob]) -> list[_Tokens]:
+    files = []
+    for job in jobs:
+        _, table = _read(job.src, [job.action_key])
+        files.append(_rows(job, table.column(job.action_key)))
+    return _tokens(files)
 
 
 def tokenize_file(job: FileJob) -> FileSummary:
@@ -273,7 +331,7 @@ def tokenize_file(job: FileJob) -> FileSummary:
     per-frame lengths, the per-frame padded-step counts and the flat ids.
     """
     t0 = time.perf_counter()
-    tokens = _tokenize(job)
+    [tokens] = _tokenize([job])
     _save_scratch(job.scratch, tokens, job.rows)
     return tokens.summary(job, t0)
 
@@ -301,24 +359,40 @@ class _TokenStore:
     def __init__(self, budget: int):
         self.budget, self.held, self.kept = budget, 0, {}
 
-    def tokenize(self, job: FileJob) -> FileSummary:
+    def tokenize(self, jobs: list[FileJob]) -> list[FileSummary]:
+        """Tokenize a group of files in one pass (``_tokens``); one summary per file."""
         t0 = time.perf_counter()
-        tokens = _tokenize(job)
-        size = tokens.flat.nbytes + tokens.lengths.nbytes + tokens.pad_steps.nbytes
-        if self.held + size <= self.budget:
-            self.kept[job.scratch] = (tokens, size)
-            self.held += size
-        else:
-            _save_scratch(job.scratch, tokens, job.rows)
-        return tokens.summary(job, t0)
+        summaries = []
+        for job, tokens in zip(jobs, _tokenize(jobs)):
+            size = tokens.flat.nbytes + tokens.lengths.nbytes + tokens.pad_steps.nbytes
+            if self.held + size <= self.budget:
+                self.kept[job.scratch] = tokens
+                self.held += size
+            else:
+                _save_scratch(job.scratch, tokens, job.rows)
+            summaries.append(tokens.summary(job, t0))
+        return summaries
 
     def write(self, args) -> int:
         src, scratch, dst, length, pad_id = args
-        if scratch not in self.kept:
+        tokens = self.kept.pop(scratch, None)  # writer threads pop distinct keys
+        if tokens is None:
             return write_file(*args)
-        tokens, size = self.kept.pop(scratch)
-        self.held -= size
         return _write_rows(_open(src), src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+
+
+def _groups(jobs: list[FileJob]) -> list[list[FileJob]]:
+    """Consecutive files whose chunk values fill about one encode batch, so small files share a call."""
+    groups: list[list[FileJob]] = []
+    filled = FLOATS_PER_BATCH
+    for job in jobs:
+        size = job.rows * job.horizon * job.action_dim
+        if filled + size > FLOATS_PER_BATCH:
+            groups.append([])
+            filled = 0
+        groups[-1].append(job)
+        filled += size
+    return groups
 
 
 def _hf_metadata(meta: dict | None, length: int) -> dict | None:
@@ -371,7 +445,7 @@ def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary
     """
     t0 = time.perf_counter()
     pf, table = _read(job.src, [job.action_key])
-    tokens = _tokens(job, table.column(job.action_key))
+    [tokens] = _tokens([_rows(job, table.column(job.action_key))])
     del table
     bad = np.flatnonzero(tokens.lengths != length)
     if bad.size:
@@ -423,7 +497,7 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
     if sizes:
         new = io.BytesIO()
-        with pq.ParquetWriter(new, new_schema, compression=compression) as writer:
+        with pq.ParquetWriter(new, new_schema, compression=TOKEN_COMPRESSION) as writer:
             row = 0
             for n in sizes:
                 writer.write_table(pa.Table.from_arrays(token_columns(row, n), schema=new_schema), row_group_size=max(1, n))
@@ -457,12 +531,14 @@ def _empty_file(schema) -> bytes:
     import pyarrow.parquet as pq
 
     key = schema.serialize().to_pybytes()
-    if key not in _EMPTY_FILES:
+    data = _EMPTY_FILES.get(key)
+    if data is None:  # a local, not a second lookup: writer threads may clear the cache between the two
         buf = io.BytesIO()
         pq.ParquetWriter(buf, schema).close()
+        data = buf.getvalue()
         _EMPTY_FILES.clear()  # one schema at a time is all a run needs
-        _EMPTY_FILES[key] = buf.getvalue()
-    return _EMPTY_FILES[key]
+        _EMPTY_FILES[key] = data
+    return data
 
 
 def _int32(values: np.ndarray):
@@ -575,26 +651,25 @@ def encode_dataset(
             tok.save(tok_copy)
         else:
             shutil.copytree(tok_dir, tok_copy)
-        jobs = [
-            FileJob(
-                src=str(f.path), rel=f.rel, action_key=action_key, action_dim=src.action_dim,
-                episodes=tuple((e.start, e.stop) for e in f.episodes), rows=f.rows, horizon=H,
-                tokenizer_dir=str(tok_copy), scratch=str(scratch / f"{n:06d}.npy"),
-            )
-            for n, f in enumerate(src.files)
-        ]
+        jobs = file_jobs(src, H, tok_copy, scratch)
         _TOKENIZERS[str(tok_copy)] = tok  # this process has it loaded already (and forked workers inherit it)
         fixed = _fixed_length(tok, H, src.action_dim)
         with _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None) as pool:
             if fixed:  # L is known before any file is read: one pass, each file read once
                 L = fixed
                 summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], pool, "encode", progress)
-            else:  # L is the longest sequence: tokenize every file, then write
-                store = _TokenStore(TOKENS_IN_MEMORY) if pool is None else None
-                summaries = _run(store.tokenize if store else tokenize_file, jobs, pool, "tokenize", progress)
+            elif pool is None:  # L is the longest sequence: tokenize every file (in groups), then write
+                store = _TokenStore(TOKENS_IN_MEMORY)
+                summaries = _run_groups(store.tokenize, _groups(jobs), progress)
                 L = max(1, max((s.max_len for s in summaries), default=1))
                 writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                _run(store.write if store else _write_job, writes, pool, "write", progress)
+                with _threads(len(jobs)) as threads:
+                    _run(store.write, writes, threads, "write", progress)
+            else:
+                summaries = _run(tokenize_file, jobs, pool, "tokenize", progress)
+                L = max(1, max((s.max_len for s in summaries), default=1))
+                writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
+                _run(_write_job, writes, pool, "write", progress)
         shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress)
         frames = src.total_frames
@@ -674,6 +749,18 @@ def _fixed_length(tok, horizon: int, action_dim: int) -> int | None:
     return horizon * action_dim if tok.scheme == "bins" else None
 
 
+def file_jobs(src: LeRobotSource, horizon: int, tokenizer_dir: Path, scratch: Path) -> list[FileJob]:
+    """One ``FileJob`` per data file of ``src``; token files go under ``scratch``."""
+    return [
+        FileJob(
+            src=str(f.path), rel=f.rel, action_key=src.action_key, action_dim=src.action_dim,
+            episodes=tuple((e.start, e.stop) for e in f.episodes), rows=f.rows, horizon=horizon,
+            tokenizer_dir=str(tokenizer_dir), scratch=str(scratch / f"{n:06d}.npy"),
+        )
+        for n, f in enumerate(src.files)
+    ]
+
+
 def _init_worker(tokenizer_dir: str) -> None:
     warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
     # One thread per worker: the processes already use every core, and oversubscribing them costs time.
@@ -703,6 +790,30 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
     with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context(method),
                                 initializer=_init_worker, initargs=(tokenizer_dir,)) as pool:
         yield pool
+
+
+@contextmanager
+def _threads(jobs: int):
+    """Threads for the write stage in this process: pyarrow encodes and writes without the GIL."""
+    n = min(os.cpu_count() or 1, 4, jobs)
+    if n <= 1:
+        yield None
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as pool:
+        yield pool
+
+
+def _run_groups(fn, groups: list[list], progress: Progress) -> list:
+    """``fn`` over groups of files in this process; progress counts files."""
+    total = sum(len(g) for g in groups)
+    results: list = []
+    progress("tokenize", 0, total)
+    for group in groups:
+        results.extend(fn(group))
+        progress("tokenize", len(results), total)
+    return results
 
 
 def _run(fn, items: list, pool, stage: str, progress: Progress) -> list:
