@@ -15,7 +15,8 @@ the tokenizer artifact in ``meta/advtok_tokenizer/``.
 
 The work is split into pure functions of one data file, so a distributed
 engine could run them: ``tokenize_file`` (file in, token file + small summary
-out) and ``write_file`` (file + its tokens + the global L in, data file out);
+out; ``tokenize_files`` does a few small files in one pass) and ``write_file``
+(file + its tokens + the global L in, data file out);
 for codes whose L is known beforehand (Action Bins), ``encode_file`` does both
 in one pass. The output is built in a hidden folder next to ``out`` and
 renamed at the end.
@@ -59,7 +60,8 @@ from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, op
 
 Progress = Callable[[str, int, int], None]
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
-# The appended token columns: zstd makes them smaller than snappy and writes faster (benchmarks/bench_lerobot.py).
+# The appended token columns' codec. For token ids zstd is smaller than snappy and quicker to write
+# (a 427-row file of L=93: 15 KB against 17 KB, 1.0 against 1.6 ms).
 TOKEN_COMPRESSION = "zstd"
 MIN_BATCH_ROWS = 256
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
@@ -330,10 +332,17 @@ def tokenize_file(job: FileJob) -> FileSummary:
     A pure function of the file and the tokenizer: the token file holds the
     per-frame lengths, the per-frame padded-step counts and the flat ids.
     """
+    return tokenize_files([job])[0]
+
+
+def tokenize_files(jobs: list[FileJob]) -> list[FileSummary]:
+    """``tokenize_file`` for several files of one dataset in one pass: small files share encode calls."""
     t0 = time.perf_counter()
-    [tokens] = _tokenize([job])
-    _save_scratch(job.scratch, tokens, job.rows)
-    return tokens.summary(job, t0)
+    summaries = []
+    for job, tokens in zip(jobs, _tokenize(jobs)):
+        _save_scratch(job.scratch, tokens, job.rows)
+        summaries.append(tokens.summary(job, t0))
+    return summaries
 
 
 def _save_scratch(scratch: str, tokens: _Tokens, rows: int) -> None:
@@ -381,13 +390,18 @@ class _TokenStore:
         return _write_rows(_open(src), src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
 
 
-def _groups(jobs: list[FileJob]) -> list[list[FileJob]]:
-    """Consecutive files whose chunk values fill about one encode batch, so small files share a call."""
+def _groups(jobs: list[FileJob], parts: int = 1) -> list[list[FileJob]]:
+    """Consecutive files whose chunk values fill about one encode batch, so small files share a call.
+
+    With ``parts`` > 1 a group holds at most 1/parts of the dataset, so that
+    worker processes get even shares.
+    """
+    sizes = [job.rows * job.horizon * job.action_dim for job in jobs]
+    cap = min(FLOATS_PER_BATCH, -(-sum(sizes) // max(1, parts)))
     groups: list[list[FileJob]] = []
-    filled = FLOATS_PER_BATCH
-    for job in jobs:
-        size = job.rows * job.horizon * job.action_dim
-        if filled + size > FLOATS_PER_BATCH:
+    filled = cap
+    for job, size in zip(jobs, sizes):
+        if filled + size > cap:
             groups.append([])
             filled = 0
         groups[-1].append(job)
@@ -657,19 +671,18 @@ def encode_dataset(
         with _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None) as pool:
             if fixed:  # L is known before any file is read: one pass, each file read once
                 L = fixed
-                summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], pool, "encode", progress)
-            elif pool is None:  # L is the longest sequence: tokenize every file (in groups), then write
-                store = _TokenStore(TOKENS_IN_MEMORY)
-                summaries = _run_groups(store.tokenize, _groups(jobs), progress)
+                with _threads(len(jobs) if pool is None else 1) as threads:
+                    summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], pool or threads,
+                                     "encode", progress)
+            else:  # L is the longest sequence: tokenize every file (small files in groups), then write
+                store = _TokenStore(TOKENS_IN_MEMORY) if pool is None else None
+                groups = _groups(jobs, parts=1 if pool is None else 2 * workers)  # workers get even shares
+                summaries = [s for group in _run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
+                                                 progress, size=len) for s in group]
                 L = max(1, max((s.max_len for s in summaries), default=1))
                 writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                with _threads(len(jobs)) as threads:
-                    _run(store.write, writes, threads, "write", progress)
-            else:
-                summaries = _run(tokenize_file, jobs, pool, "tokenize", progress)
-                L = max(1, max((s.max_len for s in summaries), default=1))
-                writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                _run(_write_job, writes, pool, "write", progress)
+                with _threads(len(jobs) if pool is None else 1) as threads:
+                    _run(store.write if store else _write_job, writes, pool or threads, "write", progress)
         shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress)
         frames = src.total_frames
@@ -794,7 +807,7 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
 
 @contextmanager
 def _threads(jobs: int):
-    """Threads for the write stage in this process: pyarrow encodes and writes without the GIL."""
+    """Threads over files in this process, for stages that mostly run without the GIL (pyarrow, numpy)."""
     n = min(os.cpu_count() or 1, 4, jobs)
     if n <= 1:
         yield None
@@ -805,33 +818,26 @@ def _threads(jobs: int):
         yield pool
 
 
-def _run_groups(fn, groups: list[list], progress: Progress) -> list:
-    """``fn`` over groups of files in this process; progress counts files."""
-    total = sum(len(g) for g in groups)
-    results: list = []
-    progress("tokenize", 0, total)
-    for group in groups:
-        results.extend(fn(group))
-        progress("tokenize", len(results), total)
-    return results
-
-
-def _run(fn, items: list, pool, stage: str, progress: Progress) -> list:
-    """Map ``fn`` over ``items`` in order, in ``pool`` (None = this process)."""
+def _run(fn, items: list, pool, stage: str, progress: Progress, size: Callable = lambda item: 1) -> list:
+    """Map ``fn`` over ``items`` in order, in ``pool`` (None = this process); progress counts ``size(item)``."""
     results: list = [None] * len(items)
-    progress(stage, 0, len(items))
+    sizes = [size(item) for item in items]
+    total, done = sum(sizes), 0
+    progress(stage, 0, total)
     if pool is None:
         for i, item in enumerate(items):
             results[i] = fn(item)
-            progress(stage, i + 1, len(items))
+            done += sizes[i]
+            progress(stage, done, total)
         return results
     import concurrent.futures as cf
 
     futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
     try:
-        for done, fut in enumerate(cf.as_completed(futures), 1):
+        for fut in cf.as_completed(futures):
             results[futures[fut]] = fut.result()
-            progress(stage, done, len(items))
+            done += sizes[futures[fut]]
+            progress(stage, done, total)
     except BaseException:
         for fut in futures:
             fut.cancel()
