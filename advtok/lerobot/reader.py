@@ -32,6 +32,12 @@ class DatasetWarning(UserWarning):
     """The dataset's metadata disagrees with its data; the data was used."""
 
 
+try:  # imported with the package where installed, like any dependency; without it, the first read says what to install
+    import pyarrow.parquet  # noqa: F401
+except ImportError:  # pragma: no cover - depends on the environment
+    pass
+
+
 def _pa():
     return require("pyarrow", "lerobot", "Reading LeRobot datasets")
 

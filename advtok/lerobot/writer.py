@@ -562,8 +562,8 @@ def _int32(values: np.ndarray):
     return pa.Array.from_buffers(pa.int32(), len(values), [None, pa.py_buffer(values)])
 
 
-def _write_job(args) -> int:
-    return write_file(*args)
+def _write_jobs(group: list[tuple]) -> list[int]:
+    return [write_file(*args) for args in group]
 
 
 def _encode_job(args) -> FileSummary:
@@ -680,9 +680,12 @@ def encode_dataset(
                 summaries = [s for group in _run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
                                                  progress, size=len) for s in group]
                 L = max(1, max((s.max_len for s in summaries), default=1))
-                writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                with _threads(len(jobs) if pool is None else 1) as threads:
-                    _run(store.write if store else _write_job, writes, pool or threads, "write", progress)
+                writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
+                if store:  # threads over files
+                    with _threads(len(jobs)) as threads:
+                        _run(store.write, [w for g in writes for w in g], threads, "write", progress)
+                else:  # a task per group, as in the first stage
+                    _run(_write_jobs, writes, pool, "write", progress, size=len)
         shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress)
         frames = src.total_frames
