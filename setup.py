@@ -1,0 +1,26 @@
+"""The optional C accelerator of the FAST encode path (advtok/_native.c); everything else is in pyproject.toml.
+
+The library is loaded with ctypes, not imported. Without a C compiler the build skips it and advtok
+falls back to numba (the ``speed`` extra), then to array code and HF tokenizers.
+"""
+
+import os
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+class BuildExt(build_ext):
+    def build_extensions(self):
+        if self.compiler.compiler_type != "msvc":  # -std=c99 also keeps GCC from fusing multiply-adds
+            for ext in self.extensions:
+                ext.extra_compile_args = ["-O3", "-std=c99"]
+        super().build_extensions()
+
+    def get_export_symbols(self, ext):
+        return []  # a ctypes library, not a Python module: there is no PyInit_ to export
+
+
+native = Extension("advtok._native_lib", ["advtok/_native.c"], optional=True,
+                   libraries=[] if os.name == "nt" else ["m"])
+setup(ext_modules=[native], cmdclass={"build_ext": BuildExt})
