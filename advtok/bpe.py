@@ -17,7 +17,8 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
 ``SymbolBPE``
     advtok's own BPE. Every code value is one symbol and merges may cross any
     symbol boundary, so nothing is unreachable, the vocab size is exact and
-    every token decodes to whole symbols.
+    every token decodes to whole symbols. Encoding runs the same merge loop,
+    in C (``advtok/_native.c``, built at install time) or else numba.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from functools import lru_cache
 import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
-from advtok import ragged
+from advtok import _native, ragged
 from advtok._parallel import run_parts as _run_parts
 from advtok.errors import AdvtokError
 
@@ -38,6 +39,14 @@ try:  # the compiled merge loop is the `speed` extra; without it each distinct w
     from advtok import _merge_jit as _jit
 except ImportError:  # pragma: no cover - depends on the environment
     _jit = None
+
+# advtok's own BPE: the C port of the merge loop when it was built (no numba start-up), else numba.
+if _native.lib is not None:
+    _encode_symbol_rows, _build_table = _native.encode_symbol_rows, _native.build_table
+elif _jit is not None:
+    _encode_symbol_rows, _build_table = _jit.encode_symbol_rows, _jit.build_table
+else:  # pragma: no cover - depends on the environment
+    _encode_symbol_rows = _build_table = None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -165,7 +174,7 @@ DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 
 
 
 class Merger:
-    """The merge table of a BPE model, laid out for the compiled kernels in ``advtok._merge_jit``.
+    """The merge table of a BPE model, laid out for the compiled kernels (``advtok._merge_jit``, ``advtok/_native.c``).
 
     A merge's rank is its position in the file. Per rank: the pair it merges
     (``left``, ``right``) and the token it makes (``new``). A dense array (small
@@ -185,7 +194,7 @@ class Merger:
             dense[keys] = ranks  # a pair listed twice keeps its last rank, as HF's merge map does
             self.table = (np.zeros(0, dtype=np.int64), dense)
         else:
-            self.table = _jit.build_table(keys, ranks)
+            self.table = _build_table(keys, ranks)
         self.self_rank = np.full(int(self.n), -1, dtype=np.int32)  # rank of (x, x) per symbol x
         same = np.flatnonzero(self.left == self.right)
         self.self_rank[self.left[same]] = same
@@ -543,7 +552,7 @@ class SymbolBPE:
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
                                     dtype=np.int32)
         model = json.loads(tokenizer.to_str())["model"]
-        self._merger = Merger.from_tokenizer(model) if _jit is not None else None
+        self._merger = Merger.from_tokenizer(model) if _encode_symbol_rows is not None else None
 
     @classmethod
     def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
@@ -585,7 +594,7 @@ class SymbolBPE:
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
-            results = _run_parts(lambda a, b: _jit.encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
+            results = _run_parts(lambda a, b: _encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
                                  len(codes), codes.size)
             if all(r[2] for r in results):
                 if len(results) == 1:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from advtok import ragged
+from advtok import _native, ragged
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.errors import AdvtokError
 from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
@@ -26,6 +26,13 @@ try:  # one-pass loops, the `speed` extra
     from advtok import _kernels as _jit
 except ImportError:  # pragma: no cover - depends on the environment
     _jit = None
+
+
+def _quantize_kernel(dtype):
+    """The one-pass quantize loop for these coefficients: C when built (no numba start-up), else numba, else None."""
+    if _native.lib is not None and dtype in _native.FLOATS:
+        return _native.quantize
+    return _jit.quantize if _jit is not None else None
 
 
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
@@ -70,9 +77,9 @@ class FastCode(_Encodes):
         n, h, d = x.shape
         high = -1 if self.compat else self.alphabet_size - 1
         coef = DCT().forward(x)
-        if _jit is not None:
-            v, below, above, _ = _jit.quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), self.min_token,
-                                               high)
+        quantize = _quantize_kernel(coef.dtype)
+        if quantize is not None:
+            v, below, above, _ = quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), self.min_token, high)
             return v, below + above
         v = Pipeline((Quantize(self.scale), FrequencyMajor(h, d))).forward(coef).astype(np.int64) - self.min_token
         clipped = (v < 0) | (v > high) if high >= 0 else v < 0
