@@ -8,12 +8,19 @@ folder (reference pi-FAST layout) with ``advtok.load``. Ids must be identical.
     python benchmarks/bench_fast.py [--repeats 5] [--shared ../shared]
 
 Prints medians (chunks/s) and the advtok/baseline ratios.
+
+A second table times advtok's own BPE (``compat=None``) in fresh processes,
+alternating the C path (``advtok/_native.c``) with ``ADVTOK_NATIVE=0`` (numba):
+the first ``encode_flat`` after loading, start-up included, and the warm BPE.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -81,12 +88,51 @@ def median_rate(fn, n, repeats):
     return n / statistics.median(times)
 
 
+# One fresh process: the first encode_flat of 256 chunks (start-up included), then the warm BPE of all chunks.
+FRESH = """
+import hashlib, json, statistics, sys, time
+import numpy as np, advtok
+tok = advtok.load(sys.argv[1])
+chunks = np.load(sys.argv[2])
+t = time.perf_counter()
+tok.encode_flat(chunks[:256])
+first = time.perf_counter() - t
+codes = tok.code._quantized(tok._normalized(chunks)[0])[0]
+flat, lengths = tok.code.bpe.encode_flat(codes)
+times = []
+for _ in range(int(sys.argv[3])):
+    t = time.perf_counter()
+    tok.code.bpe.encode_flat(codes)
+    times.append(time.perf_counter() - t)
+digest = hashlib.sha256(flat.tobytes() + lengths.tobytes()).hexdigest()
+print(json.dumps({"first": first, "warm": statistics.median(times), "ids": digest}))
+"""
+
+
+def fresh_runs(chunks, tmp: Path, repeats: int) -> dict:
+    """Fresh-process timings of the C path and of numba, alternating; medians per path."""
+    tok = advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=1024)
+    tok.save(tmp / "own")
+    np.save(tmp / "chunks.npy", chunks)
+    runs = {"1": [], "0": []}
+    for _ in range(repeats):
+        for native in runs:
+            proc = subprocess.run([sys.executable, "-c", FRESH, str(tmp / "own"), str(tmp / "chunks.npy"), "5"],
+                                  env=dict(os.environ, ADVTOK_NATIVE=native), capture_output=True, text=True,
+                                  check=True)
+            runs[native].append(json.loads(proc.stdout.splitlines()[-1]))
+    out = {native: (statistics.median(r["first"] for r in rs), statistics.median(r["warm"] for r in rs))
+           for native, rs in runs.items()}
+    out["identical"] = len({r["ids"] for rs in runs.values() for r in rs}) == 1
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[2] / "shared")
     args = ap.parse_args(argv)
-    rows = []
+    rows, fresh = [], []
     for name, key, h in CASES:
         root = args.shared / "data" / name
         if not root.is_dir():
@@ -107,6 +153,7 @@ def main(argv=None) -> int:
             enc_ours = median_rate(lambda: tok.encode(chunks), n, args.repeats)
             dec_base = median_rate(lambda: naive.decode(base_ids), n, args.repeats)
             dec_ours = median_rate(lambda: tok.decode(base_ids), n, args.repeats)
+            fresh.append((f"{name} H{h} D{d}", n, fresh_runs(chunks, Path(tmp), args.repeats)))
         tpc = np.mean([len(s) for s in base_ids])
         rows.append((f"{name} H{h} D{d}", n, tpc, enc_base, enc_ours, dec_base, dec_ours, identical and same_decode))
     print(f"FAST through a pi-FAST folder loaded with advtok.load; medians of {args.repeats} runs, chunks/s")
@@ -116,7 +163,16 @@ def main(argv=None) -> int:
         label, n, tpc, eb, eo, db, do, same = r
         print(f"| {label} | {n} | {tpc:.1f} | {eb:,.0f} | {eo:,.0f} | {eo / eb:.1f}x | {db:,.0f} | {do:,.0f} | "
               f"{do / db:.1f}x | {'yes' if same else 'NO'} |")
-    return 0 if all(r[-1] for r in rows) else 1
+    print()
+    print(f"advtok's own BPE (compat=None) in fresh processes, C path vs ADVTOK_NATIVE=0 (numba); medians of "
+          f"{args.repeats} processes each")
+    print("| data | chunks | first encode_flat C | numba | ratio | warm BPE C | numba | ratio | identical |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for label, n, f in fresh:
+        (fc, wc), (fn, wn) = f["1"], f["0"]
+        print(f"| {label} | {n} | {fc * 1e3:.1f} ms | {fn * 1e3:.0f} ms | {fn / fc:.0f}x | {wc:.3f} s | {wn:.3f} s | "
+              f"{wn / wc:.2f}x | {'yes' if f['identical'] else 'NO'} |")
+    return 0 if all(r[-1] for r in rows) and all(f["identical"] for _, _, f in fresh) else 1
 
 
 if __name__ == "__main__":
