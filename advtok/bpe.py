@@ -30,23 +30,23 @@ import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
 from advtok import _native, ragged
+from advtok._lazy import compiled
 from advtok._parallel import run_parts as _run_parts
 from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
 
-try:  # the compiled merge loop is the `speed` extra; without it each distinct word goes through HF
-    from advtok import _merge_jit as _jit
-except ImportError:  # pragma: no cover - depends on the environment
-    _jit = None
+# The compiled merge loop is the `speed` extra; without it each distinct word goes through HF.
+_jit = compiled("advtok._merge_jit")  # imported on first use
 
-# advtok's own BPE: the C port of the merge loop when it was built (no numba start-up), else numba.
-if _native.lib is not None:
-    _encode_symbol_rows, _build_table = _native.encode_symbol_rows, _native.build_table
-elif _jit is not None:
-    _encode_symbol_rows, _build_table = _jit.encode_symbol_rows, _jit.build_table
-else:  # pragma: no cover - depends on the environment
-    _encode_symbol_rows = _build_table = None
+def _symbol_kernels():
+    """advtok's own BPE loops (encode_symbol_rows, build_table): the C port when it was built (no numba
+    start-up), else numba, else None."""
+    if _native.lib is not None:
+        return _native.encode_symbol_rows, _native.build_table
+    if _jit:
+        return _jit.encode_symbol_rows, _jit.build_table
+    return None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -194,7 +194,7 @@ class Merger:
             dense[keys] = ranks  # a pair listed twice keeps its last rank, as HF's merge map does
             self.table = (np.zeros(0, dtype=np.int64), dense)
         else:
-            self.table = _build_table(keys, ranks)
+            self.table = _symbol_kernels()[1](keys, ranks)
         self.self_rank = np.full(int(self.n), -1, dtype=np.int32)  # rank of (x, x) per symbol x
         same = np.flatnonzero(self.left == self.right)
         self.self_rank[self.left[same]] = same
@@ -236,7 +236,7 @@ class ByteLevelBPE:
         )
         vocab = (cfg.get("model") or {}).get("vocab") or {}
         self._byte_ids = np.array([vocab.get(BYTE_TO_CHAR[b], -1) for b in range(256)], dtype=np.int64)
-        if self._fast and _jit is not None:
+        if self._fast and _jit:
             self._merger = Merger.from_tokenizer(cfg["model"])
         self._token_bytes = self._decode_table(tokenizer)
         self.vocab_size = len(self._token_bytes)
@@ -410,14 +410,14 @@ class ByteLevelBPE:
         """
         if dequant is not None:
             offset, scale = dequant
-            if _jit is not None:
+            if _jit:
                 out = np.empty((len(lengths), k), dtype=np.float64)
                 got = self._decode_compiled(flat, lengths, k, offset, scale, out)
                 if got is not None:
                     return got
             codes, valid, reasons = self.decode(flat, lengths, k)
             return np.where(valid[:, None], (codes + offset) / scale, 0.0), valid, reasons
-        if _jit is not None:
+        if _jit:
             got = self._decode_compiled(flat, lengths, k, 0, 1, np.empty((len(lengths), k), dtype=np.int64))
             if got is not None:
                 return got
@@ -480,7 +480,7 @@ class ByteLevelBPE:
         Returns None when it is not, and the caller takes the general path.
         """
         n = len(lengths)
-        if _jit is not None:  # ``safe`` uses vocab_size for "no id": an empty entry
+        if _jit:  # ``safe`` uses vocab_size for "no id": an empty entry
             joined = _jit.gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x).tobytes()
         else:
             joined = b"".join(self._bytes_obj[safe])
@@ -552,7 +552,7 @@ class SymbolBPE:
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
                                     dtype=np.int32)
         model = json.loads(tokenizer.to_str())["model"]
-        self._merger = Merger.from_tokenizer(model) if _encode_symbol_rows is not None else None
+        self._merger = Merger.from_tokenizer(model) if _symbol_kernels() else None
 
     @classmethod
     def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
@@ -594,7 +594,8 @@ class SymbolBPE:
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
-            results = _run_parts(lambda a, b: _encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
+            encode = _symbol_kernels()[0]
+            results = _run_parts(lambda a, b: encode(codes[a:b], self._symbol_ids, *self._merger.args),
                                  len(codes), codes.size)
             if all(r[2] for r in results):
                 if len(results) == 1:

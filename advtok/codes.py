@@ -17,22 +17,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from advtok import _native, ragged
+from advtok._lazy import compiled
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.errors import AdvtokError
 from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
 from advtok.vlm import IntegerText
 
-try:  # one-pass loops, the `speed` extra
-    from advtok import _kernels as _jit
-except ImportError:  # pragma: no cover - depends on the environment
-    _jit = None
+_jit = compiled("advtok._kernels")  # one-pass loops, the `speed` extra; imported on first use
 
 
 def _quantize_kernel(dtype):
     """The one-pass quantize loop for these coefficients: C when built (no numba start-up), else numba, else None."""
     if _native.lib is not None and dtype in _native.FLOATS:
         return _native.quantize
-    return _jit.quantize if _jit is not None else None
+    return _jit.quantize if _jit else None
 
 
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:

@@ -35,12 +35,10 @@ from typing import Any, Callable, Sequence, Union
 import numpy as np
 
 from advtok import ragged
+from advtok._lazy import compiled
 from advtok.errors import AdvtokError, ShapeError, require
 
-try:  # the one-pass row layout, the `speed` extra
-    from advtok import _kernels
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernels = None
+_kernels = compiled("advtok._kernels")  # the one-pass row layout, the `speed` extra; imported on first use
 
 __all__ = [
     "Framing",
@@ -311,7 +309,7 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
             "the framing has no prefix. Start the prompt with at least one token (e.g. BOS)."
         )
     head = np.concatenate([prompt, prefix])
-    if _kernels is not None:
+    if _kernels:
         input_ids, attention, loss_mask, position_ids, starts, rows, cols = _kernels.layout_rows(
             head, flat, act_len, suffix, int(pad_id), padding_side == "left", lo_in, hi_extra, L)
     else:

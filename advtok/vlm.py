@@ -26,12 +26,10 @@ from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalize
 
 from advtok import ragged
 from advtok.bpe import BYTE_TO_CHAR
+from advtok._lazy import compiled
 from advtok.errors import AdvtokError, require
 
-try:  # one-pass text rendering, the `speed` extra
-    from advtok import _kernels
-except ImportError:  # pragma: no cover - depends on the environment
-    _kernels = None
+_kernels = compiled("advtok._kernels")  # one-pass text rendering, the `speed` extra; imported on first use
 
 QWEN_NAME = "qwen2.5"
 QWEN_PATTERN = (
@@ -252,7 +250,7 @@ class IntegerText:
     def encode_flat(self, vals: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Like ``encode`` on ragged rows (values, per-row counts): (flat int32 ids, per-row lengths)."""
         tbl = self._tbl
-        if tbl is not None and _kernels is not None:
+        if tbl is not None and _kernels:
             out, lengths, ok = _kernels.text_ids(vals, counts, *tbl)
             if ok:
                 return out, lengths

@@ -121,3 +121,15 @@ def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypa
     assert compiled[2]["code_range"] == plain[2]["code_range"]
     assert compiled[2]["normalization"].sum() > 0 or compat
     np.testing.assert_allclose(compiled[3], plain[3], rtol=0, atol=1e-12)
+
+
+def test_deferred_kernels_import_on_first_use_and_are_false_when_they_cannot():
+    from advtok._lazy import _Deferred
+
+    broken = _Deferred("advtok._no_such_kernels")  # stands for a numba that does not import
+    assert not broken
+    with pytest.raises(AttributeError, match="could not be imported"):
+        broken.quantize
+    pytest.importorskip("numba", reason="numba (the speed extra) is not installed")
+    kernels = _Deferred("advtok._kernels")
+    assert kernels and kernels.quantize is importlib.import_module("advtok._kernels").quantize

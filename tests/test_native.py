@@ -214,19 +214,20 @@ def test_quantize_rounds_half_to_even_in_the_coefficients_type():
 
 FRESH = textwrap.dedent("""
     import json, sys, numpy as np, advtok
-    from numba.core.registry import CPUDispatcher
     tok = advtok.load(sys.argv[1])
     chunks = np.load(sys.argv[2])
     flat, lengths = tok.encode_flat(chunks)
-    mods = [sys.modules[m] for m in ("advtok._merge_jit", "advtok._kernels")]
+    imported = "numba" in sys.modules  # before this script imports it below
+    from numba.core.registry import CPUDispatcher
+    mods = [sys.modules[m] for m in ("advtok._merge_jit", "advtok._kernels") if m in sys.modules]
     used = [name for mod in mods for name, f in vars(mod).items() if isinstance(f, CPUDispatcher) and f.overloads]
-    print(json.dumps({"used": used, "arraymath": "numba.np.arraymath" in sys.modules, "ids": flat.tolist(),
-                      "lengths": lengths.tolist()}))
+    print(json.dumps({"used": used, "numba": imported, "arraymath": "numba.np.arraymath" in sys.modules,
+                      "ids": flat.tolist(), "lengths": lengths.tolist()}))
 """)
 
 
 def test_fresh_process_encodes_without_numba(tmp_path, kernels):
-    """In a new interpreter, encoding with a FAST tokenizer never calls a numba kernel (none is even loaded)."""
+    """In a new interpreter, encoding with a FAST tokenizer never imports numba, let alone calls a kernel."""
     rng = np.random.default_rng(4)
     chunks = rng.normal(size=(400, 10, 3)).cumsum(axis=1)
     advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=300).save(tmp_path / "tok")
@@ -238,9 +239,9 @@ def test_fresh_process_encodes_without_numba(tmp_path, kernels):
                               env=env, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         runs[native] = json.loads(proc.stdout.splitlines()[-1])
-    assert runs["1"]["used"] == [] and not runs["1"]["arraymath"]
+    assert runs["1"]["used"] == [] and not runs["1"]["numba"] and not runs["1"]["arraymath"]
     # The markers do see numba when it runs: with ADVTOK_NATIVE=0 the same encode goes through it.
-    assert set(runs["0"]["used"]) >= {"quantize", "encode_symbol_rows"} and runs["0"]["arraymath"]
+    assert set(runs["0"]["used"]) >= {"quantize", "encode_symbol_rows"} and runs["0"]["numba"] and runs["0"]["arraymath"]
     assert runs["1"]["ids"] == runs["0"]["ids"] and runs["1"]["lengths"] == runs["0"]["lengths"]
 
 
@@ -269,7 +270,7 @@ def test_real_dataset_gives_numba_ids(root, jit, kernels, monkeypatch):
     paths = ((_native.quantize, _native.encode_symbol_rows), (kernels.quantize, jit.encode_symbol_rows))
     for quantize, encode in paths:
         monkeypatch.setattr(codes_mod, "_quantize_kernel", lambda dtype, q=quantize: q)
-        monkeypatch.setattr(bpe, "_encode_symbol_rows", encode)
+        monkeypatch.setattr(bpe, "_symbol_kernels", lambda e=encode: (e, None))
         got.append((*tok.code._quantized(z), *tok.code.encode_flat(z)))
     (v, clipped, flat, lengths, _), (j_v, j_clipped, j_flat, j_lengths, _) = got
     assert len(z) > 100 and np.array_equal(v, j_v) and clipped == j_clipped
