@@ -125,10 +125,19 @@ def _load_info(root: Path) -> dict:
     return info
 
 
+# Reading a local data file: no read-ahead of coalesced ranges (pre_buffer, meant for object stores) and,
+# on each read, no thread pool for a column or two. For LeRobot's small files that halves the read time.
+READ = {"use_threads": False}
+
+
+def parquet_file(path):
+    """``pyarrow.parquet.ParquetFile`` opened for reading local data files (raises pyarrow's errors)."""
+    return _pq().ParquetFile(path, pre_buffer=False)
+
+
 def _parquet_file(path: Path):
-    pq = _pq()
     try:
-        return pq.ParquetFile(path)
+        return parquet_file(path)
     except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for damaged files
         raise DatasetError(
             f"{path}: not a readable parquet file ({_short(exc)}); re-download or restore this file "
@@ -247,7 +256,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
         rows = pf.metadata.num_rows
         if "episode_index" in schema.names:
             try:
-                ids = to_numpy(pf.read(columns=["episode_index"]).column(0))
+                ids = to_numpy(pf.read(columns=["episode_index"], **READ).column(0))
             except Exception as exc:
                 raise DatasetError(f"{path}: episode_index could not be read ({_short(exc)}); restore this file.") from None
             runs = _episode_runs(np.asarray(ids), path)
@@ -279,7 +288,7 @@ def _action_dim(src: LeRobotSource, arrow_type) -> int:
         return int(arrow_type.list_size)
     for f in src.files:
         if f.rows:
-            col = _parquet_file(f.path).read_row_group(0, columns=[src.action_key]).column(0)
+            col = _parquet_file(f.path).read_row_group(0, columns=[src.action_key], **READ).column(0)
             lengths = list_lengths(col.combine_chunks())
             if len(lengths):
                 return int(lengths[0])
@@ -328,7 +337,7 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
     pa = _pa()
     if table is None:
         try:
-            table = _parquet_file(data_file.path).read(columns=[src.action_key])
+            table = _parquet_file(data_file.path).read(columns=[src.action_key], **READ)
         except DatasetError:
             raise
         except Exception as exc:

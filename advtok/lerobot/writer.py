@@ -56,7 +56,7 @@ from advtok.lerobot.layouts import (
     TOKENS_COLUMN,
 )
 from advtok.lerobot.parquet_append import Unsupported, append_columns
-from advtok.lerobot.reader import LeRobotSource, _short, actions_from_column, open_dataset
+from advtok.lerobot.reader import READ, LeRobotSource, _short, actions_from_column, open_dataset, parquet_file
 
 Progress = Callable[[str, int, int], None]
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
@@ -144,11 +144,9 @@ def _tokenizer(path: str):
 
 def _read(path: str, columns: list[str] | None = None):
     """A data file's footer and its table (only ``columns``, or all of them)."""
-    import pyarrow.parquet as pq
-
     try:
-        pf = pq.ParquetFile(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
-        return pf, pf.read(columns=columns)
+        pf = parquet_file(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
+        return pf, pf.read(columns=columns, **READ)
     except Exception as exc:
         what = f"column {columns[0]!r}" if columns else "the data"
         raise DatasetError(f"{path}: {what} could not be read ({_short(exc)}); restore this file.") from None
@@ -443,10 +441,8 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> in
 
 
 def _open(src: str):
-    import pyarrow.parquet as pq
-
     try:
-        return pq.ParquetFile(src)
+        return parquet_file(src)
     except Exception as exc:
         raise DatasetError(f"{src}: not a readable parquet file ({_short(exc)}); restore this file.") from None
 
@@ -526,7 +522,7 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     row = 0  # the general way: decode and re-encode every row group
     with pq.ParquetWriter(dst, out_schema, compression=compression) as writer:
         for g in range(max(1, md.num_row_groups)):
-            part = pf.read_row_group(g) if md.num_row_groups else schema.empty_table()
+            part = pf.read_row_group(g, **READ) if md.num_row_groups else schema.empty_table()
             n = part.num_rows
             columns = list(part.columns) + token_columns(row, n)
             writer.write_table(pa.Table.from_arrays(columns, schema=out_schema), row_group_size=max(1, n))
