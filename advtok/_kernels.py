@@ -41,6 +41,19 @@ def quantize(coef, scale, offset, high):
 
 
 @njit(cache=True, nogil=True)
+def dct_sums(x, c, out):
+    """``out = advtok.stages.DCT.sums(x)`` for (N, H, D) float64: the same sums in the same order."""
+    n, h, d = x.shape
+    for i in range(n):
+        for k in range(h):
+            for j in range(d):
+                a = c[k, 0] * x[i, 0, j]
+                for t in range(1, h):
+                    a = a + c[k, t] * x[i, t, j]
+                out[i, k, j] = a
+
+
+@njit(cache=True, nogil=True)
 def text_ids(vals, counts, t_flat, t_off, t_len, sep):
     """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values.
 

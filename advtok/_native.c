@@ -4,6 +4,7 @@
  * function is a line-for-line port of a numba kernel, so both give the same bits:
  *
  *   quantize_f32 / quantize_f64   advtok/_kernels.py::quantize
+ *   dct_f64, dct_quantize_f64     advtok/stages.py::DCT.sums, then quantize (advtok's own FAST)
  *   build_table                   advtok/_merge_jit.py::build_table
  *   encode_symbol_rows            advtok/_merge_jit.py::encode_symbol_rows and what it calls
  *
@@ -48,7 +49,13 @@
     stats[1] = above;                                                                                       \
     stats[2] = top;
 
-/* rint rounds half to even under the default rounding mode, as np.rint does. */
+/* rint rounds half to even under the default rounding mode, as np.rint does. Below 2^51 in magnitude,
+ * adding and taking away 1.5 * 2^52 rounds the same way without a libm call (ISO C keeps the two apart). */
+static inline double rint_fast(double v) {
+    const double m = 6755399441055744.0;
+    return fabs(v) < 2251799813685248.0 ? (v + m) - m : rint(v);
+}
+
 EXPORT void quantize_f32(const float *coef, int64_t size, float scale, int64_t offset, int64_t high, int32_t *out,
                          int64_t *stats) {
     QUANTIZE_BODY(rintf)
@@ -56,7 +63,64 @@ EXPORT void quantize_f32(const float *coef, int64_t size, float scale, int64_t o
 
 EXPORT void quantize_f64(const double *coef, int64_t size, double scale, int64_t offset, int64_t high, int32_t *out,
                          int64_t *stats) {
-    QUANTIZE_BODY(rint)
+    QUANTIZE_BODY(rint_fast)
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* advtok's own FAST (not the reference's): the DCT as fixed-order sums, then quantize, in one pass.
+ *
+ * coef[k, d] = ((c[k, 0] * x[0, d] + c[k, 1] * x[1, d]) + ...) + c[k, H-1] * x[H-1, d], each product
+ * rounded and then added, in that order. advtok/stages.py::DCT.sums does the same in numpy, so both
+ * give the same bits (ISO C mode, -std=c99, keeps GCC from fusing the multiply-adds). */
+
+static void dct_chunk(const double *restrict x, int64_t h, int64_t d, const double *restrict c, double *restrict coef) {
+    for (int64_t k = 0; k < h; k++) {
+        const double *ck = c + k * h;
+        double *out = coef + k * d;
+        int64_t j = 0;
+        for (; j + 4 <= d; j += 4) { /* four sums in registers across t; each in the order above */
+            double a0 = ck[0] * x[j], a1 = ck[0] * x[j + 1], a2 = ck[0] * x[j + 2], a3 = ck[0] * x[j + 3];
+            for (int64_t t = 1; t < h; t++) {
+                const double *xt = x + t * d + j;
+                a0 = a0 + ck[t] * xt[0];
+                a1 = a1 + ck[t] * xt[1];
+                a2 = a2 + ck[t] * xt[2];
+                a3 = a3 + ck[t] * xt[3];
+            }
+            out[j] = a0;
+            out[j + 1] = a1;
+            out[j + 2] = a2;
+            out[j + 3] = a3;
+        }
+        for (; j < d; j++) {
+            double a = ck[0] * x[j];
+            for (int64_t t = 1; t < h; t++)
+                a = a + ck[t] * x[t * d + j];
+            out[j] = a;
+        }
+    }
+}
+
+/* coef (n, h, d) float64 from x (n, h, d) float64 and the (h, h) DCT-II matrix c. */
+EXPORT void dct_f64(const double *x, int64_t n, int64_t h, int64_t d, const double *c, double *coef) {
+    for (int64_t i = 0; i < n; i++)
+        dct_chunk(x + i * h * d, h, d, c, coef + i * h * d);
+}
+
+/* codes (n, h*d) int32 = quantize_f64(dct_f64(x)) without the coefficient array; scratch holds h*d doubles. */
+EXPORT void dct_quantize_f64(const double *x, int64_t n, int64_t h, int64_t d, const double *c, double scale,
+                             int64_t offset, int64_t high, int32_t *codes, int64_t *stats, double *scratch) {
+    int64_t below = 0, above = 0, top = 0, size = h * d, part[3];
+    for (int64_t i = 0; i < n; i++) {
+        dct_chunk(x + i * size, h, d, c, scratch);
+        quantize_f64(scratch, size, scale, offset, high, codes + i * size, part);
+        below += part[0];
+        above += part[1];
+        top = part[2] > top ? part[2] : top;
+    }
+    stats[0] = below;
+    stats[1] = above;
+    stats[2] = top;
 }
 
 /* ---------------------------------------------------------------------------------------------- */

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from advtok._parallel import run_parts
+
 FLOATS = (np.dtype(np.float32), np.dtype(np.float64))  # coefficient types quantize takes
 
 
@@ -38,6 +40,9 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.quantize_f32.argtypes = [p, i64, ctypes.c_float, i64, i64, p, p]
     lib.quantize_f64.argtypes = [p, i64, ctypes.c_double, i64, i64, p, p]
     lib.quantize_f32.restype = lib.quantize_f64.restype = None
+    lib.dct_f64.argtypes = [p, i64, i64, i64, p, p]
+    lib.dct_quantize_f64.argtypes = [p, i64, i64, i64, p, ctypes.c_double, i64, i64, p, p, p]
+    lib.dct_f64.restype = lib.dct_quantize_f64.restype = None
     lib.build_table.argtypes = [p, p, i64, p, p, i64]
     lib.build_table.restype = None
     lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p]
@@ -68,6 +73,31 @@ def quantize(coef: np.ndarray, scale, offset: int, high: int):
     fn(coef.ctypes.data, coef.size, scale, int(offset), int(high), out.ctypes.data, stats.ctypes.data)
     below, above, top = stats.tolist()
     return out, below, above, top
+
+
+def dct(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``advtok.stages.DCT.sums`` in C: (N, H, D) -> float64 coefficients, threaded over chunks."""
+    x, c = _c(x, np.float64), _c(c, np.float64)
+    n, h, d = x.shape
+    coef = np.empty_like(x)
+    run_parts(lambda a, b: lib.dct_f64(x[a:b].ctypes.data, b - a, h, d, c.ctypes.data, coef[a:b].ctypes.data), n, x.size)
+    return coef
+
+
+def dct_quantize(x: np.ndarray, c: np.ndarray, scale: float, offset: int, high: int):
+    """``quantize(dct(x, c), scale, offset, high)`` in one pass, threaded over chunks: (codes, below, above, top)."""
+    x, c = _c(x, np.float64), _c(c, np.float64)
+    n, h, d = x.shape
+    codes = np.empty((n, h * d), dtype=np.int32)
+
+    def part(a: int, b: int) -> list[int]:
+        stats, scratch = np.zeros(3, dtype=np.int64), np.empty(h * d, dtype=np.float64)
+        lib.dct_quantize_f64(x[a:b].ctypes.data, b - a, h, d, c.ctypes.data, float(scale), int(offset), int(high),
+                             codes[a:b].ctypes.data, stats.ctypes.data, scratch.ctypes.data)
+        return stats.tolist()
+
+    parts = run_parts(part, n, x.size)
+    return codes, sum(p[0] for p in parts), sum(p[1] for p in parts), max((p[2] for p in parts), default=0)
 
 
 def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

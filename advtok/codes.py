@@ -20,7 +20,7 @@ from advtok import _native, ragged
 from advtok._lazy import compiled
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.errors import AdvtokError
-from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins
+from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins, dct_matrix
 from advtok.vlm import IntegerText
 
 _jit = compiled("advtok._kernels")  # one-pass loops, the `speed` extra; imported on first use
@@ -70,11 +70,16 @@ class FastCode(_Encodes):
     def _quantized(self, x: np.ndarray) -> tuple[np.ndarray, int]:
         """Codes ``round(DCT(x) * scale) - min_token`` (N, H*D), clipped to the alphabet, and how many were clipped.
 
-        ``compat`` clips below only, as the reference does.
+        ``compat`` clips below only, as the reference does, and transforms as it does (pocketfft,
+        in the input's float type). advtok's own code transforms with ``DCT.sums``, in float64;
+        with the C library built, the transform and the quantization are one pass.
         """
         n, h, d = x.shape
         high = -1 if self.compat else self.alphabet_size - 1
-        coef = DCT().forward(x)
+        if not self.compat and _native.lib is not None:
+            v, below, above, _ = _native.dct_quantize(x, dct_matrix(h), self.scale, self.min_token, high)
+            return v, below + above
+        coef = DCT().forward(x) if self.compat else DCT().sums(x)
         quantize = _quantize_kernel(coef.dtype)
         if quantize is not None:
             v, below, above, _ = quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), self.min_token, high)

@@ -19,6 +19,8 @@ from typing import Protocol, Sequence
 import numpy as np
 from scipy import fft
 
+from advtok import _native
+from advtok._lazy import compiled
 from advtok._parallel import run_parts
 from advtok.errors import AdvtokError
 
@@ -195,7 +197,34 @@ class DCT:
     """
 
     def forward(self, x):
+        """The reference's transform (pocketfft): compatibility mode rounds exactly as it does."""
         return fft.dct(x, axis=-2, norm="ortho", workers=_workers(x))
+
+    def sums(self, x):
+        """The same transform in float64 as fixed-order sums, advtok's own FAST's forward transform.
+
+        ``coef[k] = ((C[k, 0] x[0] + C[k, 1] x[1]) + ...) + C[k, H-1] x[H-1]`` with ``C = dct_matrix(H)``,
+        each product rounded before it is added. The C library (``advtok/_native.c``), the numba loop
+        (``advtok._kernels.dct_sums``) and the array code here compute the same sums in the same
+        order, so a code's ids are the same bits whichever of them runs; pocketfft (``forward``)
+        differs from them in the last bits, within 1e-15 of the input's scale.
+        """
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        c = dct_matrix(x.shape[-2])
+        if _native.lib is not None and x.ndim == 3:
+            return _native.dct(x, c)
+        kernels = compiled("advtok._kernels")
+        if kernels and x.ndim == 3:
+            out = np.empty_like(x)
+            run_parts(lambda a, b: kernels.dct_sums(x[a:b], c, out[a:b]), len(x), x.size)
+            return out
+        out = np.empty_like(x)
+        for k in range(x.shape[-2]):
+            acc = out[..., k, :]
+            np.multiply(c[k, 0], x[..., 0, :], out=acc)
+            for t in range(1, x.shape[-2]):
+                acc += c[k, t] * x[..., t, :]
+        return out
 
     def inverse(self, y):
         """The inverse as one batched product with the (H, H) inverse-DCT matrix: about twice as fast
@@ -207,6 +236,14 @@ class DCT:
         out = np.empty_like(y)
         run_parts(lambda a, b: np.matmul(c, y[a:b], out=out[a:b]), len(y), y.size)
         return out
+
+
+@lru_cache(maxsize=64)
+def dct_matrix(h: int) -> np.ndarray:
+    """C with ``dct(x, axis=0, norm="ortho") == C @ x`` (up to rounding): the transform of each unit vector."""
+    c = np.ascontiguousarray(fft.dct(np.eye(h), axis=0, norm="ortho"))
+    c.flags.writeable = False
+    return c
 
 
 @lru_cache(maxsize=64)

@@ -400,7 +400,7 @@ def _positive_int(v, name) -> int:
 
 
 def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, tail_end: int | None) -> FastCode:
-    coef = Quantize(scale).forward(DCT().forward(z)).reshape(z.shape[0], -1)
+    coef = Quantize(scale).forward(DCT().forward(z) if compat else DCT().sums(z)).reshape(z.shape[0], -1)
     lo, hi = int(coef.min()), int(coef.max())
     if compat:
         # The reference trainer: alphabet = the fitted range, byte-level BPE over chr(v - min).

@@ -7,13 +7,14 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import advtok
-from advtok import _native, bpe, codes as codes_mod, ragged
+from advtok import _native, bpe, codes as codes_mod, ragged, stages
 from advtok.bpe import DENSE_PAIRS, Merger, SymbolBPE
 from advtok.codes import FastCode
 from conftest import needs_shared, shared_datasets
@@ -163,6 +164,8 @@ class _NoDCT:
     def forward(self, x):
         return x
 
+    sums = forward
+
 
 @st.composite
 def coefficients(draw):
@@ -193,12 +196,46 @@ def test_quantize_matches_numba_and_arrays(kernels, case):
     results = []
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(codes_mod, "DCT", _NoDCT)
+        mp.setattr(codes_mod, "_native", types.SimpleNamespace(lib=None))  # not the fused DCT + quantize
         for kernel in (_native.quantize, kernels.quantize, None) if n else ():  # the array path cannot take N = 0
             mp.setattr(codes_mod, "_quantize_kernel", lambda dtype, k=kernel: k)
             results.append(code._quantized(coef))
     for v, clipped in results[1:]:
         assert np.array_equal(v, results[0][0]) and clipped == results[0][1]
     assert not results or results[0][1] == got[1] + got[2]
+
+
+@st.composite
+def chunks(draw):
+    """(x (N, H, D), scale, offset, high): smooth and rough chunks in [-1, 1], float32 or float64."""
+    n, h, d = draw(st.integers(0, 40)), draw(st.integers(1, 33)), draw(st.integers(1, 9))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    x = np.clip(rng.normal(0, draw(st.sampled_from([0.05, 0.3, 1.0])), (n, h, d)).cumsum(axis=1), -1, 1)
+    scale = draw(st.sampled_from([1.0, 10.0, 7.3, 100.0]))
+    r = int(np.ceil(np.sqrt(h) * scale))
+    high = draw(st.sampled_from([2 * r, r // 2]))  # the whole alphabet, or one that clips
+    return x.astype(draw(st.sampled_from([np.float32, np.float64]))), scale, -r, high
+
+
+@settings(max_examples=150, deadline=None)
+@given(case=chunks())
+def test_dct_sums_are_the_same_bits_on_every_path(kernels, case):
+    """advtok's own FAST transform: C, numba and array code give the same bits, and pocketfft's values."""
+    x, scale, offset, high = case
+    c = stages.dct_matrix(x.shape[1])
+    got = _native.dct(x, c)
+    numba_out = np.empty_like(got)
+    kernels.dct_sums(np.ascontiguousarray(x, dtype=np.float64), c, numba_out)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stages, "_native", types.SimpleNamespace(lib=None))
+        mp.setattr(stages, "compiled", lambda name: None)
+        arrays = stages.DCT().sums(x)
+    assert got.dtype == np.float64 and np.array_equal(got, numba_out) and np.array_equal(got, arrays)
+    assert np.allclose(got, stages.DCT().forward(x.astype(np.float64)), rtol=0, atol=1e-12)
+    # The fused pass gives what quantizing the sums gives, clip counts and all.
+    fused = _native.dct_quantize(x, c, scale, offset, high)
+    apart = kernels.quantize(got, scale, offset, high)
+    assert np.array_equal(fused[0], apart[0]) and fused[1:] == tuple(int(v) for v in apart[1:])
 
 
 def test_quantize_rounds_half_to_even_in_the_coefficients_type():
