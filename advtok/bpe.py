@@ -543,12 +543,12 @@ class SymbolBPE:
         self.alphabet_size = int(alphabet_size)
         self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
         vocab = tokenizer.get_vocab(with_added_tokens=True)
-        pieces: list[list[int]] = [[] for _ in range(self.vocab_size)]
+        pieces = [""] * self.vocab_size  # each id's token; its code values are its characters - BASE
         for tok, i in vocab.items():
-            pieces[i] = [ord(c) - self.BASE for c in tok]
-        self._len = np.array([len(p) for p in pieces], dtype=np.int64)
+            pieces[i] = tok
+        self._len = np.fromiter(map(len, pieces), dtype=np.int64, count=len(pieces))
         self._off = np.cumsum(self._len) - self._len
-        self._flat = np.fromiter((v for p in pieces for v in p), dtype=np.int64, count=int(self._len.sum()))
+        self._flat = np.frombuffer("".join(pieces).encode("utf-32-le"), dtype=np.uint32).astype(np.int64) - self.BASE
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
                                     dtype=np.int32)
         model = json.loads(tokenizer.to_str())["model"]

@@ -30,8 +30,11 @@ row-wise codes encode every row once and gather the chunks.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import concurrent.futures.process  # noqa: F401 (cf.ProcessPoolExecutor, for --workers)
 import io
 import json
+import multiprocessing as mp
 import os
 import shutil
 import time
@@ -795,9 +798,6 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
     if workers <= 1 or jobs <= 1:
         yield None
         return
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
     method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
     with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context(method),
                                 initializer=_init_worker, initargs=(tokenizer_dir,)) as pool:
@@ -811,9 +811,7 @@ def _threads(jobs: int):
     if n <= 1:
         yield None
         return
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(n) as pool:
+    with cf.ThreadPoolExecutor(n) as pool:
         yield pool
 
 
@@ -829,8 +827,6 @@ def _run(fn, items: list, pool, stage: str, progress: Progress, size: Callable =
             done += sizes[i]
             progress(stage, done, total)
         return results
-    import concurrent.futures as cf
-
     futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
     try:
         for fut in cf.as_completed(futures):
