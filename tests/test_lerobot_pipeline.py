@@ -181,7 +181,8 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
         jobs.append(job)
     monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 60 * horizon * dim)
     groups = writer._groups(jobs)
-    assert [len(g) for g in groups] == [2, 3, 1]  # consecutive files, up to one batch of chunk values
+    assert [len(g) for g in groups] == [3, 3]  # consecutive files, about one batch each (117 rows, batches of 60)
+    assert [len(g) for g in writer._groups(jobs, parts=4)] == [2, 1, 2, 1]  # 4 even shares for 2 workers
     monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 256 * horizon * dim)
     together = writer._tokens(files)  # one batch of all 117 rows
     monkeypatch.setattr(writer, "MIN_BATCH_ROWS", 1)

@@ -392,22 +392,23 @@ class _TokenStore:
 
 
 def _groups(jobs: list[FileJob], parts: int = 1) -> list[list[FileJob]]:
-    """Consecutive files whose chunk values fill about one encode batch, so small files share a call.
+    """Consecutive files in groups of about one encode batch of chunk values, so small files share a call.
 
-    With ``parts`` > 1 a group holds at most 1/parts of the dataset, so that
-    worker processes get even shares.
+    There are at least ``parts`` groups (worker processes then get even shares), and the groups
+    are about equal: a file joins the group its middle falls in. A group may pass the batch size
+    a little; ``_tokens`` still encodes it in batches.
     """
-    sizes = [job.rows * job.horizon * job.action_dim for job in jobs]
-    cap = min(FLOATS_PER_BATCH, -(-sum(sizes) // max(1, parts)))
-    groups: list[list[FileJob]] = []
-    filled = cap
-    for job, size in zip(jobs, sizes):
-        if filled + size > cap:
-            groups.append([])
-            filled = 0
-        groups[-1].append(job)
-        filled += size
-    return groups
+    sizes = np.array([job.rows * job.horizon * job.action_dim for job in jobs], dtype=np.float64)
+    total = float(sizes.sum())
+    if total == 0:
+        return [list(jobs)] if jobs else []
+    n = max(1, parts, int(np.ceil(total / FLOATS_PER_BATCH)))
+    middle = np.cumsum(sizes) - sizes / 2
+    which = np.minimum(n - 1, (middle * n / total).astype(np.int64))
+    groups = [[] for _ in range(n)]
+    for job, g in zip(jobs, which.tolist()):
+        groups[g].append(job)
+    return [g for g in groups if g]
 
 
 def _hf_metadata(meta: dict | None, length: int) -> dict | None:
