@@ -8,11 +8,12 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 PARALLEL_WORK = 1 << 18  # scalars; below this, one thread is quicker than starting more
+THREADS = min(os.cpu_count() or 1, 4)  # per process; worker processes that share the cores set it lower
 
 
 def row_parts(n_rows: int, work: int) -> list[tuple[int, int]]:
     """Contiguous row ranges, one per core when the batch is big enough to pay for threads."""
-    parts = min(os.cpu_count() or 1, 4) if work > PARALLEL_WORK else 1
+    parts = THREADS if work > PARALLEL_WORK else 1
     if parts == 1:
         return [(0, n_rows)]
     edges = np.linspace(0, n_rows, min(parts, max(n_rows, 1)) + 1).astype(int)

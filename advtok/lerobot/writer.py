@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from advtok import _parallel
 from advtok.atomic import partial_dir
 from advtok.errors import AdvtokError, DatasetError, require
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
@@ -777,10 +778,11 @@ def file_jobs(src: LeRobotSource, horizon: int, tokenizer_dir: Path, scratch: Pa
     ]
 
 
-def _init_worker(tokenizer_dir: str) -> None:
+def _init_worker(tokenizer_dir: str, threads: int) -> None:
     warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
-    # One thread per worker: the processes already use every core, and oversubscribing them costs time.
+    # The processes share the cores: each gets its share of threads, and oversubscribing them costs time.
     os.environ["TOKENIZERS_PARALLELISM"] = "false"
+    _parallel.THREADS = threads
     _tokenizer(tokenizer_dir)
 
 
@@ -801,7 +803,8 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
         return
     method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
     with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context(method),
-                                initializer=_init_worker, initargs=(tokenizer_dir,)) as pool:
+                                initializer=_init_worker,
+                                initargs=(tokenizer_dir, max(1, _parallel.THREADS // min(workers, jobs)))) as pool:
         yield pool
 
 
