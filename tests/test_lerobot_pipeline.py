@@ -165,7 +165,7 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
     from advtok.lerobot import writer
 
     rng = np.random.default_rng(3)
-    horizon, dim, sizes = 4, 3, [23, 5, 40, 17, 1, 31]
+    horizon, dim, sizes = 4, 3, [23, 5, 0, 40, 17, 1, 31]  # an empty file too
     tok = advtok.fit(rng.uniform(-1, 1, (3000, horizon, dim)), "fast", compat="pi-fast", vocab_size=300)
     tok.save(tmp_path / "tok")
     files, jobs = [], []
@@ -174,20 +174,20 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
         z = np.clip(np.cumsum(rng.normal(0, 0.05, (rows, dim)), axis=0) - 0.3 * n, -1, 1)
         half = rows // 2
         job = writer.FileJob(src=f"file-{n}", rel=f"file-{n}", action_key="a", action_dim=dim,
-                             episodes=((0, half), (half, rows)) if half else ((0, rows),), rows=rows, horizon=horizon,
-                             tokenizer_dir=str(tmp_path / "tok"), scratch="")
+                             episodes=((0, half), (half, rows)) if half else ((0, rows),) if rows else (), rows=rows,
+                             horizon=horizon, tokenizer_dir=str(tmp_path / "tok"), scratch="")
         start, stop = writer.frame_bounds(job.episodes, rows)
         files.append(writer._Rows(job, z, np.zeros(dim, dtype=np.int64), start, stop))
         jobs.append(job)
     monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 60 * horizon * dim)
     groups = writer._groups(jobs)
-    assert [len(g) for g in groups] == [3, 3]  # consecutive files, about one batch each (117 rows, batches of 60)
-    assert [len(g) for g in writer._groups(jobs, parts=4)] == [2, 1, 2, 1]  # 4 even shares for 2 workers
+    assert [len(g) for g in groups] == [4, 3]  # consecutive files, about one batch each (117 rows, batches of 60)
+    assert [len(g) for g in writer._groups(jobs, parts=4)] == [3, 1, 2, 1]  # 4 even shares for 2 workers
     monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 256 * horizon * dim)
     together = writer._tokens(files)  # one batch of all 117 rows
     monkeypatch.setattr(writer, "MIN_BATCH_ROWS", 1)
     monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 10 * horizon * dim)
-    small = writer._tokens(files)  # 10-row batches: several per file, and one around file 4's single row
+    small = writer._tokens(files)  # 10-row batches: several per file, one across the empty file, one around a single row
     assert sum(t.clipped_code_range for t in together) > 0
     for n, f in enumerate(files):
         alone = writer._tokens([f])[0]

@@ -286,9 +286,11 @@ def _batch_index(files: list[_Rows], first: np.ndarray, a: int, b: int, horizon:
     """(file number, chunk rows into the joined z, padded steps) for the frames a..b-1 of the joined files."""
     parts = []
     for n in range(int(np.searchsorted(first, a, side="right")) - 1, len(files)):
-        lo, hi = max(a, first[n]), min(b, first[n + 1])
-        if lo >= hi:
+        if first[n] >= b:
             break
+        lo, hi = max(a, first[n]), min(b, first[n + 1])
+        if lo == hi:
+            continue  # an empty file
         idx, pad = chunk_index(files[n].start, files[n].stop, horizon, slice(int(lo - first[n]), int(hi - first[n])))
         parts.append((n, idx + first[n], pad))
     return parts
