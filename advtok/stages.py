@@ -24,6 +24,8 @@ from advtok._lazy import compiled
 from advtok._parallel import run_parts
 from advtok.errors import AdvtokError
 
+_kernels = compiled("advtok._kernels")  # numba loops, the `speed` extra; imported on first use
+
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
 
@@ -213,10 +215,9 @@ class DCT:
         c = dct_matrix(x.shape[-2])
         if _native.lib is not None and x.ndim == 3:
             return _native.dct(x, c)
-        kernels = compiled("advtok._kernels")
-        if kernels and x.ndim == 3:
+        if _kernels and x.ndim == 3:
             out = np.empty_like(x)
-            run_parts(lambda a, b: kernels.dct_sums(x[a:b], c, out[a:b]), len(x), x.size)
+            run_parts(lambda a, b: _kernels.dct_sums(x[a:b], c, out[a:b]), len(x), x.size)
             return out
         out = np.empty_like(x)
         for k in range(x.shape[-2]):

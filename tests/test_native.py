@@ -228,7 +228,7 @@ def test_dct_sums_are_the_same_bits_on_every_path(kernels, case):
     kernels.dct_sums(np.ascontiguousarray(x, dtype=np.float64), c, numba_out)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(stages, "_native", types.SimpleNamespace(lib=None))
-        mp.setattr(stages, "compiled", lambda name: None)
+        mp.setattr(stages, "_kernels", None)
         arrays = stages.DCT().sums(x)
     assert got.dtype == np.float64 and np.array_equal(got, numba_out) and np.array_equal(got, arrays)
     assert np.allclose(got, stages.DCT().forward(x.astype(np.float64)), rtol=0, atol=1e-12)
