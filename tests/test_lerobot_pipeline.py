@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 pa = pytest.importorskip("pyarrow", reason="the lerobot extra (pyarrow) is not installed")
 import pyarrow.parquet as pq  # noqa: E402
@@ -196,3 +197,51 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
             assert np.array_equal(got.flat, alone.flat) and np.array_equal(got.flat, direct[0]), n
             assert np.array_equal(got.lengths, direct[1]) and np.array_equal(got.pad_steps, alone.pad_steps), n
             assert got.clipped_code_range == alone.clipped_code_range == direct[2], n
+
+
+@settings(max_examples=60, deadline=None)
+@given(width=st.integers(1, 40), sizes=st.lists(st.integers(1, 70), min_size=1, max_size=4), page=st.sampled_from([7, 64, 1 << 20]),
+       seed=st.integers(0, 2**32 - 1))
+def test_token_columns_written_directly_read_back_exactly(width, sizes, page, seed):
+    # The writer lays out the int32 token columns itself (data page v1, RLE levels, PLAIN values,
+    # zstd) instead of pyarrow's nested-list writer. pyarrow must read back exactly what went in,
+    # over several row groups and pages that each hold whole rows.
+    import io
+
+    from advtok.lerobot import parquet_append, writer
+
+    rng = np.random.default_rng(seed)
+    n = sum(sizes)
+    tokens = rng.integers(-2**31, 2**31 - 1, (n, width), dtype=np.int64).astype(np.int32)
+    lengths, pads = rng.integers(0, width + 1, n).astype(np.int32), rng.integers(0, 9, n).astype(np.int32)
+    schema = pa.schema([pa.field(TOKENS_COLUMN, pa.list_(pa.int32(), width)), pa.field(TOKEN_LEN_COLUMN, pa.int32()),
+                        pa.field(PAD_STEPS_COLUMN, pa.int32())])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(parquet_append, "PAGE_VALUES", page)
+        data = parquet_append.int32_columns([tokens, lengths, pads], sizes, writer._empty_file(schema))
+    f = pq.ParquetFile(io.BytesIO(data))
+    assert [f.metadata.row_group(g).num_rows for g in range(f.metadata.num_row_groups)] == sizes
+    paths = [f"{TOKENS_COLUMN}.list.element", TOKEN_LEN_COLUMN, PAD_STEPS_COLUMN]  # pyarrow's names for them
+    for g, rows in enumerate(sizes):
+        for c, (path, per_row) in enumerate(zip(paths, (width, 1, 1))):
+            col = f.metadata.row_group(g).column(c)
+            assert (col.path_in_schema, col.physical_type, col.compression) == (path, "INT32", "ZSTD")
+            assert col.num_values == rows * per_row and col.total_compressed_size > 0
+    table = f.read()
+    got = table.column(TOKENS_COLUMN).combine_chunks().flatten().to_numpy().reshape(n, width)
+    assert np.array_equal(got, tokens)
+    assert np.array_equal(table.column(TOKEN_LEN_COLUMN).to_numpy(), lengths)
+    assert np.array_equal(table.column(PAD_STEPS_COLUMN).to_numpy(), pads)
+
+
+def test_token_columns_refuse_what_they_cannot_lay_out():
+    from advtok.lerobot import parquet_append, writer
+
+    ints = pa.schema([pa.field("a", pa.int32())])
+    with pytest.raises(parquet_append.Unsupported):  # an empty row group: pyarrow writes those
+        parquet_append.int32_columns([np.zeros(0, np.int32)], [0], writer._empty_file(ints))
+    with pytest.raises(parquet_append.Unsupported):  # not int32
+        parquet_append.int32_columns([np.zeros(3, np.int32)], [3], writer._empty_file(pa.schema([pa.field("a", pa.int64())])))
+    with pytest.raises(parquet_append.Unsupported):  # a list column given as plain values
+        parquet_append.int32_columns([np.zeros(3, np.int32)], [3],
+                                     writer._empty_file(pa.schema([pa.field("a", pa.list_(pa.int32(), 2))])))

@@ -13,6 +13,11 @@ schema element, offsets of the new chunks) and copies every other value as the
 bytes it was read as. Anything unexpected (an encrypted footer, row groups
 that do not line up) raises ``Unsupported`` and the caller rewrites the file.
 
+The new columns themselves (int32 values and fixed-size int32 lists, never
+null) are laid out here too, by ``int32_columns``: a data page of RLE levels
+and PLAIN values is simple enough to write directly, and pyarrow's writer for
+nested lists costs five times as much per small file.
+
 >>> append_columns("in.parquet", new_columns_bytes, empty_file_bytes, "out.parquet")  # doctest: +SKIP
 """
 
@@ -367,4 +372,116 @@ def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> b
     start = len(out)
     _write_struct(s, out)
     out += struct.pack("<I", len(out) - start) + MAGIC
+    return bytes(out)
+
+
+# --------------------------------------------------------------------------- new int32 columns
+
+_REQUIRED, _OPTIONAL, _REPEATED = 0, 1, 2  # FieldRepetitionType
+_SE_TYPE, _SE_REPETITION, _SE_NAME = 1, 3, 4
+_INT32, _PLAIN, _RLE, _ZSTD, _DATA_PAGE = 1, 0, 3, 6, 0
+PAGE_VALUES = 1 << 20  # values per data page at most; pages start at a row
+
+
+def _leaves(elements: list) -> list[tuple[list[bytes], int, int, int]]:
+    """(path, physical type, max definition level, max repetition level) of each leaf of a flat schema list."""
+    out: list = []
+
+    def walk(i: int, path: list, d: int, r: int) -> int:
+        e = elements[i]
+        rep = _value(e, _SE_REPETITION)
+        d, r = d + (rep in (_OPTIONAL, _REPEATED)), r + (rep == _REPEATED)
+        name = bytes(_value(e, _SE_NAME))
+        n, pos = _varint(name, 0)
+        path = path + [name[pos : pos + n]]
+        i += 1
+        children = _value(e, _SE_NUM_CHILDREN)
+        if not children:
+            out.append((path, _value(e, _SE_TYPE), d, r))
+            return i
+        for _ in range(children):
+            i = walk(i, path, d, r)
+        return i
+
+    i = 1
+    for _ in range(_value(elements[0], _SE_NUM_CHILDREN) or 0):
+        i = walk(i, [], 0, 0)
+    return out
+
+
+_TEMPLATE = {_FMD_SCHEMA: ("list", {_SE_TYPE: int, _SE_REPETITION: int, _SE_NUM_CHILDREN: int}, None)}
+
+
+def _i(fid: int, t: int, v: int) -> list:
+    return [fid, t, v]
+
+
+def int32_columns(columns: list, row_groups: list[int], template: bytes) -> bytes:
+    """A parquet file of int32 columns without nulls, zstd-compressed, as pyarrow would lay it out.
+
+    ``columns`` are (rows, width) int32 arrays for fixed-size lists of ``width`` values and (rows,)
+    arrays for plain values, in the order of ``template``'s leaves; ``template`` is a file of no
+    rows with their schema (written by pyarrow), whose schema elements, version and column orders
+    the result takes. Row groups have the sizes ``row_groups``. Each page holds whole rows, as
+    data page v1: repetition levels, definition levels (both RLE), then the values, PLAIN.
+    Writing this directly costs a fifth of what pyarrow's nested-list writer does.
+    """
+    import numpy as np
+    import pyarrow as pa
+
+    meta, _ = footer(template)
+    t, _ = _read_struct(meta, 0, _TEMPLATE)
+    leaves = _leaves(_value(t, _FMD_SCHEMA).items)
+    if len(leaves) != len(columns) or any(kind != _INT32 or r > 1 for _, kind, _, r in leaves):
+        raise Unsupported("template columns are not int32 values or lists")
+    if not row_groups or min(row_groups) < 1:
+        raise Unsupported("empty row groups")
+    out = bytearray(MAGIC)
+    groups, start = [], 0
+    for rows in row_groups:
+        chunks, total, total_raw = [], 0, 0
+        for (path, _, max_def, max_rep), col in zip(leaves, columns):
+            values = np.ascontiguousarray(col[start : start + rows], dtype="<i4")
+            width = values.shape[1] if values.ndim == 2 else 1
+            if (values.ndim == 2) != (max_rep == 1) or width < 1:
+                raise Unsupported("a column's shape does not match its schema")
+            first, raw_size = len(out), 0
+            step = max(1, PAGE_VALUES // width)
+            for a in range(0, rows, step):
+                page_rows = min(step, rows - a)
+                n = page_rows * width
+                body = bytearray()
+                if max_rep:  # each row: one 0 (a new list), then width - 1 ones
+                    runs = (_uvarint(1 << 1) + b"\x00" + _uvarint((width - 1) << 1) + b"\x01") if width > 1 else (
+                        _uvarint(1 << 1) + b"\x00")
+                    runs = runs * page_rows
+                    body += struct.pack("<I", len(runs)) + runs
+                if max_def:  # every value present
+                    runs = _uvarint(n << 1) + bytes([max_def])
+                    body += struct.pack("<I", len(runs)) + runs
+                body += values[a : a + page_rows].tobytes()
+                packed = pa.compress(bytes(body), codec="zstd", asbytes=True)
+                header = bytearray()
+                _write_struct(Struct([_i(1, _I32, _DATA_PAGE), _i(2, _I32, len(body)), _i(3, _I32, len(packed)),
+                                      [5, _STRUCT, Struct([_i(1, _I32, n), _i(2, _I32, _PLAIN), _i(3, _I32, _RLE),
+                                                           _i(4, _I32, _RLE)])]]), header)
+                raw_size += len(header) + len(body)
+                out += header
+                out += packed
+            size = len(out) - first
+            total += size
+            total_raw += raw_size
+            names = [Raw(_uvarint(len(p)) + p) for p in path]
+            cmd = Struct([_i(1, _I32, _INT32), [2, _LIST, List(_I32, [_PLAIN, _RLE])], [3, _LIST, List(_BINARY, names)],
+                          _i(4, _I32, _ZSTD), _i(5, _I64, rows * width), _i(6, _I64, raw_size), _i(7, _I64, size),
+                          _i(9, _I64, first)])
+            chunks.append(Struct([_i(2, _I64, 0), [3, _STRUCT, cmd]]))
+        groups.append(Struct([[1, _LIST, List(_STRUCT, chunks)], _i(2, _I64, total_raw), _i(3, _I64, rows),
+                              _i(6, _I64, total)]))
+        start += rows
+    fields = [f for f in t.fields if f[0] in (1, _FMD_SCHEMA, 6, _FMD_COLUMN_ORDERS)]
+    fields += [_i(3, _I64, start), [_FMD_ROW_GROUPS, _LIST, List(_STRUCT, groups)]]
+    meta_out = bytearray()
+    _write_struct(Struct(sorted(fields, key=lambda f: f[0])), meta_out)
+    out += meta_out + struct.pack("<I", len(meta_out)) + MAGIC
     return bytes(out)

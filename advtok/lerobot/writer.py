@@ -59,14 +59,11 @@ from advtok.lerobot.layouts import (
     TOKENIZER_DIR,
     TOKENS_COLUMN,
 )
-from advtok.lerobot.parquet_append import Unsupported, append_columns
+from advtok.lerobot.parquet_append import Unsupported, append_columns, int32_columns
 from advtok.lerobot.reader import READ, LeRobotSource, _short, actions_from_column, open_dataset, parquet_file
 
 Progress = Callable[[str, int, int], None]
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
-# The appended token columns' codec. For token ids zstd is smaller than snappy and quicker to write
-# (a 427-row file of L=93: 15 KB against 17 KB, 1.0 against 1.6 ms).
-TOKEN_COMPRESSION = "zstd"
 MIN_BATCH_ROWS = 256
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
 
@@ -513,14 +510,9 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
     if sizes:
-        new = io.BytesIO()
-        with pq.ParquetWriter(new, new_schema, compression=TOKEN_COMPRESSION) as writer:
-            row = 0
-            for n in sizes:
-                writer.write_table(pa.Table.from_arrays(token_columns(row, n), schema=new_schema), row_group_size=max(1, n))
-                row += n
         try:
-            append_columns(src, new.getvalue(), _empty_file(out_schema), dst)
+            new = _token_file(flat, lengths, pads, length, pad_id, sizes, new_schema)
+            append_columns(src, new, _empty_file(out_schema), dst)
             check = pq.ParquetFile(dst).metadata
             if check.num_rows == md.num_rows and check.num_columns == md.num_columns + 3:
                 return md.num_rows
@@ -535,6 +527,13 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
             writer.write_table(pa.Table.from_arrays(columns, schema=out_schema), row_group_size=max(1, n))
             row += n
     return row
+
+
+def _token_file(flat, lengths, pads, length: int, pad_id: int, sizes: list[int], new_schema) -> bytes:
+    """The token columns alone as a parquet file with the source's row-group sizes (``int32_columns``)."""
+    lengths = np.ascontiguousarray(lengths, dtype=np.int32)
+    return int32_columns([_padded(flat, lengths, length, pad_id), lengths, np.ascontiguousarray(pads, dtype=np.int32)],
+                         sizes, _empty_file(new_schema))
 
 
 _EMPTY_FILES: dict[bytes, bytes] = {}
@@ -553,7 +552,8 @@ def _empty_file(schema) -> bytes:
         buf = io.BytesIO()
         pq.ParquetWriter(buf, schema).close()
         data = buf.getvalue()
-        _EMPTY_FILES.clear()  # one schema at a time is all a run needs
+        if len(_EMPTY_FILES) > 8:  # a run needs two: the output schema and the token columns'
+            _EMPTY_FILES.clear()
         _EMPTY_FILES[key] = data
     return data
 
