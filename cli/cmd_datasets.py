@@ -127,7 +127,7 @@ def encode(
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes."),
     action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column [default: the one the tokenizer was fitted on]."),
     horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length, only for tokenizer folders that record none (pi-FAST reference folders)."),
-    workers: int = typer.Option(1, "--workers", "-w", help="Processes over data files."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="Processes over data files [default: one per core; 1 for tokenizers with a VLM tokenizer, whose workers would start slowly]."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out dataset."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -138,16 +139,18 @@ def test_workers_give_identical_files(tmp_path, tiny_tok, monkeypatch):
         rows = np.flatnonzero(ep == e)
         pq.write_table(t.slice(rows[0], len(rows)), ds / f"data/chunk-000/file-{e:03d}.parquet")
     one, two = tmp_path / "w1", tmp_path / "w2"
-    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(one)]) == 0
+    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(one), "--workers", "1"]) == 0
     assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(two), "--workers", "2"]) == 0
-    h1, h2 = tree_hash(one), tree_hash(two)
-    h1.pop("meta/advtok.json"), h2.pop("meta/advtok.json")  # it records nothing per run but is free to
-    assert h1 == h2 and sum(k.startswith("data/") for k in h1) == 4
+    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(tmp_path / "auto")]) == 0  # one per core
+    h1, h2, ha = tree_hash(one), tree_hash(two), tree_hash(tmp_path / "auto")
+    for h in (h1, h2, ha):
+        h.pop("meta/advtok.json")  # it records nothing per run but is free to
+    assert h1 == h2 == ha and sum(k.startswith("data/") for k in h1) == 4
     # Token arrays held in memory between the stages, or spilled to token files: the same files.
     from advtok.lerobot import writer
 
     monkeypatch.setattr(writer, "TOKENS_IN_MEMORY", 0)
-    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(tmp_path / "w0")]) == 0
+    assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(tmp_path / "w0"), "--workers", "1"]) == 0
     h0 = tree_hash(tmp_path / "w0")
     h0.pop("meta/advtok.json")
     assert h0 == h1
@@ -164,13 +167,21 @@ def test_fast_artifact_encodes_as_textual_fast(tmp_path, tiny_tok):
     assert advtok.load(out / "meta" / "advtok_tokenizer").scheme == "textual-fast"
 
 
+def _running(pid: str) -> bool:
+    try:
+        return "State:\tZ" not in Path(f"/proc/{pid}/status").read_text()  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
 @needs_shared()
 def test_killed_run_leaves_nothing_that_looks_finished(tmp_path):
     src = DATA / "dobot-cr5-81"  # 81 data files: slow enough to kill in the middle
     tok = fitted(src, "fast")
     before = tree_hash(src)
     out = tmp_path / "enc"
-    cmd = [sys.executable, "-m", "advtok.cli.app", "encode", str(src), "--tokenizer", str(tok), "--out", str(out)]
+    cmd = [sys.executable, "-m", "advtok.cli.app", "encode", str(src), "--tokenizer", str(tok), "--out", str(out),
+           "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     partial = None
@@ -181,8 +192,15 @@ def test_killed_run_leaves_nothing_that_looks_finished(tmp_path):
             break
         time.sleep(0.01)
     assert partial is not None and proc.poll() is None, "the run ended before it could be killed"
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    workers = children.read_text().split() if children.exists() else []
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    # Its worker processes die with it (no writer keeps adding files to the hidden folder).
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_running(w) for w in workers):
+        time.sleep(0.01)
+    assert not any(_running(w) for w in workers), workers
     assert not out.exists()
     assert not (partial / "meta" / "info.json").exists()  # the hidden leftover is not a dataset
     assert tree_hash(src) == before

@@ -32,11 +32,14 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import concurrent.futures.process  # noqa: F401 (cf.ProcessPoolExecutor, for --workers)
+import ctypes
 import io
 import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -621,14 +624,16 @@ def encode_dataset(
     vlm_tokenizer: str | None = None,
     action_key: str | None = None,
     horizon: int | None = None,
-    workers: int = 1,
+    workers: int | None = 1,
     overwrite: bool = False,
     progress: Progress | None = None,
 ) -> EncodeResult:
     """Write a copy of ``dataset`` at ``out`` with token columns for every frame.
 
     ``tokenizer`` is an artifact directory from ``fit_dataset``. The source
-    is only read. Any error leaves nothing at ``out``.
+    is only read. Any error leaves nothing at ``out``. ``workers`` processes
+    run over the data files; None means one per core where the tokenizer has
+    no VLM tokenizer (those workers are forked, which is cheap) and 1 otherwise.
     """
     progress = progress or _noop
     t0 = time.perf_counter()
@@ -671,6 +676,8 @@ def encode_dataset(
         jobs = file_jobs(src, H, tok_copy, scratch)
         _TOKENIZERS[str(tok_copy)] = tok  # this process has it loaded already (and forked workers inherit it)
         fixed = _fixed_length(tok, H, src.action_dim)
+        if workers is None:
+            workers = (os.cpu_count() or 1) if tok.vlm is None else 1
         with _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None) as pool:
             if fixed:  # L is known before any file is read: one pass, each file read once
                 L = fixed
@@ -780,7 +787,19 @@ def file_jobs(src: LeRobotSource, horizon: int, tokenizer_dir: Path, scratch: Pa
     ]
 
 
-def _init_worker(tokenizer_dir: str, threads: int) -> None:
+def _die_with(parent: int) -> None:
+    """Linux: this worker gets SIGKILL when the encode process dies, so a killed run leaves no writer behind."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - an unusual libc
+            pass
+    if os.getppid() != parent:  # it died before the line above
+        os._exit(1)
+
+
+def _init_worker(tokenizer_dir: str, threads: int, parent: int) -> None:
+    _die_with(parent)
     warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
     # The processes share the cores: each gets its share of threads, and oversubscribing them costs time.
     os.environ["TOKENIZERS_PARALLELISM"] = "false"
@@ -806,7 +825,7 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
     method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
     with cf.ProcessPoolExecutor(max_workers=min(workers, jobs), mp_context=mp.get_context(method),
                                 initializer=_init_worker,
-                                initargs=(tokenizer_dir, max(1, _parallel.THREADS // min(workers, jobs)))) as pool:
+                                initargs=(tokenizer_dir, max(1, _parallel.THREADS // min(workers, jobs)), os.getpid())) as pool:
         yield pool
 
 
