@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+from functools import lru_cache
 
 
 class _Deferred:
@@ -41,6 +42,11 @@ class _Deferred:
         return f"<deferred {self._name}{' (imported)' if self._module else ''}>"
 
 
+@lru_cache(maxsize=None)
+def _have_numba() -> bool:
+    return importlib.util.find_spec("numba") is not None
+
+
 def compiled(name: str) -> _Deferred | None:
     """The module ``name`` of numba loops, imported on first use; None without numba."""
-    return _Deferred(name) if importlib.util.find_spec("numba") is not None else None
+    return _Deferred(name) if _have_numba() else None

@@ -832,7 +832,7 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
 @contextmanager
 def _threads(jobs: int):
     """Threads over files in this process, for stages that mostly run without the GIL (pyarrow, numpy)."""
-    n = min(os.cpu_count() or 1, 4, jobs)
+    n = min(_parallel.THREADS, jobs)
     if n <= 1:
         yield None
         return
