@@ -245,3 +245,26 @@ def test_token_columns_refuse_what_they_cannot_lay_out():
     with pytest.raises(parquet_append.Unsupported):  # a list column given as plain values
         parquet_append.int32_columns([np.zeros(3, np.int32)], [3],
                                      writer._empty_file(pa.schema([pa.field("a", pa.list_(pa.int32(), 2))])))
+
+
+def test_a_file_with_an_empty_row_group_is_still_spliced(tmp_path):
+    # int32_columns refuses empty row groups; pyarrow then writes the token columns, and the
+    # source's column chunks are still copied as bytes rather than the whole file rewritten.
+    from advtok.lerobot import writer
+    from advtok.lerobot.parquet_append import footer
+    from advtok.lerobot.reader import parquet_file
+
+    table = pa.table({"a": pa.array([1, 2, 3], pa.int64())})
+    src = tmp_path / "src.parquet"
+    with pq.ParquetWriter(src, table.schema) as w:
+        for part in (table, table.slice(0, 0), table):
+            w.write_table(part)
+    lengths, pads = np.array([2, 1, 3, 1, 2, 3], np.int32), np.zeros(6, np.int32)
+    flat = np.arange(int(lengths.sum()), dtype=np.int32)
+    assert writer._write_rows(parquet_file(src), str(src), str(tmp_path / "out.parquet"), flat, lengths, pads, 3, -1) == 6
+    data = src.read_bytes()
+    assert (tmp_path / "out.parquet").read_bytes()[: footer(data)[1]] == data[: footer(data)[1]]
+    out = pq.ParquetFile(tmp_path / "out.parquet")
+    assert [out.metadata.row_group(g).num_rows for g in range(3)] == [3, 0, 3]
+    got = out.read().column(TOKENS_COLUMN).to_pylist()
+    assert got == [[0, 1, -1], [2, -1, -1], [3, 4, 5], [6, -1, -1], [7, 8, -1], [9, 10, 11]]

@@ -503,18 +503,14 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
         pa.field(PAD_STEPS_COLUMN, pa.int32()),
     ])
     out_schema = pa.schema(list(schema) + list(new_schema), metadata=_hf_metadata(schema.metadata, length))
-    offsets = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)])
-
-    def token_columns(row: int, n: int) -> list:
-        padded = _padded(flat[offsets[row] : offsets[row + n]], lengths[row : row + n], length, pad_id)
-        return [pa.FixedSizeListArray.from_arrays(_int32(padded.reshape(-1)), length),
-                _int32(lengths[row : row + n]), _int32(pads[row : row + n])]
+    columns = [_padded(flat, lengths, length, pad_id), np.ascontiguousarray(lengths, dtype=np.int32),
+               np.ascontiguousarray(pads, dtype=np.int32)]
 
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
     if sizes:
         try:
-            new = _token_file(flat, lengths, pads, length, pad_id, sizes, new_schema)
+            new = _token_file(columns, sizes, new_schema)
             append_columns(src, new, _empty_file(out_schema), dst)
             check = pq.ParquetFile(dst).metadata
             if check.num_rows == md.num_rows and check.num_columns == md.num_columns + 3:
@@ -526,17 +522,37 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
         for g in range(max(1, md.num_row_groups)):
             part = pf.read_row_group(g, **READ) if md.num_row_groups else schema.empty_table()
             n = part.num_rows
-            columns = list(part.columns) + token_columns(row, n)
-            writer.write_table(pa.Table.from_arrays(columns, schema=out_schema), row_group_size=max(1, n))
+            arrays = list(part.columns) + _token_arrays(columns, row, n)
+            writer.write_table(pa.Table.from_arrays(arrays, schema=out_schema), row_group_size=max(1, n))
             row += n
     return row
 
 
-def _token_file(flat, lengths, pads, length: int, pad_id: int, sizes: list[int], new_schema) -> bytes:
-    """The token columns alone as a parquet file with the source's row-group sizes (``int32_columns``)."""
-    lengths = np.ascontiguousarray(lengths, dtype=np.int32)
-    return int32_columns([_padded(flat, lengths, length, pad_id), lengths, np.ascontiguousarray(pads, dtype=np.int32)],
-                         sizes, _empty_file(new_schema))
+def _token_arrays(columns: list, row: int, n: int) -> list:
+    """Rows row..row+n-1 of the token columns (padded ids (N, L), lengths, padded steps) as arrow arrays."""
+    pa = _pa()
+    tokens, lengths, pads = (c[row : row + n] for c in columns)
+    return [pa.FixedSizeListArray.from_arrays(_int32(tokens.reshape(-1)), tokens.shape[1]), _int32(lengths), _int32(pads)]
+
+
+def _token_file(columns: list, sizes: list[int], new_schema) -> bytes:
+    """The token columns alone as a parquet file with the source's row-group sizes.
+
+    ``int32_columns`` lays them out directly; what it does not take (an empty row group, say)
+    pyarrow's writer does, so the source's columns are still spliced in as bytes either way.
+    """
+    try:
+        return int32_columns(columns, sizes, _empty_file(new_schema))
+    except Unsupported:
+        import pyarrow.parquet as pq
+
+        pa, buf, row = _pa(), io.BytesIO(), 0
+        with pq.ParquetWriter(buf, new_schema, compression="zstd") as writer:
+            for n in sizes:
+                writer.write_table(pa.Table.from_arrays(_token_arrays(columns, row, n), schema=new_schema),
+                                   row_group_size=max(1, n))
+                row += n
+        return buf.getvalue()
 
 
 _EMPTY_FILES: dict[bytes, bytes] = {}
