@@ -109,7 +109,7 @@ class Tokenizer:
         return self.normalizer.denormalize(y) if self.normalizer is not None else np.asarray(y, dtype=np.float64)
 
     # -- encode --------------------------------------------------------------------------
-    def _check_chunks(self, chunks) -> np.ndarray:
+    def _check_chunks(self, chunks, finite: bool = True) -> np.ndarray:
         try:
             x = np.asarray(chunks)
         except Exception as exc:
@@ -129,7 +129,8 @@ class Tokenizer:
                              f"(H={h}). Cut chunks of {self.horizon} steps, or fit a tokenizer for H={h}")
         if h == 0 or d == 0:
             raise ShapeError(f"chunks must have at least one step and one dim; got shape {x.shape}")
-        check_finite(x)
+        if finite:
+            check_finite(x)
         if x.dtype.kind != "f":
             x = x.astype(np.float64)
         return x
@@ -145,36 +146,75 @@ class Tokenizer:
         z, by_norm = self._normalized(self._check_chunks(chunks))
         return {"normalization": by_norm, "code_range": self.code.clipped(z)}
 
-    def encode(self, chunks) -> list[np.ndarray]:
+    def encode(self, chunks, *, on_error: str = "raise"):
         """Raw chunks (N, H, D) or (H, D) -> a list of N 1-D int32 id arrays.
 
         Values clipped by normalization or by the code range are counted and
-        reported with a ``ClipWarning``; nothing is clipped silently.
+        reported with a ``ClipWarning``; nothing is clipped silently. A chunk
+        that cannot be encoded (NaN or inf, or codes the vocabulary cannot
+        represent) raises, naming it; ``on_error="mask"`` returns
+        ``(ids, valid)`` instead, with an empty id array for each invalid chunk.
         """
+        if _check_on_error(on_error) == "mask":
+            flat, lengths, valid = self.encode_flat(chunks, on_error="mask")
+            return ragged.split(flat, lengths), valid
         flat, lengths = self.encode_flat(chunks)
         return ragged.split(flat, lengths)
 
-    def encode_flat(self, chunks) -> tuple[np.ndarray, np.ndarray]:
-        """Like ``encode``, as one flat int32 array of all ids and the (N,) lengths."""
-        x = self._check_chunks(chunks)
-        z, counts = self._normalized(x)
+    def encode_flat(self, chunks, *, on_error: str = "raise"):
+        """Like ``encode``, as one flat int32 array of all ids and the (N,) lengths.
+
+        ``on_error="mask"`` returns ``(flat, lengths, valid)``; invalid chunks
+        have length 0.
+        """
+        masked = _check_on_error(on_error) == "mask"
+        x = self._check_chunks(chunks, finite=not masked)
+        if not masked:
+            z, counts = self._normalized(x)
+            self._warn_normalization(counts, x.size)
+            flat, lengths, out = self.code.encode_flat(z)
+            self._warn_code_range(out)
+            return flat, lengths
+        valid = np.isfinite(x).all(axis=(1, 2)) if x.dtype.kind == "f" else np.ones(len(x), dtype=bool)
+        rows = np.flatnonzero(valid)
+        z, counts = self._normalized(x[rows] if rows.size < len(x) else x)
+        self._warn_normalization(counts, z.size)
+        pieces, lens, ok, out = _encode_rows(self.code, z)
+        self._warn_code_range(out)
+        valid[rows] = ok
+        lengths = np.zeros(len(x), dtype=np.int64)
+        lengths[rows] = lens
+        flat = np.concatenate(pieces) if pieces else np.zeros(0, dtype=np.int32)
+        return flat.astype(np.int32, copy=False), lengths, valid
+
+    @staticmethod
+    def _warn_normalization(counts: np.ndarray, size: int) -> None:
         if counts.any():
             dims = ", ".join(f"dim {i}: {int(c)}" for i, c in enumerate(counts) if c)
             warnings.warn(ClipWarning(
-                f"normalization clipped {int(counts.sum())} of {x.size} values to [-1, 1] ({dims}); "
-                "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=3)
-        flat, lengths, out = self.code.encode_flat(z)
+                f"normalization clipped {int(counts.sum())} of {size} values to [-1, 1] ({dims}); "
+                "these chunks lie outside the range the tokenizer was fitted on"), stacklevel=4)
+
+    @staticmethod
+    def _warn_code_range(out: int) -> None:
         if out:
             warnings.warn(ClipWarning(f"{out} quantized values fell outside the code range and were clipped to it; "
-                                      "the input is outside the range the tokenizer was fitted on"), stacklevel=3)
-        return flat, lengths
+                                      "the input is outside the range the tokenizer was fitted on"), stacklevel=4)
 
-    def encode_padded(self, chunks, pad_id: int | None = None, length: int | None = None, side: str = "right"):
-        """Encode and pad to (N, L) int32; returns (ids, lengths). L is the longest unless given."""
+    def encode_padded(self, chunks, pad_id: int | None = None, length: int | None = None, side: str = "right",
+                      *, on_error: str = "raise"):
+        """Encode and pad to (N, L) int32; returns (ids, lengths). L is the longest unless given.
+
+        ``on_error="mask"`` returns ``(ids, lengths, valid)``; invalid rows are all padding.
+        """
         if side not in ("left", "right"):
             raise AdvtokError(f"side must be 'left' or 'right'; got {side!r}")
+        pad = self.pad_id if pad_id is None else pad_id
+        if _check_on_error(on_error) == "mask":
+            flat, lengths, valid = self.encode_flat(chunks, on_error="mask")
+            return (*ragged.pad_flat(flat, lengths, pad, length, side), valid)
         flat, lengths = self.encode_flat(chunks)
-        return ragged.pad_flat(flat, lengths, self.pad_id if pad_id is None else pad_id, length, side)
+        return ragged.pad_flat(flat, lengths, pad, length, side)
 
     # -- decode --------------------------------------------------------------------------
     def decode(self, ids, *, horizon: int | None = None, action_dim: int | None = None,
@@ -185,8 +225,7 @@ class Tokenizer:
         An invalid code raises ``DecodeError`` naming the chunk and the reason;
         ``on_error="mask"`` returns ``(actions, valid)`` with NaN rows instead.
         """
-        if on_error not in ("raise", "mask"):
-            raise AdvtokError(f"on_error must be 'raise' or 'mask'; got {on_error!r}")
+        _check_on_error(on_error)
         h = horizon if horizon is not None else self.horizon
         d = action_dim if action_dim is not None else self.action_dim
         if h is None or d is None:
@@ -258,6 +297,35 @@ class Tokenizer:
             }
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
         return path
+
+
+def _check_on_error(on_error: str) -> str:
+    if on_error not in ("raise", "mask"):
+        raise AdvtokError(f"on_error must be 'raise' or 'mask'; got {on_error!r}")
+    return on_error
+
+
+def _encode_rows(code, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, int]:
+    """``code.encode_flat`` on normalized chunks, leaving out the chunks it refuses.
+
+    Returns (flat id pieces in row order, lengths, per-row ok, values clipped by
+    the code range). Rows encode independently, so the batch is encoded whole
+    and split in halves only where a refusal sits: one call when all rows are
+    fine, about log2(N) calls per bad row otherwise.
+    """
+    n = len(z)
+    if n == 0:
+        return [], np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool), 0
+    try:
+        flat, lengths, out = code.encode_flat(z)
+        return [flat], np.asarray(lengths, dtype=np.int64), np.ones(n, dtype=bool), int(out)
+    except ShapeError:
+        raise
+    except AdvtokError:
+        if n == 1:
+            return [], np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0
+    a, b = _encode_rows(code, z[: n // 2]), _encode_rows(code, z[n // 2 :])
+    return a[0] + b[0], np.concatenate([a[1], b[1]]), np.concatenate([a[2], b[2]]), a[3] + b[3]
 
 
 def _fast_of(code) -> FastCode | None:
