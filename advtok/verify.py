@@ -47,6 +47,7 @@ __all__ = [
     "scores",
     "select",
     "shared_prefix_scores",
+    "training_batch",
     "training_example",
 ]
 
@@ -251,7 +252,7 @@ def _prompt_array(prompt_ids) -> np.ndarray:
     return prompt.astype(np.int64, copy=False)
 
 
-def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[np.ndarray, np.ndarray]:
+def _check_id_space(tokenizer, id_map: IdMap, text_framing: bool) -> None:
     scheme = getattr(tokenizer, "scheme", None)
     in_vlm_space = bool((getattr(tokenizer, "params", None) or {}).get("tail_end"))
     if text_framing and id_map is None and scheme in ("fast", "bins") and not in_vlm_space:
@@ -261,15 +262,15 @@ def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[n
             f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), fit with tail_end=, use textual-fast, "
             f"or give the framing as ids."
         )
-    if hasattr(tokenizer, "encode_flat"):
-        flat, lengths = tokenizer.encode_flat(chunks)
-    else:  # any object with advtok's ``encode``
-        flat, lengths = ragged.concat(tokenizer.encode(chunks))
+
+
+def _map_ids(flat: np.ndarray, id_map: IdMap) -> np.ndarray:
+    """Action ids (the tokenizer's own) -> ids in the model's vocabulary."""
     flat = flat.astype(np.int64)
     if id_map is None:
-        return flat, lengths
+        return flat
     if isinstance(id_map, (int, np.integer)):
-        return flat + int(id_map), lengths
+        return flat + int(id_map)
     if not callable(id_map):
         raise AdvtokError(
             f"id_map must be None, an int offset or a function of an id array; got {type(id_map).__name__}."
@@ -280,17 +281,30 @@ def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[n
             f"id_map must return one non-negative id per input id; for {flat.shape} ids it returned "
             f"shape {mapped.shape}, min {mapped.min() if mapped.size else 'n/a'}."
         )
-    return mapped, lengths
+    return mapped
 
 
-def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=None):
-    """Lay out rows; ``actions`` is (flat ids, per-candidate lengths). Returns the arrays of a VerifyBatch."""
+def _action_ids(tokenizer, chunks, id_map: IdMap, text_framing: bool) -> tuple[np.ndarray, np.ndarray]:
+    _check_id_space(tokenizer, id_map, text_framing)
+    if hasattr(tokenizer, "encode_flat"):
+        flat, lengths = tokenizer.encode_flat(chunks)
+    else:  # any object with advtok's ``encode``
+        flat, lengths = ragged.concat(tokenizer.encode(chunks))
+    return _map_ids(flat, id_map), lengths
+
+
+def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=None, allow_empty=False):
+    """Lay out rows; ``actions`` is (flat ids, per-candidate lengths). Returns the arrays of a VerifyBatch.
+
+    ``allow_empty`` lets a row hold no action ids (a chunk masked at encode time): training
+    batches keep such a row, with nothing of its actions to learn; verification refuses it.
+    """
     if padding_side not in ("left", "right"):
         raise AdvtokError(f"padding_side must be 'left' or 'right'; got {padding_side!r}.")
     flat, act_len = actions
     P, n_pre, n_suf = len(prompt), len(prefix), len(suffix)
     M = len(act_len)
-    if M and act_len.min() == 0:
+    if M and act_len.min() == 0 and not allow_empty:
         raise AdvtokError("A candidate encoded to zero action tokens; there is nothing to score.")
     seq_len = P + n_pre + act_len + n_suf
     L = int(seq_len.max()) if M else 0
@@ -424,22 +438,101 @@ def training_example(
     ([-100, -100, -100, 9], 8)
     """
     prompt = _prompt_array(prompt_ids)
-    prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)
-    pad = _pad_id(tokenizer, pad_id)
     arr = np.asarray(chunk)
     if arr.ndim != 2:
         raise ShapeError(
             f"chunk must be one raw action chunk of shape (H, D); got shape {arr.shape}."
         )
+    prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)
     actions = _action_ids(tokenizer, arr[None], id_map, text)
-    lay = _layout(prompt, prefix, actions, suffix, loss, pad, padding_side, length=length)
-    labels = np.where(lay["loss_mask"][0], lay["input_ids"][0], -100).astype(np.int64)
-    return {
-        "input_ids": lay["input_ids"][0],
-        "attention_mask": lay["attention_mask"][0],
-        "position_ids": lay["position_ids"][0],
-        "labels": labels,
-    }
+    rows = _examples(tokenizer, [prompt], actions, (prefix, suffix, loss), pad_id, padding_side, length)
+    return {name: value[0] for name, value in rows.items()}
+
+
+def training_batch(
+    tokenizer,
+    prompts,
+    tokens,
+    token_len=None,
+    *,
+    framing: Framing | tuple | None = None,
+    id_map: IdMap = None,
+    length: int | None = None,
+    pad_id: int | None = None,
+    padding_side: str = "right",
+) -> dict:
+    """A co-training batch from action ids already encoded (e.g. the stored ``action.tokens``).
+
+    ``prompts`` is one prompt id sequence per row (or one shared 1-D prompt);
+    ``tokens`` the rows' action ids as the tokenizer wrote them: a padded
+    (B, L) array with ``token_len`` (B,), or a list of id sequences. Nothing is
+    encoded again. Every row is laid out exactly as ``build_batch`` lays out a
+    candidate and ``training_example`` a chunk (the same code); rows are padded
+    to the longest, or to ``length``. A row of zero action ids (masked at
+    encode time) stays in the batch with every label -100.
+
+    Returns (B, L) int64 numpy arrays ``input_ids``, ``attention_mask``,
+    ``position_ids`` and ``labels`` (-100 outside the scored tokens).
+
+    >>> import numpy as np, advtok
+    >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
+    >>> ids, n = tok.encode_padded(np.zeros((2, 4, 2)))
+    >>> b = training_batch(tok, [[1, 2, 3], [4]], ids, n, pad_id=0)
+    >>> b["input_ids"].shape, (b["labels"] != -100).sum(axis=1).tolist()
+    ((2, 11), [8, 8])
+    """
+    if token_len is None:
+        flat, lengths = ragged.concat([np.asarray(t, dtype=np.int64).reshape(-1) for t in tokens])
+    else:
+        arr = np.asarray(tokens)
+        lengths = np.asarray(token_len, dtype=np.int64).reshape(-1)
+        if arr.ndim != 2 or arr.shape[0] != lengths.size or (lengths < 0).any() or (lengths > arr.shape[1]).any():
+            raise ShapeError(
+                f"tokens must be a padded (B, L) array with B lengths in 0..L; got tokens of shape {arr.shape} "
+                f"and {lengths.size} lengths (max {int(lengths.max()) if lengths.size else 'n/a'})."
+            )
+        flat = arr[np.arange(arr.shape[1]) < lengths[:, None]]
+    B = len(lengths)
+    shared = (isinstance(prompts, np.ndarray) and prompts.ndim == 1) or (
+        isinstance(prompts, (list, tuple)) and all(isinstance(v, (int, np.integer)) for v in prompts))
+    prompts = [_prompt_array(prompts)] * B if shared else [_prompt_array(p) for p in prompts]
+    if len(prompts) != B:
+        raise ShapeError(f"{len(prompts)} prompts for {B} rows of action tokens; give one prompt per row.")
+    pieces = _resolve_framing(tokenizer, framing)
+    _check_id_space(tokenizer, id_map, pieces[3])
+    actions = (_map_ids(flat, id_map), lengths)
+    return _examples(tokenizer, prompts, actions, pieces[:3], pad_id, padding_side, length, allow_empty=True)
+
+
+def _examples(tokenizer, prompts, actions, framing, pad_id, padding_side, length, allow_empty=False) -> dict:
+    """Rows with their own prompts, laid out by ``_layout`` (rows sharing a prompt in one call)."""
+    prefix, suffix, loss = framing
+    pad = _pad_id(tokenizer, pad_id)
+    flat, act_len = actions
+    seq = np.fromiter((len(p) for p in prompts), np.int64, len(prompts)) + len(prefix) + act_len + len(suffix)
+    need = int(seq.max()) if len(seq) else 0
+    if length is not None and length < need:
+        raise AdvtokError(
+            f"The example needs {need} tokens but length={length}; raise length (nothing is truncated)."
+        )
+    L = need if length is None else int(length)
+    B = len(act_len)
+    out = {name: np.empty((B, L), np.int64) for name in ("input_ids", "attention_mask", "position_ids", "labels")}
+    offsets = np.concatenate([[0], np.cumsum(act_len)])
+    groups: dict = {}
+    for i, p in enumerate(prompts):
+        groups.setdefault(p.tobytes(), []).append(i)
+    for rows in groups.values():
+        idx = np.asarray(rows)
+        ids = np.concatenate([flat[offsets[i] : offsets[i + 1]] for i in rows]) if rows else flat[:0]
+        lay = _layout(prompts[rows[0]], prefix, (ids, act_len[idx]), suffix, loss, pad, padding_side,
+                      length=L, allow_empty=allow_empty)
+        for name in ("input_ids", "attention_mask", "position_ids"):
+            out[name][idx] = lay[name]
+        labels = np.where(lay["loss_mask"], lay["input_ids"], -100)
+        labels[act_len[idx] == 0] = -100  # a masked chunk: neither its actions nor its framing are learned
+        out["labels"][idx] = labels
+    return out
 
 
 # ---------------------------------------------------------------------------
