@@ -18,6 +18,7 @@ from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE
 from advtok.codes import FastCode
 from advtok.errors import AdvtokError, ArtifactError
+from advtok.export import add_processor_files
 
 CONFIG = "processor_config.json"
 
@@ -86,6 +87,7 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
         }
         (tmp / CONFIG).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         (tmp / "tokenizer.json").write_text(code.bpe.to_str(), encoding="utf-8")
+        add_processor_files(tmp)  # the module, auto_map and bpe_tokenizer/ that AutoProcessor needs
         if tok.normalizer is not None:
             # Not read by the reference; kept so that a person knows how to normalize.
             (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")

@@ -43,7 +43,7 @@ assert version("torchvision").split("+")[0] == tv_v
 assert version("lerobot") == lr_v
 import numpy
 assert tuple(int(p) for p in numpy.__version__.split(".")[:2]) < (2, 4)
-for mod in ("datasets", "accelerate", "av", "jsonlines"):
+for mod in ("datasets", "accelerate", "av", "jsonlines", "draccus", "deepdiff", "einops", "serial"):
     __import__(mod)
 try:  # datasets 4 needs huggingface-hub < 2; transformers >= 5.19 needs >= 2 (see below)
     tf = version("transformers")
@@ -76,4 +76,7 @@ fi
 pip_install "torch==$TORCH" "torchvision==$TORCHVISION" \
   "datasets>=4,<5" accelerate "av>=15,<16" "numpy<2.4" jsonlines "pyarrow>=14" "${extra[@]}"
 pip_install --no-deps "lerobot==$LEROBOT"
+# lerobot.processor (its pipeline and ActionTokenizerProcessorStep, tests/test_export_autoprocessor.py and
+# tests/test_trainer_step.py) imports these through its teleoperator and motor modules; lerobot's own pins.
+pip_install "draccus==0.10.0" "deepdiff>=7.0.1,<9" "einops>=0.8,<0.9" "pyserial>=3.5,<4"
 "$PY" -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset; import torch, torchvision; print('install-heavy: ok, torch', torch.__version__, 'torchvision', torchvision.__version__)"
