@@ -55,7 +55,7 @@ class CoTrainingCollate:
     def __init__(self, tokenizer, *, framing: Framing | tuple | None = None, prompt: Any = "{task}\n",
                  vlm=None, id_map: IdMap = None, pad_id: int | None = None, padding_side: str = "right",
                  length: int | None = None, tokens_key: str = TOKENS_COLUMN, length_key: str = TOKEN_LEN_COLUMN):
-        self.tokenizer = _tokenizer(tokenizer)
+        self.tokenizer = tokenizer_of(tokenizer)
         self.framing = framing
         self.prompt = prompt
         self.vlm = _vlm(vlm) if vlm is not None else getattr(self.tokenizer, "vlm", None)
@@ -126,7 +126,8 @@ def _numpy(value) -> np.ndarray:
     return np.asarray(value)
 
 
-def _tokenizer(value):
+def tokenizer_of(value):
+    """An advtok ``Tokenizer`` as it is; a tokenizer folder, or an encoded dataset's root, loaded."""
     if hasattr(value, "encode_flat"):
         return value
     import advtok
