@@ -31,6 +31,17 @@ class Scheme(str, Enum):
     vla0 = "vla0"
 
 
+class Engine(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+class Unchanged(str, Enum):
+    copy = "copy"
+    hardlink = "hardlink"
+    symlink = "symlink"
+
+
 STAGES = {"read": "reading actions", "fit": "fitting the code", "evaluate": "round trip",
           "tokenize": "tokenizing files", "write": "writing files", "encode": "encoding files", "copy": "copying other files"}
 
@@ -129,6 +140,9 @@ def encode(
     horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length, only for tokenizer folders that record none (pi-FAST reference folders)."),
     workers: Optional[int] = typer.Option(None, "--workers", "-w", help="Processes over data files [default: one per core; 1 for tokenizers with a VLM tokenizer, whose workers would start slowly]."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out dataset."),
+    engine: Engine = typer.Option(Engine.local, "--engine", help="local: this machine's processes; ray: Ray tasks (the advtok[ray] extra)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Join this Ray cluster (HOST:PORT) [default: start a local Ray instance of --workers CPUs for the command]."),
+    unchanged: Unchanged = typer.Option(Unchanged.copy, "--unchanged", help="How files that are not rewritten (videos, meta) reach --out: copy, hardlink (shares the source's file) or symlink (breaks if the source moves)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
 ) -> None:
     """Write a copy of a LeRobot dataset with action.tokens, action.token_len and action.pad_steps columns."""
@@ -138,6 +152,7 @@ def encode(
         result = encode_dataset(
             dataset, tokenizer, out, scheme=scheme.value if scheme else None, vlm_tokenizer=vlm_tokenizer,
             action_key=action_key, horizon=horizon, workers=workers, overwrite=overwrite, progress=progress,
+            engine=engine.value, ray_address=ray_address, unchanged=unchanged.value,
         )
     if as_json:
         out_console.print_json(json.dumps(result.to_json()))

@@ -52,6 +52,7 @@ import numpy as np
 from advtok import _parallel
 from advtok.atomic import partial_dir
 from advtok.errors import AdvtokError, DatasetError, require
+from advtok.lerobot import engines, unchanged as unchanged_files
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import (
     ADDED_COLUMNS,
@@ -592,6 +593,10 @@ def _encode_job(args) -> FileSummary:
     return encode_file(*args)
 
 
+def _encode_jobs(group: list[tuple]) -> list[FileSummary]:
+    return [encode_file(*args) for args in group]
+
+
 # --------------------------------------------------------------------------- the whole dataset
 
 
@@ -643,6 +648,9 @@ def encode_dataset(
     workers: int | None = 1,
     overwrite: bool = False,
     progress: Progress | None = None,
+    engine: str = "local",
+    ray_address: str | None = None,
+    unchanged: str = "copy",
 ) -> EncodeResult:
     """Write a copy of ``dataset`` at ``out`` with token columns for every frame.
 
@@ -650,6 +658,10 @@ def encode_dataset(
     is only read. Any error leaves nothing at ``out``. ``workers`` processes
     run over the data files; None means one per core where the tokenizer has
     no VLM tokenizer (those workers are forked, which is cheap) and 1 otherwise.
+    ``engine="ray"`` runs the same work units as Ray tasks (``engines``): on the
+    cluster at ``ray_address``, or on a local instance of ``workers`` CPUs.
+    ``unchanged`` (copy, hardlink, symlink) says how files that are not rewritten
+    reach ``out`` (``unchanged``).
     """
     progress = progress or _noop
     t0 = time.perf_counter()
@@ -664,6 +676,8 @@ def encode_dataset(
             action_key = json.loads(fit_info.read_text()).get("action_key", "action")
     src = open_dataset(dataset, action_key=action_key)
     _check_out(src, out, overwrite)
+    engines.check_engine(engine)
+    unchanged_files.check_target(unchanged, src.root, out)
     tok, changed = _resolve_tokenizer(tok_dir, scheme, vlm_tokenizer)
     if tok.action_dim is not None and int(tok.action_dim) != src.action_dim:
         raise DatasetError(
@@ -694,15 +708,21 @@ def encode_dataset(
         fixed = _fixed_length(tok, H, src.action_dim)
         if workers is None:
             workers = (os.cpu_count() or 1) if tok.vlm is None else 1
-        with _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None) as pool:
+        local = lambda: _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None)  # noqa: E731
+        with engines.pool(engine, local, ray_address=ray_address, cpus=workers) as pool:
             if fixed:  # L is known before any file is read: one pass, each file read once
                 L = fixed
-                with _threads(len(jobs) if pool is None else 1) as threads:
-                    summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], pool or threads,
-                                     "encode", progress)
+                slots = getattr(pool, "slots", workers)
+                if pool is None:  # threads over files
+                    with _threads(len(jobs)) as threads:
+                        summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
+                                         "encode", progress)
+                else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
+                    groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g] for g in _groups(jobs, parts=2 * slots)]
+                    summaries = [s for g in _run(_encode_jobs, groups, pool, "encode", progress, size=len) for s in g]
             else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                 store = _TokenStore(TOKENS_IN_MEMORY) if pool is None else None
-                groups = _groups(jobs, parts=1 if pool is None else 2 * workers)  # workers get even shares
+                groups = _groups(jobs, parts=1 if pool is None else 2 * getattr(pool, "slots", workers))  # even shares
                 summaries = [s for group in _run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
                                                  progress, size=len) for s in group]
                 L = max(1, max((s.max_len for s in summaries), default=1))
@@ -713,7 +733,7 @@ def encode_dataset(
                 else:  # a task per group, as in the first stage
                     _run(_write_jobs, writes, pool, "write", progress, size=len)
         shutil.rmtree(scratch, ignore_errors=True)
-        _copy_other_files(src, tmp, progress)
+        _copy_other_files(src, tmp, progress, unchanged)
         frames = src.total_frames
         total_tokens = sum(s.total_tokens for s in summaries)
         clipped_norm = np.sum([s.clipped_normalization for s in summaries], axis=0).astype(int).tolist()
@@ -881,7 +901,7 @@ def _run(fn, items: list, pool, stage: str, progress: Progress, size: Callable =
     return results
 
 
-def _copy_other_files(src: LeRobotSource, tmp: Path, progress: Progress) -> None:
+def _copy_other_files(src: LeRobotSource, tmp: Path, progress: Progress, unchanged: str = "copy") -> None:
     data = {f.path for f in src.files}
     skip = {src.root / INFO_PATH}
     others = [p for p in src.root.rglob("*") if p.is_file() and p not in data and p not in skip]
@@ -889,7 +909,7 @@ def _copy_other_files(src: LeRobotSource, tmp: Path, progress: Progress) -> None
     for n, p in enumerate(others):
         dst = tmp / p.relative_to(src.root)
         dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(p, dst)
+        unchanged_files.place(p, dst, unchanged)
         progress("copy", n + 1, len(others))
 
 

@@ -1,0 +1,234 @@
+"""Where the per-file work units run: ``--engine local`` (this process or its worker processes) or ``ray``.
+
+``writer.py`` only asks for a pool and submits work units to it; a pool has
+``submit(fn, item) -> concurrent.futures.Future``, so the same ``_run`` loop
+(results in order, progress on the driver as each unit finishes) drives a
+process pool and Ray alike. A Ray pool runs every unit as a Ray task:
+
+- ``address=None`` starts a local Ray instance for the command (``num_cpus``,
+  no dashboard, every server on 127.0.0.1) and stops it at the end; an address
+  joins that cluster and only disconnects from it at the end;
+- a task whose worker dies or that raises anything but an ``AdvtokError`` is
+  retried (``RETRIES`` times); an ``AdvtokError`` (a corrupt file, say) would fail
+  the same way again, so it comes back at once and fails the command with its
+  message, which names the file;
+- on failure every pending task is cancelled and waited for, so none is still
+  writing when the caller removes its partial output.
+
+Tasks read and write the same paths as local workers, so on a cluster of
+several machines the dataset, ``--out`` and the tokenizer must lie on a
+filesystem every node mounts at the same path, and advtok must be installed on
+every node.
+
+>>> with ray_pool(None, cpus=1) as pool:                      # doctest: +SKIP
+...     pool.submit(sum, [1, 2]).result()
+3
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import socket
+import sys
+from contextlib import contextmanager
+
+from advtok.errors import AdvtokError, DatasetError, MissingExtraError
+
+ENGINES = ("local", "ray")
+RETRIES = 3  # attempts after the first, for a task whose worker died or that raised something unexpected
+CONNECT_TIMEOUT = 5.0  # seconds to reach --ray-address before calling it unreachable
+# Ray binds its servers to the node IP it picks; with this switch off it picks the loopback address,
+# and every server then listens on 127.0.0.1 only. Ray reads it once, when it is first imported.
+_LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def check_engine(engine: str) -> str:
+    """``engine`` if it is one advtok has; a one-line error otherwise."""
+    if engine not in ENGINES:
+        raise DatasetError(f"--engine {engine!r} is not known; expected one of {', '.join(ENGINES)}.")
+    return engine
+
+
+def _import_ray(loopback: bool):
+    """Import Ray (the ``ray`` extra); with ``loopback``, so that a local instance listens on 127.0.0.1 only."""
+    if sys.modules.get("ray") is not None:  # imported before: its node address is already decided
+        return sys.modules["ray"]
+    old = os.environ.get(_LOOPBACK_SWITCH)
+    if loopback:
+        os.environ[_LOOPBACK_SWITCH] = "0"
+    try:
+        import ray
+    except ImportError:
+        raise MissingExtraError(
+            "--engine ray needs the 'ray' package, which is not installed. Install it with: pip install 'advtok[ray]'"
+        ) from None
+    finally:
+        if old is None:
+            os.environ.pop(_LOOPBACK_SWITCH, None)
+        else:
+            os.environ[_LOOPBACK_SWITCH] = old
+    return ray
+
+
+def _is_loopback(address: str) -> bool:
+    host = address.split("://")[-1].rpartition(":")[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1")
+
+
+def _check_reachable(address: str) -> None:
+    """A one-line error for a HOST:PORT nobody answers at, before Ray's own long retries."""
+    if "://" in address or address == "auto" or ":" not in address:
+        return  # ray:// clients and "auto" are Ray's to resolve
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT):
+            pass
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"--ray-address {address}: no Ray cluster answers there ({exc}); start one with "
+                           "`ray start --head` and pass the address it prints, or drop --ray-address to run "
+                           "a local Ray instance.") from None
+
+
+def _unit(fn, item):
+    """One work unit inside a Ray task: an ``AdvtokError`` comes back as a value, so Ray does not retry it."""
+    _prepare_worker()
+    try:
+        return True, fn(item)
+    except AdvtokError as exc:
+        return False, exc
+
+
+_PREPARED = False
+
+
+def _prepare_worker() -> None:
+    """Once per Ray worker process: the threads this task's one CPU allows, no per-call warnings."""
+    global _PREPARED
+    if _PREPARED:
+        return
+    import warnings
+
+    from advtok import _parallel
+
+    warnings.simplefilter("ignore")  # units report clipping in their summaries, not as warnings
+    os.environ["TOKENIZERS_PARALLELISM"] = "false"
+    _parallel.THREADS = 1  # each task holds one CPU of the cluster
+    _PREPARED = True
+
+
+def describe(item) -> str:
+    """The data file(s) a work unit covers, for an error message."""
+    if isinstance(item, (list, tuple)) and item and not isinstance(item[0], str):
+        names = [describe(i) for i in item]
+        return names[0] if len(names) == 1 else f"{names[0]} (and {len(names) - 1} more files of its task)"
+    if isinstance(item, tuple) and item:
+        return str(item[0])  # (src, ...) argument tuples
+    return str(getattr(item, "src", item))
+
+
+class RayPool:
+    """Work units as Ray tasks; ``submit`` gives a ``concurrent.futures.Future`` of the unit's result."""
+
+    def __init__(self, ray, slots: int):
+        self.ray, self.slots = ray, slots
+        self._task = ray.remote(_unit).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=True)
+        self._refs: list = []
+
+    def submit(self, fn, item) -> cf.Future:
+        ref = self._task.remote(fn, item)
+        self._refs.append(ref)
+        out: cf.Future = cf.Future()
+
+        def done(fut: cf.Future) -> None:
+            try:
+                ok, value = fut.result()
+            except Exception as exc:  # the task failed for good: its last try died or raised
+                cause = getattr(exc, "cause", None)
+                if isinstance(cause, AdvtokError):
+                    _settle(out.set_exception, cause)
+                    return
+                _settle(out.set_exception, DatasetError(
+                    f"{describe(item)}: the Ray task failed after {RETRIES + 1} tries "
+                    f"({type(cause or exc).__name__}: {_first_line(cause or exc)})."))
+                return
+            if ok:
+                _settle(out.set_result, value)
+            else:
+                _settle(out.set_exception, value)
+
+        ref.future().add_done_callback(done)
+        return out
+
+    def stop(self) -> None:
+        """Cancel what has not finished and wait until no task of this pool is running."""
+        pending = self._refs
+        for ref in pending:
+            try:
+                self.ray.cancel(ref, force=True)
+            except Exception:  # finished already, or its worker is gone
+                pass
+        if pending:
+            self.ray.wait(pending, num_returns=len(pending), timeout=60)
+        self._refs = []
+
+
+def _settle(setter, value) -> None:
+    try:
+        setter(value)
+    except cf.InvalidStateError:  # the caller cancelled this future after an earlier failure
+        pass
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else ""
+
+
+@contextmanager
+def pool(engine: str, local, *, ray_address: str | None = None, cpus: int | None = None):
+    """The pool for ``engine``: ``local()``'s (a process pool, or None for this process) or a ``RayPool``."""
+    if check_engine(engine) == "ray":
+        with ray_pool(ray_address, cpus) as p:
+            yield p
+    else:
+        if ray_address:
+            raise DatasetError("--ray-address needs --engine ray; add it, or drop --ray-address.")
+        with local() as p:
+            yield p
+
+
+@contextmanager
+def ray_pool(address: str | None, cpus: int | None = None):
+    """A ``RayPool`` on the cluster at ``address``, or on a local instance of ``cpus`` CPUs started for it.
+
+    A Ray connection the caller made already (``ray.is_initialized()``) is used and
+    left open. What this call starts (or connects), it shuts down at the end.
+    """
+    # A driver registers under this machine's node address; for a cluster on 127.0.0.1 (one started
+    # on this machine by the same rule) that must be the loopback address too, or ray.init waits forever.
+    ray = _import_ray(loopback=address is None or _is_loopback(address))
+    started = False
+    if not ray.is_initialized():
+        if address:
+            _check_reachable(address)
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+            except Exception as exc:
+                raise DatasetError(f"--ray-address {address}: could not join the Ray cluster "
+                                   f"({type(exc).__name__}: {_first_line(exc)}).") from None
+        else:
+            # address="local" always starts a new instance, whatever RAY_ADDRESS or a leftover
+            # /tmp/ray/ray_current_cluster of an earlier run says.
+            ray.init(address="local", num_cpus=cpus or os.cpu_count() or 1, include_dashboard=False,
+                     log_to_driver=False, logging_level="ERROR")
+        started = True
+    pool = RayPool(ray, slots=max(1, int(ray.cluster_resources().get("CPU", 1))))
+    try:
+        yield pool
+    except BaseException:
+        pool.stop()
+        raise
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,333 @@
+"""``encode --engine ray``: a real Ray runs the per-file work units and writes what ``--engine local`` writes.
+
+A local Ray instance of 2 CPUs lives for the module (started on 127.0.0.1 and
+shut down at the end); a two-node ``ray.cluster_utils.Cluster`` (1 CPU each, on
+127.0.0.1) runs in a helper process that the tests start and stop.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pyarrow", reason="the lerobot extra (pyarrow) is not installed")
+if importlib.util.find_spec("ray") is None:
+    pytest.skip("ray is not installed (pip install 'advtok[ray]')", allow_module_level=True)
+
+import pyarrow.parquet as pq  # noqa: E402
+
+from _lerobot_common import DATA, REPO, SCHEMES, action_key, encoded, fitted, needs_shared, shared_datasets, tree_hash  # noqa: E402
+from advtok.errors import AdvtokError, DatasetError, MissingExtraError  # noqa: E402
+from advtok.lerobot import DatasetWarning, encode_dataset, engines  # noqa: E402
+
+ADVTOK = Path(sys.executable).parent / "advtok"
+CASES = [(p, s) for p in shared_datasets() for s in SCHEMES]
+LINGZU = DATA / "lingzu-humanoid-50"
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray of 2 CPUs in this process; ``encode_dataset(engine="ray")`` uses it and leaves it running."""
+    ray = engines._import_ray(loopback=True)  # the way advtok imports it: servers on 127.0.0.1
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, as /proc/net/tcp* has them) of sockets listening on ``port``."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        if not os.path.exists(table):
+            continue
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, hexport = local.rsplit(":", 1)
+            if state == "0A" and int(hexport, 16) == port:  # 0A: LISTEN
+                found.append(addr)
+    return found
+
+
+LOOPBACK = {"0100007F", "0000000000000000FFFF00000100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::ffff:127.0.0.1, ::1
+
+
+def test_local_ray_listens_on_loopback_only(ray_local):
+    gcs = ray_local.get_runtime_context().gcs_address
+    assert gcs.startswith("127.0.0.1:"), gcs
+    assert {n["NodeManagerAddress"] for n in ray_local.nodes()} == {"127.0.0.1"}
+    addrs = _listening(int(gcs.rsplit(":", 1)[1]))
+    assert addrs and set(addrs) <= LOOPBACK, addrs
+
+
+def _encode(root: Path, scheme: str, out: Path, **kw) -> Path:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        encode_dataset(root, fitted(root, scheme), out, **kw)
+    return out
+
+
+@needs_shared()
+@pytest.mark.parametrize("root,scheme", CASES, ids=[f"{p.name}-{s}" for p, s in CASES])
+def test_ray_writes_the_bytes_local_writes(root, scheme, ray_local, tmp_path):
+    local = encoded(root, scheme)  # --engine local, the default --workers
+    out = _encode(root, scheme, tmp_path / "ray", engine="ray")
+    assert tree_hash(out) == tree_hash(local)
+
+
+@needs_shared()
+def test_tasks_carry_groups_of_files(ray_local, tmp_path):
+    """50 small files make a few tasks (each a batch of chunk values), not 50."""
+    calls = []
+    real = engines.RayPool.submit
+
+    def counting(self, fn, item):
+        calls.append(len(item))
+        return real(self, fn, item)
+
+    engines.RayPool.submit = counting
+    try:
+        _encode(LINGZU, "fast", tmp_path / "ray", engine="ray")
+    finally:
+        engines.RayPool.submit = real
+    # two stages (tokenize, write) of the same groups; 2 CPUs give at least 4 of them
+    assert sum(calls) == 2 * 50 and 2 * 4 <= len(calls) < 2 * 50, calls
+
+
+def _corrupt_actions(ds: Path, rel: str, key: str) -> Path:
+    """Zero the middle of the action column's compressed pages: the footer still reads, the column does not."""
+    path = ds / rel
+    md = pq.ParquetFile(path).metadata
+    col = next(md.row_group(0).column(i) for i in range(md.num_columns)
+               if md.row_group(0).column(i).path_in_schema.split(".")[0] == key)
+    data = bytearray(path.read_bytes())
+    lo = col.data_page_offset + 40
+    data[lo : lo + col.total_compressed_size - 60] = bytes(col.total_compressed_size - 60)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def _nothing_at(out: Path) -> None:
+    assert not out.exists(), f"{out} was written"
+    leftovers = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+    assert not leftovers, leftovers
+
+
+@needs_shared()
+@pytest.mark.parametrize("scheme", ["fast", "bins"])  # the two-stage path and the one-pass path
+def test_a_file_that_fails_fails_the_command_with_its_path(scheme, ray_local, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(LINGZU, ds)
+    bad = _corrupt_actions(ds, "data/chunk-000/file-020.parquet", action_key(LINGZU))
+    out = tmp_path / "out"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        with pytest.raises(DatasetError, match=str(bad)) as err:
+            encode_dataset(ds, fitted(LINGZU, scheme), out, engine="ray")
+    assert "\n" not in str(err.value)
+    _nothing_at(out)
+
+
+def test_a_task_whose_worker_dies_is_retried(ray_local, tmp_path):
+    marks = tmp_path / "tries"
+    marks.mkdir()
+
+    def crash_once(item):  # a local function: Ray pickles it by value
+        n = len(list(marks.iterdir()))
+        (marks / str(n)).touch()
+        if n == 0:
+            os._exit(1)  # the worker process dies, as on a lost node
+        return item * 2
+
+    with engines.ray_pool(None) as pool:  # joins the module's instance
+        assert pool.submit(crash_once, 21).result() == 42
+    assert len(list(marks.iterdir())) == 2
+
+
+def test_a_task_that_fails_for_good_names_its_file(ray_local, tmp_path):
+    def always_crash(item):
+        os._exit(1)
+
+    with engines.ray_pool(None) as pool:
+        fut = pool.submit(always_crash, [("/data/file-007.parquet", "scratch", "dst")])
+        with pytest.raises(DatasetError, match=r"/data/file-007\.parquet: the Ray task failed after 4 tries"):
+            fut.result()
+
+
+def test_an_advtok_error_is_not_retried_and_keeps_its_message(ray_local, tmp_path):
+    marks = tmp_path / "tries"
+    marks.mkdir()
+
+    def bad_data(item):
+        (marks / str(len(list(marks.iterdir())))).touch()
+        raise DatasetError(f"{item}: frames 3..4 could not be tokenized")
+
+    with engines.ray_pool(None) as pool:
+        with pytest.raises(DatasetError, match=r"^/x\.parquet: frames 3\.\.4 could not be tokenized$"):
+            pool.submit(bad_data, "/x.parquet").result()
+    assert len(list(marks.iterdir())) == 1
+
+
+def test_engine_and_address_errors_are_one_line(tmp_path):
+    with pytest.raises(AdvtokError, match="--engine 'spark' is not known"):
+        engines.check_engine("spark")
+    with pytest.raises(DatasetError, match="--ray-address needs --engine ray"):
+        with engines.pool("local", lambda: None, ray_address="127.0.0.1:6379"):
+            pass
+
+
+def _run_cli(*args, timeout=300):
+    return subprocess.run([str(ADVTOK), *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_ray_address_is_one_line_exit_1(tmp_path):
+    tok = fitted(LINGZU, "fast") if LINGZU.is_dir() else None
+    if tok is None:
+        pytest.skip("../shared/data is absent")
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    r = _run_cli("encode", LINGZU, "-t", tok, "--out", out, "--engine", "ray", "--ray-address", f"127.0.0.1:{_free_port()}")
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --ray-address 127.0.0.1:") and "no Ray cluster answers" in lines[0], r.stderr
+    assert time.monotonic() - t0 < 30
+    _nothing_at(out)
+
+
+def test_without_ray_the_error_names_the_extra(tmp_path):
+    """A process where ``import ray`` fails: one line naming advtok[ray], exit 1."""
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "from advtok.lerobot import engines\n"
+            "try:\n"
+            "    engines._import_ray(True)\n"
+            "except Exception as exc:\n"
+            "    print(type(exc).__name__, exc)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.startswith("MissingExtraError ") and "pip install 'advtok[ray]'" in r.stdout, r.stdout + r.stderr
+    assert issubclass(MissingExtraError, AdvtokError)
+    cli = ("import sys; sys.modules['ray'] = None\n"
+           "from advtok.cli.app import main\n"
+           f"sys.exit(main(['encode', {str(REPO / 'fixtures' / 'tiny-lerobot')!r}, '-t', {str(tmp_path / 'tok')!r}, "
+           f"'--out', {str(tmp_path / 'out')!r}, '--engine', 'ray']))\n")
+    from advtok.lerobot import fit_dataset
+
+    fit_dataset(REPO / "fixtures" / "tiny-lerobot", tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
+    r = subprocess.run([sys.executable, "-c", cli], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "needs the 'ray' package" in r.stderr, r.stderr
+    _nothing_at(tmp_path / "out")
+
+
+def _sessions() -> set[str]:
+    root = Path("/tmp/ray")
+    return {p.name for p in root.glob("session_2*")} if root.is_dir() else set()
+
+
+def _processes_of(session: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if session.encode() in (proc / "cmdline").read_bytes():
+                    pids.append(int(proc.name))
+            except OSError:
+                pass
+    return pids
+
+
+@needs_shared()
+def test_console_script_starts_and_stops_its_own_ray(tmp_path):
+    root, scheme = DATA / "so101-record-test", "fast"
+    before = _sessions()
+    out = tmp_path / "ray"
+    r = _run_cli("encode", root, "-t", fitted(root, scheme), "--out", out, "--engine", "ray", "--workers", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["frames"] > 0
+    assert tree_hash(out) == tree_hash(encoded(root, scheme))
+    new = _sessions() - before
+    assert len(new) == 1, new  # one local instance was started for the command...
+    [session] = new
+    deadline = time.monotonic() + 10
+    while _processes_of(session) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _processes_of(session), "the command's Ray processes outlived it"  # ...and stopped with it
+
+
+CLUSTER = r"""
+import sys
+from advtok.lerobot import engines
+ray = engines._import_ray(loopback=True)
+from ray.cluster_utils import Cluster
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+cluster.add_node(num_cpus=1)
+cluster.wait_for_nodes()
+print(cluster.address, flush=True)
+sys.stdin.readline()  # until the test is done
+cluster.shutdown()
+print("stopped", flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def two_nodes():
+    """A two-node Ray cluster (1 CPU each, on 127.0.0.1) in a helper process; yields its address."""
+    proc = subprocess.Popen([sys.executable, "-c", CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        address = proc.stdout.readline().strip()
+        if not address:
+            pytest.skip("a two-node ray.cluster_utils.Cluster did not start on this machine")
+        assert address.startswith("127.0.0.1:"), address
+        assert set(_listening(int(address.rsplit(":", 1)[1]))) <= LOOPBACK
+        yield address
+    finally:
+        if proc.poll() is None:
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@needs_shared()
+@pytest.mark.parametrize("name,scheme", [("dobot-cr5-81", "textual-fast"), ("lingzu-humanoid-50", "bins")])
+def test_two_node_cluster_through_the_console_script(name, scheme, two_nodes, tmp_path):
+    root = DATA / name
+    out = tmp_path / "ray"
+    r = _run_cli("encode", root, "-t", fitted(root, scheme), "--out", out, "--engine", "ray",
+                 "--ray-address", two_nodes, "--json")
+    assert r.returncode == 0, r.stderr
+    assert tree_hash(out) == tree_hash(encoded(root, scheme))
+
+
+@needs_shared()
+def test_two_node_cluster_failing_file_is_one_line_and_leaves_nothing(two_nodes, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(LINGZU, ds)
+    bad = _corrupt_actions(ds, "data/chunk-000/file-033.parquet", action_key(LINGZU))
+    out = tmp_path / "out"
+    r = _run_cli("encode", ds, "-t", fitted(LINGZU, "fast"), "--out", out, "--engine", "ray", "--ray-address", two_nodes)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: "), r.stderr
+    _nothing_at(out)
