@@ -86,22 +86,29 @@ def test_ray_writes_the_bytes_local_writes(root, scheme, ray_local, tmp_path):
 
 
 @needs_shared()
-def test_tasks_carry_groups_of_files(ray_local, tmp_path):
-    """50 small files make a few tasks (each a batch of chunk values), not 50."""
-    calls = []
+def test_tasks_carry_groups_of_files_and_progress_reaches_the_driver(ray_local, tmp_path):
+    """50 small files make a few tasks (each a batch of chunk values), not 50; each finished task moves a bar."""
+    calls, seen = [], {}
     real = engines.RayPool.submit
 
     def counting(self, fn, item):
         calls.append(len(item))
         return real(self, fn, item)
 
+    def progress(stage, done, total):
+        seen.setdefault(stage, []).append((done, total))
+
     engines.RayPool.submit = counting
     try:
-        _encode(LINGZU, "fast", tmp_path / "ray", engine="ray")
+        _encode(LINGZU, "fast", tmp_path / "ray", engine="ray", progress=progress)
     finally:
         engines.RayPool.submit = real
     # two stages (tokenize, write) of the same groups; 2 CPUs give at least 4 of them
     assert sum(calls) == 2 * 50 and 2 * 4 <= len(calls) < 2 * 50, calls
+    for stage in ("tokenize", "write"):
+        steps = seen[stage]
+        assert steps[0] == (0, 50) and steps[-1] == (50, 50) and len(steps) == len(calls) // 2 + 1, steps
+        assert [d for d, _ in steps] == sorted(d for d, _ in steps)
 
 
 def _corrupt_actions(ds: Path, rel: str, key: str) -> Path:
