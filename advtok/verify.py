@@ -29,8 +29,8 @@ logits or a torch model are handed in.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence, Union
+from dataclasses import KW_ONLY, dataclass, field
+from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -43,6 +43,7 @@ _kernels = compiled("advtok._kernels")  # the one-pass row layout, the `speed` e
 __all__ = [
     "Framing",
     "VerifyBatch",
+    "Verifier",
     "build_batch",
     "scores",
     "select",
@@ -130,6 +131,10 @@ class VerifyBatch:
     - ``seq_lengths`` (M,) int64: the number of real (non-pad) tokens of each row.
     - ``starts`` (M,) int64: column of each row's first real token (0 for right padding).
     - ``prompt_length`` P, ``pad_id``, ``padding_side``.
+    - ``images``: a multimodal prompt's per-image inputs (``pixel_values``,
+      ``image_grid_thw``, ...), held once; ``model_inputs`` repeats them for
+      the M rows. ``token_types``: its per-token inputs (``mm_token_type_ids``)
+      laid out as (M, L), zero outside the prompt.
     """
 
     input_ids: np.ndarray
@@ -145,6 +150,8 @@ class VerifyBatch:
     padding_side: str
     _loss_rows: np.ndarray = field(repr=False, compare=False, default=None)
     _loss_cols: np.ndarray = field(repr=False, compare=False, default=None)
+    images: dict = field(repr=False, compare=False, default_factory=dict)
+    token_types: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
     def num_candidates(self) -> int:
@@ -176,10 +183,20 @@ class VerifyBatch:
         Usage: ``logits = model(**batch.model_inputs()).logits``.
         """
         torch = require("torch", "verify", "Building torch model inputs")
-        return {
-            name: torch.as_tensor(getattr(self, name), device=device)
-            for name in ("input_ids", "attention_mask", "position_ids")
-        }
+        if not self.images:
+            return {
+                name: torch.as_tensor(getattr(self, name), device=device)
+                for name in ("input_ids", "attention_mask", "position_ids")
+            }
+        # A multimodal model places image tokens with its own (e.g. 3-D rotary) positions, computed
+        # from the attention mask, so no 1-D position_ids are passed; each row carries its own images.
+        out = {name: torch.as_tensor(getattr(self, name), device=device) for name in ("input_ids", "attention_mask")}
+        for name, value in self.images.items():
+            t = torch.as_tensor(value, device=device)
+            out[name] = torch.cat([t] * self.num_candidates, dim=0)
+        for name, value in self.token_types.items():
+            out[name] = torch.as_tensor(value, device=device)
+        return out
 
 
 _NO_FRAMING = Framing()
@@ -238,6 +255,45 @@ def _resolve_framing(tokenizer, framing) -> tuple[np.ndarray, np.ndarray, str, b
         suffix = np.concatenate([suffix, np.asarray([vlm.eos_id], np.int64)])
         used_text = True
     return prefix, suffix, framing.loss, used_text
+
+
+def _multimodal_prompt(prompt) -> tuple[np.ndarray, dict, dict]:
+    """A prompt -> (ids (P,), per-image inputs, per-token inputs (P,)).
+
+    A plain id sequence has neither. A mapping (a VLM processor's output for
+    one prompt: ``input_ids``, ``pixel_values``, ``image_grid_thw``, and in
+    transformers 5.x ``mm_token_type_ids``) is split: ``*token_type_ids``
+    entries are per token, everything else but the attention mask per image.
+    """
+    if not isinstance(prompt, Mapping):
+        return _prompt_array(prompt), {}, {}
+    if "input_ids" not in prompt:
+        raise AdvtokError(f"a multimodal prompt needs 'input_ids'; got the keys {', '.join(map(str, prompt))}.")
+    ids = _prompt_array(_flat_row(prompt["input_ids"], "input_ids"))
+    images, types = {}, {}
+    for name, value in prompt.items():
+        if name == "input_ids":
+            continue
+        if name == "attention_mask":
+            if not (_flat_row(value, name) == 1).all():
+                raise AdvtokError("the prompt's attention_mask has padding; pass one unpadded prompt (batch of 1).")
+        elif str(name).endswith("token_type_ids"):
+            row = _flat_row(value, name).astype(np.int64)
+            if row.shape != ids.shape:
+                raise ShapeError(f"the prompt's {name} has {row.size} entries for {ids.size} input_ids.")
+            types[name] = row
+        else:
+            images[name] = value
+    return ids, images, types
+
+
+def _flat_row(value, name: str) -> np.ndarray:
+    arr = value.detach().cpu().numpy() if _is_torch(value) else np.asarray(value)
+    if arr.ndim == 2 and arr.shape[0] == 1:
+        arr = arr[0]
+    if arr.ndim != 1:
+        raise ShapeError(f"the prompt's {name} must be one row, shape (P,) or (1, P); got shape {arr.shape}.")
+    return arr
 
 
 def _prompt_array(prompt_ids) -> np.ndarray:
@@ -390,13 +446,19 @@ def build_batch(
     For fast and bins ids, which live in their own id space, ``id_map`` (an int
     offset or a function of an id array) places them in the model's vocabulary.
 
+    ``prompt_ids`` may be multimodal: a VLM processor's output for one prompt
+    (``input_ids`` with the image tokens, ``pixel_values``, ``image_grid_thw``,
+    and ``mm_token_type_ids`` where the model wants it, as transformers 5.x's
+    Qwen2.5-VL does). ``model_inputs()`` then gives every row its images, and
+    ``shared_prefix_scores`` encodes them once.
+
     >>> import numpy as np, advtok
     >>> tok = advtok.fit(np.random.default_rng(0).normal(size=(64, 4, 2)), scheme="bins", bins=16)
     >>> b = build_batch(tok, [1, 2, 3], np.zeros((2, 4, 2)), pad_id=0, framing=([5], [6]))
     >>> b.input_ids.shape, b.lengths.tolist()
     ((2, 13), [8, 8])
     """
-    prompt = _prompt_array(prompt_ids)
+    prompt, images, types = _multimodal_prompt(prompt_ids)
     prefix, suffix, loss, text = _resolve_framing(tokenizer, framing)
     pad = _pad_id(tokenizer, pad_id)
     cand = np.asarray(candidates)
@@ -408,7 +470,14 @@ def build_batch(
     if cand.shape[0] == 0:
         raise ShapeError("candidates holds no chunks (M = 0); pass at least one (M, H, D) candidate.")
     actions = _action_ids(tokenizer, cand, id_map, text)
-    return VerifyBatch(**_layout(prompt, prefix, actions, suffix, loss, pad, padding_side))
+    lay = _layout(prompt, prefix, actions, suffix, loss, pad, padding_side)
+    laid = {}
+    for name, row in types.items():
+        full = np.zeros(lay["input_ids"].shape, dtype=np.int64)
+        cols = lay["starts"][:, None] + np.arange(len(prompt))
+        full[np.arange(len(cols))[:, None], cols] = row
+        laid[name] = full
+    return VerifyBatch(**lay, images=images, token_types=laid)
 
 
 def training_example(
@@ -715,6 +784,25 @@ def _repeat_cache(cache, M: int):
     return tuple(tuple(t.repeat_interleave(M, dim=0) for t in layer) for layer in cache)
 
 
+def _text_positions_after_images(model, first, positions):
+    """The 3-D rotary positions of text that follows a prompt with images (the Qwen2-VL family).
+
+    Image tokens take fewer positions than tokens, so text after them sits at
+    ``column + rope_delta`` on all three axes; the model reports the delta of the
+    prompt it just encoded.
+    """
+    delta = getattr(first, "rope_deltas", None)
+    if delta is None:
+        delta = getattr(getattr(model, "model", None), "rope_deltas", None)
+    if delta is None:
+        raise AdvtokError(
+            f"shared_prefix_scores with images needs a model that reports its rotary position offset "
+            f"(rope_deltas, as the Qwen2-VL family does); {type(model).__name__} does not. Score the full "
+            f"batch instead: scores(model(**batch.model_inputs()).logits, batch).")
+    text = positions + delta.reshape(-1)[0].to(positions.device)
+    return text[None].expand(3, *text.shape)
+
+
 def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.ndarray:
     """The same scores as ``scores(model(**batch.model_inputs()).logits, batch)``,
     running the shared prompt only once.
@@ -724,6 +812,8 @@ def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.
     ids, right-padded) is scored against it. ``model`` is a transformers causal
     LM (anything taking ``input_ids``, ``attention_mask``, ``position_ids``, a
     KV cache and ``logits_to_keep``). Works for left- and right-padded batches.
+    With a multimodal prompt the images go through the vision encoder once,
+    with the prompt, not once per candidate.
     """
     torch = require("torch", "verify", "The shared-prefix verification path")
     M = batch.num_candidates
@@ -749,18 +839,24 @@ def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.
     # Continuation logits are needed from the first scored position's predecessor on.
     keep = Lc - (int(cols[~at0].min()) - 1) if (~at0).any() else 1
     device = next(model.parameters()).device
+    extras = {name: torch.as_tensor(v, device=device) for name, v in batch.images.items()}
+    for name, full in batch.token_types.items():  # the prompt's own entries (every row holds the same)
+        extras[name] = torch.as_tensor(full[0, s0 : s0 + P][None], device=device)
     with torch.no_grad():
         first = model(input_ids=torch.as_tensor(prompt[None], device=device), use_cache=True,
-                      **_keep_kwargs(model, 1))
+                      **extras, **_keep_kwargs(model, 1))
         last = first.logits[:, -1]  # (1, V): predicts the first continuation token
         cache = _repeat_cache(_output_cache(first), M)
         attn = np.concatenate([np.ones((M, P), np.int64), cont_attn], axis=1)
+        positions = torch.as_tensor(np.broadcast_to(P + col, (M, Lc)).copy(), device=device)
+        if batch.images:
+            positions = _text_positions_after_images(model, first, positions)
         out = _call_with_cache(
             model,
             cache,
             input_ids=torch.as_tensor(cont, device=device),
             attention_mask=torch.as_tensor(attn, device=device),
-            position_ids=torch.as_tensor(np.broadcast_to(P + col, (M, Lc)).copy(), device=device),
+            position_ids=positions,
             use_cache=True,
             **_keep_kwargs(model, keep),
         )
@@ -775,3 +871,60 @@ def shared_prefix_scores(model, batch: VerifyBatch, *, log: bool = False) -> np.
             part = _nll_sums(stacked, k0, np.zeros_like(k0), targets[at0], len(k0))
             nll += np.bincount(rows[at0], weights=part, minlength=M)
     return _finish(nll, batch, log)
+
+
+# ---------------------------------------------------------------------------
+# The whole verification step.
+
+
+@dataclass(eq=False)
+class Verifier:
+    """A model, a tokenizer and a framing: draft chunks in, the chosen one's index out.
+
+    ``choose(prompt, drafts)`` lays the M drafts out after the prompt (ids, or
+    a multimodal processor output), scores them with one forward pass, and
+    returns ``(index, scores)``: the index of the lowest score (ties broken as
+    ``select`` does) and every candidate's C. ``shared_prefix=True`` runs the
+    prompt (and its images) once and repeats its KV cache; otherwise the full
+    batch goes through the model. Both give the same scores.
+
+    Example::
+
+        verifier = Verifier(model, tok, Framing.openpi())
+        best, C = verifier.choose(prompt_ids, drafts)    # drafts (M, H, D)
+        action = drafts[best]
+    """
+
+    model: Any
+    tokenizer: Any
+    framing: Union[Framing, tuple, None] = None
+    _: KW_ONLY
+    id_map: IdMap = None
+    pad_id: Union[int, None] = None
+    padding_side: str = "right"
+    shared_prefix: bool = True
+
+    def batch(self, prompt, drafts) -> VerifyBatch:
+        """The verification batch of these drafts (``build_batch`` with this verifier's settings)."""
+        return build_batch(self.tokenizer, prompt, drafts, self.pad_id, framing=self.framing,
+                           padding_side=self.padding_side, id_map=self.id_map)
+
+    def scores(self, prompt, drafts, *, log: bool = False) -> np.ndarray:
+        """C per draft, float64 (M,); lower is better."""
+        batch = self.batch(prompt, drafts)
+        return self._scores(batch, log)
+
+    def _scores(self, batch: VerifyBatch, log: bool) -> np.ndarray:
+        if self.shared_prefix:
+            return shared_prefix_scores(self.model, batch, log=log)
+        torch = require("torch", "verify", "Scoring with a torch model")
+        device = next(self.model.parameters()).device
+        with torch.no_grad():
+            logits = self.model(**batch.model_inputs(device), **_keep_kwargs(self.model, batch.logits_to_keep)).logits
+        return scores(logits, batch, log=log)
+
+    def choose(self, prompt, drafts, k: int = 1) -> tuple[int, np.ndarray]:
+        """(index of the k-th best draft, the scores C of all drafts)."""
+        batch = self.batch(prompt, drafts)
+        c = self._scores(batch, False)
+        return select(c, k, batch=batch), c
