@@ -1,34 +1,233 @@
-"""Directories that appear whole or not at all."""
+"""Outputs that appear whole or not at all, never inside their input, replacing only advtok's own.
+
+Every command that writes goes through here: ``prepare`` checks the request
+before any work (the output is not a source, not inside one and does not
+contain one; an existing output is replaced only with ``overwrite`` and only
+when advtok wrote it, recognized by its marker), and ``new_directory`` /
+``write_file`` build the output in a hidden partial beside it and put it in
+place at the end:
+
+- a new output is renamed into place with a no-replace rename, so something
+  that appeared at the path during the run is never clobbered (the run fails
+  and leaves it alone);
+- a replacement is an atomic exchange of the new and the old (Linux
+  ``renameat2(RENAME_EXCHANGE)``), so at every moment the path holds the old
+  or the new output, complete; elsewhere the old one is first renamed to
+  ``.NAME.advtok-old-PID``, which the next run puts back if it finds no NAME.
+
+Every run for a path first removes the leftovers of killed runs (partial and
+old folders of processes that are gone) and restores an orphaned old output.
+"""
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import json
 import os
+import re
 import shutil
+import sys
+from collections.abc import Iterable
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
-from advtok.errors import ArtifactError
+from advtok.errors import OutputError
 
 
 PARTIAL_MARK = ".advtok-partial-"
+OLD_MARK = ".advtok-old-"
 
 
-def partial_dir(path) -> Path:
-    """The hidden folder where ``path`` is built by this process: ``.NAME.advtok-partial-PID`` beside it.
+@dataclass(frozen=True)
+class Kind:
+    """What advtok writes at an output path, and how to recognize one it wrote."""
 
-    Partial folders of earlier runs that were killed (their process is gone) are removed first; a
-    folder of a run still going is left alone. The returned folder does not exist yet.
+    name: str  # for messages: "an advtok tokenizer folder"
+    folder: bool
+    marker: str | None = None  # folder kinds: the file inside that says advtok wrote it
+    format: str | None = None  # ... and the value of its "format" key (None: any JSON object)
+    text: str | None = None  # file kinds: a string that advtok's files of this kind hold
+
+
+KINDS = {
+    "tokenizer": Kind("an advtok tokenizer folder", True, "manifest.json", "advtok-tokenizer"),
+    "dataset": Kind("a dataset written by advtok encode", True, "meta/advtok.json"),
+    "pi-fast": Kind("a pi-fast folder written by advtok export", True, "advtok_export.json", "advtok-export"),
+    "report-json": Kind("an advtok report JSON file", False, text='"advtok_report"'),
+    "report-html": Kind("an advtok report HTML page", False, text='<meta name="generator" content="advtok report">'),
+}
+
+
+def _at(option: str, path) -> str:
+    """How a message names the output: ``--out PATH`` for a command's option, else the path."""
+    return f"{option} {path}" if option else str(path)
+
+
+def _real(path) -> Path:
+    """The absolute path with every symlink resolved (also through parts that do not exist yet)."""
+    return Path(os.path.realpath(os.path.expanduser(os.fspath(path))))
+
+
+def check_disjoint(out, sources: Iterable, option: str = "") -> Path:
+    """Refuse an output that is a source, lies inside one, or contains one; returns its real path.
+
+    Paths are compared after resolving symlinks, so a link to the source is
+    the source.
+
+    >>> check_disjoint("/tmp/a/b", ["/tmp/c"]).name
+    'b'
+    >>> try:
+    ...     check_disjoint("/tmp/a/b", ["/tmp/a"])
+    ... except OutputError as exc:
+    ...     print(str(exc)[:30])
+    /tmp/a/b lies inside the input
+    """
+    real = _real(out)
+    for source in sources:
+        if source is None:
+            continue
+        src = _real(source)
+        if real == src or src in real.parents:
+            how = "is" if real == src else "lies inside"
+        elif real in src.parents:
+            how = "contains"
+        else:
+            continue
+        raise OutputError(
+            f"{_at(option, out)} {how} the input {src}; writing there could destroy or change the input. "
+            f"Choose an output outside it."
+        )
+    return real
+
+
+def owned(path, kind: str) -> bool:
+    """True when ``path`` holds an output of ``kind`` that advtok wrote."""
+    k = KINDS[kind]
+    path = Path(path)
+    try:
+        if not k.folder:
+            if not path.is_file():
+                return False
+            with open(path, encoding="utf-8", errors="replace") as fh:
+                return k.text in fh.read(1 << 16)
+        if not path.is_dir():
+            return False
+        doc = json.loads((path / k.marker).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and (k.format is None or doc.get("format") == k.format)
+
+
+def _empty_dir(path: Path) -> bool:
+    try:
+        return path.is_dir() and not path.is_symlink() and not any(os.scandir(path))
+    except OSError:
+        return False
+
+
+def prepare(out, *, kind: str, overwrite: bool = False, sources: Iterable = (), option: str = "") -> Path:
+    """Check an output path before any work is done; returns its real path.
+
+    Refuses (``OutputError``, naming the path) an output that overlaps a
+    source, whose parent is a file or cannot be created or written, that
+    names a file where a folder goes (or the reverse), or that exists and is
+    not to be replaced: without ``overwrite``, or not written by advtok.
+    An empty folder holds nothing and is taken over. Leftovers of killed runs
+    for this path are cleaned up (see ``clean_leftovers``).
+    """
+    k = KINDS[kind]
+    real = check_disjoint(out, sources, option)
+    _usable_parent(real.parent, out, option)
+    clean_leftovers(real)
+    _claimable(real, out, k, kind, overwrite, option)
+    return real
+
+
+def _usable_parent(parent: Path, out, option: str) -> None:
+    for p in (parent, *parent.parents):  # the nearest part that exists must be a folder
+        if os.path.lexists(p):
+            if not p.is_dir():
+                raise OutputError(f"{_at(option, out)}: {p} is a file, not a folder; choose a path in a folder.")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(
+            f"{_at(option, out)}: its folder {parent} cannot be created ({exc.strerror or exc}); "
+            f"choose a path in a folder you can write to."
+        ) from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(
+            f"{_at(option, out)}: its folder {parent} is not writable; choose a path in a folder you can write to."
+        )
+
+
+def _claimable(real: Path, out, k: Kind, kind: str, overwrite: bool, option: str) -> None:
+    if not os.path.lexists(real):
+        return
+    if k.folder and not real.is_dir():
+        raise OutputError(f"{_at(option, out)} is an existing file; a folder is to be written there. Choose another path.")
+    if not k.folder and real.is_dir():
+        raise OutputError(f"{_at(option, out)} is an existing folder; a file is to be written there. Choose another path.")
+    if k.folder and _empty_dir(real):
+        return
+    if k.folder and not overwrite:
+        raise OutputError(f"{_at(option, out)} already exists; choose a new path or pass --overwrite (overwrite=True) "
+                          f"to replace it.")
+    if not owned(real, kind):
+        raise OutputError(
+            f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote itself. "
+            "Move it away or choose another path."
+        )
+
+
+# -- leftovers ---------------------------------------------------------------------------------
+
+def _leftover_parts(name: str, entry: str):
+    """(kind, pids) of a hidden leftover of output ``name``, or None.
+
+    ``.NAME.advtok-partial-PID`` and ``.NAME.advtok-old-PID``, plus the nested
+    ``..NAME.advtok-partial-P.advtok-partial-P`` that older versions of
+    fit-bpe left behind.
+    """
+    m = re.fullmatch(r"\.(\.?)" + re.escape(name) + r"((?:\.advtok-(?:partial|old)-\d+)+)", entry)
+    if m is None:
+        return None
+    parts = re.findall(r"\.advtok-(partial|old)-(\d+)", m.group(2))
+    top_old = not m.group(1) and len(parts) == 1 and parts[0][0] == "old"
+    return ("old" if top_old else "partial"), [int(pid) for _, pid in parts]
+
+
+def clean_leftovers(path) -> None:
+    """Remove what killed runs left beside ``path``; put an orphaned old output back.
+
+    A partial folder of a process that is gone is removed. An old output
+    (moved aside during a replacement) is renamed back to ``path`` when
+    nothing is there, and removed when the replacement is in place. Leftovers
+    of runs still going are left alone.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for p in path.parent.glob(f".{path.name}{PARTIAL_MARK}*"):
-        try:
-            pid = int(p.name.rsplit("-", 1)[1])
-        except ValueError:
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return
+    for entry in entries:
+        parsed = _leftover_parts(path.name, entry.name)
+        if parsed is None:
             continue
-        if pid == os.getpid() or not _alive(pid):
-            shutil.rmtree(p, ignore_errors=True)
-    return path.parent / f".{path.name}{PARTIAL_MARK}{os.getpid()}"
+        what, pids = parsed
+        if any(pid != os.getpid() and _alive(pid) for pid in pids):
+            continue
+        leftover = Path(entry.path)
+        if what == "old" and not os.path.lexists(path):
+            try:
+                _rename_noreplace(leftover, path)
+                continue
+            except OSError:
+                pass
+        _remove(leftover)
 
 
 def _alive(pid: int) -> bool:
@@ -41,13 +240,154 @@ def _alive(pid: int) -> bool:
     return True
 
 
-@contextmanager
-def new_directory(path, overwrite: bool = False):
-    """Yield a temporary folder beside ``path``; on success it replaces ``path`` in one rename.
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
 
-    An exception (or an interrupt) removes the temporary folder and leaves
-    ``path`` as it was; a run killed outright leaves a hidden partial folder,
-    which the next run for the same path removes.
+
+def partial_dir(path) -> Path:
+    """The hidden partial where ``path`` is built by this process: ``.NAME.advtok-partial-PID`` beside it.
+
+    Leftovers of killed runs are removed first. The returned path does not exist.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    clean_leftovers(path)
+    return path.parent / f".{path.name}{PARTIAL_MARK}{os.getpid()}"
+
+
+# -- renames -----------------------------------------------------------------------------------
+
+_RENAME_NOREPLACE, _RENAME_EXCHANGE = 1, 2
+_AT_FDCWD = -100
+_renameat2_fn = None
+
+
+def _renameat2(src: Path, dst: Path, flags: int) -> bool:
+    """Linux renameat2; False where the C library or the file system lacks it (the caller falls back)."""
+    global _renameat2_fn
+    if not sys.platform.startswith("linux"):
+        return False
+    if _renameat2_fn is None:
+        try:
+            fn = ctypes.CDLL(None, use_errno=True).renameat2
+            fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+            fn.restype = ctypes.c_int
+        except (OSError, AttributeError):  # glibc < 2.28, or another libc
+            fn = False
+        _renameat2_fn = fn
+    if _renameat2_fn is False:
+        return False
+    if _renameat2_fn(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(dst), flags) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(dst))
+
+
+_TAKEN = (errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR, errno.EISDIR)
+
+
+def _rename_noreplace(src: Path, dst: Path) -> None:
+    """Rename ``src`` to ``dst``; ``FileExistsError`` if anything is at ``dst`` (an empty folder may be taken over)."""
+    try:
+        if _renameat2(src, dst, _RENAME_NOREPLACE):
+            return
+        if src.is_dir():
+            # os.rename refuses a file or a non-empty folder at dst; only an empty folder is replaced.
+            os.rename(src, dst)
+        else:
+            os.link(src, dst)  # a link never replaces
+            os.unlink(src)
+    except OSError as exc:
+        if exc.errno in _TAKEN:
+            raise FileExistsError(errno.EEXIST, "exists", str(dst)) from None
+        raise
+
+
+def _taken(out, option: str) -> OutputError:
+    return OutputError(
+        f"{_at(option, out)} appeared while this run was writing; it was left alone and nothing was written. "
+        "Run again with another path (or with --overwrite, if it is advtok's own output)."
+    )
+
+
+def commit(tmp: Path, out: Path, *, kind: str, overwrite: bool = False, option: str = "") -> None:
+    """Put the finished ``tmp`` at ``out``: a no-replace rename, or with ``overwrite`` an atomic swap.
+
+    Something at ``out`` is replaced only with ``overwrite`` and only if it is
+    advtok's own output of ``kind``; otherwise ``OutputError``, and ``tmp``
+    stays for the caller to remove.
+    """
+    for _ in range(3):
+        try:
+            _rename_noreplace(tmp, out)
+            return
+        except FileExistsError:
+            pass
+        if _empty_dir(out):  # an empty folder holds nothing: take it over
+            try:
+                os.rmdir(out)
+            except OSError:
+                pass
+            continue
+        if not overwrite or not owned(out, kind):
+            raise _taken(out, option) if not overwrite else OutputError(
+                f"{_at(option, out)} is not {KINDS[kind].name} (anymore); advtok replaces only what it wrote itself, "
+                "so it was left alone and nothing was written.")
+        _swap(tmp, out, kind, option)
+        return
+    raise _taken(out, option)
+
+
+def _swap(tmp: Path, out: Path, kind: str, option: str) -> None:
+    """Replace advtok's own output at ``out`` with ``tmp``; at no moment is neither complete."""
+    if _renameat2(tmp, out, _RENAME_EXCHANGE):
+        # ``tmp`` now holds what was at ``out``. If that was something else (it took the place of the output
+        # between the check and the swap), swap back and leave it alone.
+        if not owned(tmp, kind):
+            try:
+                _renameat2(tmp, out, _RENAME_EXCHANGE)
+            except OSError:
+                kept = out.parent / f"{out.name}.kept-{os.getpid()}"  # not a leftover name: never removed
+                os.rename(tmp, kept)
+                raise OutputError(f"{_at(option, out)} was replaced while this run was writing; what was there "
+                                  f"is kept at {kept}") from None
+            raise _taken(out, option)
+        _remove(tmp)
+        return
+    # Portable: move the old output aside under a name the next run recognizes, then put the new one in place.
+    old = out.parent / f".{out.name}{OLD_MARK}{os.getpid()}"
+    os.rename(out, old)
+    if not owned(old, kind):
+        os.rename(old, out)
+        raise _taken(out, option)
+    try:
+        _rename_noreplace(tmp, out)
+    except FileExistsError:
+        raise OutputError(
+            f"{_at(option, out)} appeared while this run was replacing it; it was left alone, and the previous output "
+            f"is at {old}."
+        ) from None
+    _remove(old)
+
+
+# -- the two shapes of output ------------------------------------------------------------------
+
+@contextmanager
+def new_directory(path, overwrite: bool = False, *, kind: str = "tokenizer", sources: Iterable = (),
+                  option: str = ""):
+    """Yield a hidden partial folder beside ``path``; on success it is put at ``path`` atomically.
+
+    ``path`` is checked first (``prepare``). An exception (or an interrupt)
+    removes the partial and leaves ``path`` as it was; a run killed outright
+    leaves a hidden partial, which the next run for the same path removes.
 
     >>> import tempfile, pathlib
     >>> root = pathlib.Path(tempfile.mkdtemp())
@@ -56,16 +396,39 @@ def new_directory(path, overwrite: bool = False):
     >>> sorted(p.name for p in (root / "out").iterdir())
     ['a.txt']
     """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise ArtifactError(f"{path} already exists; choose a new path or pass overwrite=True")
-    tmp = partial_dir(path)
-    tmp.mkdir()
+    out = prepare(path, kind=kind, overwrite=overwrite, sources=sources, option=option)
+    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
+    try:
+        tmp.mkdir()
+    except OSError as exc:
+        raise OutputError(f"{_at(option, path)}: cannot create {tmp} ({exc.strerror or exc}); "
+                          "choose a folder you can write to.") from None
     try:
         yield tmp
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        commit(tmp, out, kind=kind, overwrite=overwrite, option=option)
+    finally:
+        _remove(tmp)
+
+
+def write_file(path, data: str | bytes, *, kind: str, sources: Iterable = (), option: str = "") -> Path:
+    """Write one file atomically; an existing file is replaced only if advtok wrote it (of ``kind``).
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "r.json"
+    >>> write_file(p, '{"advtok_report": 1}', kind="report-json").read_text()
+    '{"advtok_report": 1}'
+    """
+    out = prepare(path, kind=kind, overwrite=True, sources=sources, option=option)
+    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
+    raw = data.encode("utf-8") if isinstance(data, str) else data
+    try:
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(raw)
+        except OSError as exc:
+            raise OutputError(f"{_at(option, path)}: cannot write {tmp} ({exc.strerror or exc}); "
+                              "choose a folder you can write to, with space left.") from None
+        commit(tmp, out, kind=kind, overwrite=True, option=option)
+    finally:
+        _remove(tmp)
+    return out

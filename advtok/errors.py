@@ -44,6 +44,10 @@ class DatasetError(AdvtokError):
     """A LeRobot dataset on disk is malformed or does not fit the request."""
 
 
+class OutputError(AdvtokError):
+    """An output path cannot be written: it overlaps an input, is taken, or its folder is unusable."""
+
+
 def require(module: str, extra: str, purpose: str):
     """Import ``module`` or raise a ``MissingExtraError`` naming the pip extra.
 

@@ -57,7 +57,10 @@ def load_reference(path) -> "Tokenizer":
                      normalizer=None, params=params, compat="pi-fast")
 
 
-def export_reference(tok, out, overwrite: bool = False) -> Path:
+EXPORT_MARKER = "advtok_export.json"  # says advtok wrote the folder, so --overwrite may replace it
+
+
+def export_reference(tok, out, overwrite: bool = False, *, sources=()) -> Path:
     """Write a compat FAST tokenizer in the reference flat layout (processor_config.json + tokenizer.json).
 
     The reference processor has no normalization step: whoever loads the
@@ -76,7 +79,8 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
     if code.tail_end is not None:
         raise AdvtokError("the reference layout has no vocabulary-tail mapping; fit without tail_end to export")
     out = Path(out)
-    with new_directory(out, overwrite) as tmp:
+    # ``sources`` (the tokenizer folder read) must not overlap ``out``; only advtok's own export is replaced.
+    with new_directory(out, overwrite, kind="pi-fast", sources=sources) as tmp:
         cfg = {
             "action_dim": tok.action_dim,
             "min_token": code.min_token,
@@ -91,4 +95,5 @@ def export_reference(tok, out, overwrite: bool = False) -> Path:
         if tok.normalizer is not None:
             # Not read by the reference; kept so that a person knows how to normalize.
             (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")
+        (tmp / EXPORT_MARKER).write_text(json.dumps({"format": "advtok-export", "layout": "pi-fast"}) + "\n")
     return out

@@ -272,31 +272,41 @@ class Tokenizer:
                          action_dim=self.action_dim, normalizer=self.normalizer, params=params, vlm=vlm,
                          compat=self.compat)
 
-    def save(self, path, overwrite: bool = False) -> Path:
-        """Write a directory with ``manifest.json`` (and ``bpe.json`` for FAST codes), atomically."""
-        path = Path(path)
-        with new_directory(path, overwrite) as tmp:
-            files = {}
-            fast = _fast_of(self.code)
-            if fast is not None:
-                data = fast.bpe.to_str().encode("utf-8")
-                (tmp / BPE_FILE).write_bytes(data)
-                files[BPE_FILE] = hashlib.sha256(data).hexdigest()
-            manifest = {
-                "format": FORMAT,
-                "format_version": FORMAT_VERSION,
-                "advtok_version": _version(),
-                "scheme": self.scheme,
-                "compat": self.compat,
-                "horizon": self.horizon,
-                "action_dim": self.action_dim,
-                "params": self.params,
-                "normalization": self.normalizer.to_json() if self.normalizer is not None else None,
-                "vlm": self.vlm.spec() if self.vlm is not None else None,
-                "files": files,
-            }
-            (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-        return path
+    def save(self, path, overwrite: bool = False, *, sources=(), extra: dict | None = None) -> Path:
+        """Write a directory with ``manifest.json`` (and ``bpe.json`` for FAST codes), atomically.
+
+        ``overwrite`` replaces only an advtok tokenizer folder; ``sources`` are
+        inputs the folder must not overlap; ``extra`` maps file names to JSON
+        written beside the manifest (fit-bpe's record of the dataset).
+        """
+        with new_directory(path, overwrite, kind="tokenizer", sources=sources) as tmp:
+            self.write_into(tmp)
+            for name, doc in (extra or {}).items():
+                (tmp / name).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        return Path(path)
+
+    def write_into(self, tmp: Path) -> None:
+        """Write the artifact's files into the existing, empty folder ``tmp`` (``save`` makes it atomic)."""
+        files = {}
+        fast = _fast_of(self.code)
+        if fast is not None:
+            data = fast.bpe.to_str().encode("utf-8")
+            (tmp / BPE_FILE).write_bytes(data)
+            files[BPE_FILE] = hashlib.sha256(data).hexdigest()
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "advtok_version": _version(),
+            "scheme": self.scheme,
+            "compat": self.compat,
+            "horizon": self.horizon,
+            "action_dim": self.action_dim,
+            "params": self.params,
+            "normalization": self.normalizer.to_json() if self.normalizer is not None else None,
+            "vlm": self.vlm.spec() if self.vlm is not None else None,
+            "files": files,
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
 
 
 def _check_on_error(on_error: str) -> str:

@@ -59,7 +59,7 @@ def export(
         raise AdvtokError(f"unknown export format {fmt!r}; expected one of: {', '.join(FORMATS)}")
     tok = advtok.load(tokdir)
     _check_exportable(tok, tokdir)
-    written = export_reference(tok, out, overwrite=overwrite)
+    written = export_reference(tok, out, overwrite=overwrite, sources=[tokdir])
     cfg = json.loads((written / CONFIG).read_text(encoding="utf-8"))
     files = sorted(p.name for p in written.iterdir())
     normalization = tok.normalizer.mode if tok.normalizer is not None else None

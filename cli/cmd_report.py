@@ -60,7 +60,7 @@ def report(
             rep.to_json(result, json_out)
             Console(stderr=True).print(f"wrote {json_out}")
     if html_out is not None:
-        html_out.write_text(rep.render_html(result), encoding="utf-8")
+        rep.write_html(result, html_out)
         Console(stderr=True).print(f"wrote {html_out}")
     check = result.get("check")
     if check is not None and not check["ok"]:

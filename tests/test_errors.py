@@ -106,7 +106,7 @@ def test_decoding_with_another_vlm_tokenizer_is_refused(tmp_path, toks):
 def test_save_refuses_existing_and_manifest_damage(tmp_path, toks):
     tok = toks["fast"]
     path = tok.save(tmp_path / "t")
-    with pytest.raises(advtok.errors.ArtifactError, match="already exists"):
+    with pytest.raises(advtok.errors.OutputError, match="already exists"):
         tok.save(path)
     (path / "bpe.json").write_text((path / "bpe.json").read_text().replace('"BPE"', '"BPE" '))
     with pytest.raises(advtok.errors.ArtifactError, match="does not match the hash"):

@@ -86,7 +86,8 @@ def test_export_json_output_and_overwrite(compat_dir, tmp_path):
     res = runner.invoke(app, ["export", "-f", "pi-fast", str(tokdir), str(out), "--json"])
     assert res.exit_code == 0, res.output
     info = json.loads(res.output)
-    assert {"processor_config.json", "tokenizer.json", "processing_advtok_fast.py", "bpe_tokenizer"} <= set(info["files"])
+    assert {"processor_config.json", "tokenizer.json", "processing_advtok_fast.py", "bpe_tokenizer",
+            "advtok_export.json"} <= set(info["files"])
     assert info["normalization"] is None
     assert main(["export", "--format", "pi-fast", str(tokdir), str(out)]) == 1  # exists
     assert main(["export", "--format", "pi-fast", str(tokdir), str(out), "--overwrite"]) == 0

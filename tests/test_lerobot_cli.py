@@ -122,10 +122,16 @@ def test_existing_out_is_refused_unless_overwrite(tmp_path, tiny_tok, capsys):
     assert main(["encode", str(FIXTURE), "--tokenizer", str(tiny_tok), "--out", str(out)]) == 1
     _one_error_line(capsys, str(out), "--overwrite")
     assert (out / "keep.txt").read_text() == "mine"
+    # --overwrite replaces only advtok's own output: a folder of the user's is left alone.
+    assert main(["encode", str(FIXTURE), "--tokenizer", str(tiny_tok), "--out", str(out), "--overwrite"]) == 1
+    _one_error_line(capsys, str(out), "not a dataset written by advtok encode")
+    assert (out / "keep.txt").read_text() == "mine"
+    (out / "keep.txt").unlink()
+    assert main(["encode", str(FIXTURE), "--tokenizer", str(tiny_tok), "--out", str(out)]) == 0  # empty: taken over
     assert main(["encode", str(FIXTURE), "--tokenizer", str(tiny_tok), "--out", str(out), "--overwrite"]) == 0
-    assert not (out / "keep.txt").exists() and (out / "meta" / "advtok.json").is_file()
+    assert (out / "meta" / "advtok.json").is_file()
     assert main(["encode", str(FIXTURE), "--tokenizer", str(tiny_tok), "--out", str(FIXTURE / "x")]) == 1
-    _one_error_line(capsys, "outside the source dataset")
+    _one_error_line(capsys, "lies inside the input")
 
 
 def test_workers_give_identical_files(tmp_path, tiny_tok, monkeypatch):

@@ -7,9 +7,7 @@ True
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -17,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from advtok.atomic import partial_dir
+from advtok.atomic import check_disjoint, prepare
 from advtok.errors import DatasetError
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
 from advtok.lerobot.reader import open_dataset, read_actions
@@ -92,10 +90,10 @@ def fit_dataset(
     import advtok
 
     progress = progress or _noop
-    out = Path(out).expanduser().resolve()
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise DatasetError(f"{out}: already exists and is not empty; choose another --out or pass --overwrite.")
+    # Checked before any work: not the dataset, not inside it, not containing it; replaced only if advtok's own.
+    out = prepare(out, kind="tokenizer", overwrite=overwrite, sources=[dataset], option="--out")
     src = open_dataset(dataset, action_key=action_key)
+    check_disjoint(out, src.inputs, "--out")  # also the folders its symlinks lead to
     H = horizon_steps(horizon, horizon_seconds, src.fps)
     if normalization == "auto":
         normalization = scheme_default_normalization(scheme)
@@ -169,20 +167,11 @@ def fit_dataset(
     clips = tok.clip_counts(chunks)
     progress("evaluate", 1, 1)
 
-    tmp = partial_dir(out)  # also removes the partial folders of killed runs
-    try:
-        tok.save(tmp)
-        (tmp / FIT_INFO).write_text(json.dumps({
-            "dataset": str(src.root), "codebase_version": src.version, "action_key": action_key,
-            "horizon": H, "fps": src.fps, "stride": stride, "max_chunks": max_chunks,
-            "chunks_fitted": int(len(chunks)), "windows_available": available, "normalization": normalization,
-        }, indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    tok.save(out, overwrite, sources=src.inputs, extra={FIT_INFO: {
+        "dataset": str(src.root), "codebase_version": src.version, "action_key": action_key,
+        "horizon": H, "fps": src.fps, "stride": stride, "max_chunks": max_chunks,
+        "chunks_fitted": int(len(chunks)), "windows_available": available, "normalization": normalization,
+    }})
 
     norm_clips = np.asarray(clips.get("normalization", np.zeros(src.action_dim)), dtype=np.int64)
     return FitResult(

@@ -16,8 +16,11 @@ columns) the reader warns and the data wins.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import re
+import stat
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,6 +89,12 @@ class LeRobotSource:
     files: list[DataFile]
     warnings: list[str] = field(default_factory=list)
     columns: tuple[str, ...] = ()  # the first data file's columns
+    links: tuple[Path, ...] = ()  # real paths that the dataset's symlinks lead to (inputs too)
+
+    @property
+    def inputs(self) -> tuple[Path, ...]:
+        """Every folder or file this dataset's data is read from: outputs must lie outside all of them."""
+        return (self.root, *self.links)
 
     @property
     def total_frames(self) -> int:
@@ -207,7 +216,9 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     root = Path(root).expanduser().resolve()
     info = _load_info(root)
     layout = layout_for(info.get("codebase_version"), where=str(root / INFO_PATH))
-    paths = sorted(p for p in (root / "data").rglob("*.parquet") if p.is_file()) if (root / "data").is_dir() else []
+    links: list[Path] = []  # where the dataset's symlinks lead: inputs too, like the root
+    data_dir = root / "data"
+    paths = [p for p in walk(root, links) if p.name.endswith(".parquet") and data_dir in p.parents]
     if not paths:
         raise DatasetError(
             f"{root / 'data'}: no parquet data files found; expected {layout.data_glob}. "
@@ -216,9 +227,10 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     fps = info.get("fps")
     fps = float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
 
+    _check_listed_files(root, info, layout, {p.relative_to(root).as_posix() for p in paths})
     src = LeRobotSource(
         root=root, info=info, layout=layout, fps=fps, action_key=action_key,
-        action_dim=0, action_arrow_type="", files=[],
+        action_dim=0, action_arrow_type="", files=[], links=tuple(links),
     )
     if fps is None:
         src.warn(f"{root / INFO_PATH}: no usable fps ({info.get('fps')!r}); --horizon-seconds will not work.")
@@ -280,6 +292,85 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     src.action_dim = _action_dim(src, arrow_type)
     _compare_with_info(src)
     return src
+
+
+def walk(folder: Path, links: list | None = None) -> list[Path]:
+    """Every file under ``folder``, sorted, with symlinked folders and files followed.
+
+    Paths keep the names under ``folder`` (a link's own path, not its
+    target's). A dangling link, a cycle of links or a folder that cannot be
+    listed is a ``DatasetError`` naming it: a file skipped here would be a file
+    silently missing from every output. ``links`` collects the real paths the
+    symlinks lead to.
+    """
+    found: list[Path] = []
+
+    def visit(where: Path, ancestors: frozenset) -> None:
+        try:
+            entries = sorted(os.scandir(where), key=lambda e: e.name)
+        except OSError as exc:
+            raise DatasetError(f"{where}: cannot be listed ({exc.strerror or exc}); make it readable.") from None
+        for entry in entries:
+            path = Path(entry.path)
+            try:
+                st = os.stat(path)  # follows symlinks
+            except OSError as exc:
+                if not entry.is_symlink():
+                    raise DatasetError(f"{path}: cannot be read ({exc.strerror or exc}); make it readable.") from None
+                target = os.readlink(path)
+                if exc.errno == errno.ELOOP:
+                    raise DatasetError(f"{path}: a cycle of symlinks (it leads to {target}); remove the link.") from None
+                raise DatasetError(
+                    f"{path}: a symlink to {target}, which {'does not exist' if exc.errno == errno.ENOENT else 'cannot be read'}; "
+                    "restore its target or remove the link."
+                ) from None
+            if entry.is_symlink() and links is not None:
+                links.append(Path(os.path.realpath(path)))
+            if stat.S_ISDIR(st.st_mode):
+                key = (st.st_dev, st.st_ino)
+                if key in ancestors:
+                    raise DatasetError(
+                        f"{path}: a symlink cycle: it leads back to {os.path.realpath(path)}, a folder that holds it; "
+                        "remove the link."
+                    )
+                visit(path, ancestors | {key})
+            elif stat.S_ISREG(st.st_mode):
+                found.append(path)
+
+    top = os.stat(folder)
+    visit(Path(folder), frozenset({(top.st_dev, top.st_ino)}))
+    return sorted(found)
+
+
+def _check_listed_files(root: Path, info: dict, layout: Layout, present: set[str]) -> None:
+    """v3.0 lists each episode's data file in meta/episodes: a listed file that is missing is an error.
+
+    Without this the episodes of a lost file would drop out silently (the
+    counts that disagree are only warned about, since the data wins).
+    Metadata that cannot be used for this check is left to the other checks.
+    """
+    if layout.version != "v3.0" or not (root / layout.episodes_meta).is_dir():
+        return
+    template = info.get("data_path") or layout.data_path
+    listed: set[str] = set()
+    try:
+        for meta in walk(root / layout.episodes_meta):
+            if not meta.name.endswith(".parquet"):
+                continue
+            t = _pq().read_table(meta, columns=["data/chunk_index", "data/file_index"], **READ)
+            for c, f in zip(t.column(0).to_pylist(), t.column(1).to_pylist()):
+                listed.add(template.format(chunk_index=c, file_index=f))
+    except DatasetError:
+        raise
+    except Exception:  # older or hand-made metadata: nothing reliable to compare with
+        return
+    missing = sorted(listed - present)
+    if missing:
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise DatasetError(
+            f"{root}: {root / layout.episodes_meta} lists data files that are missing: {', '.join(missing[:3])}{more}; "
+            "restore them from the original dataset."
+        )
 
 
 def _action_dim(src: LeRobotSource, arrow_type) -> int:

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from advtok import _parallel
-from advtok.atomic import partial_dir
+from advtok.atomic import new_directory, prepare
 from advtok.errors import AdvtokError, DatasetError, require
 from advtok.lerobot import engines, unchanged as unchanged_files
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
@@ -64,7 +64,7 @@ from advtok.lerobot.layouts import (
     TOKENS_COLUMN,
 )
 from advtok.lerobot.parquet_append import Unsupported, append_columns, int32_columns
-from advtok.lerobot.reader import READ, LeRobotSource, _short, actions_from_column, open_dataset, parquet_file
+from advtok.lerobot.reader import READ, LeRobotSource, _short, actions_from_column, open_dataset, parquet_file, walk
 
 Progress = Callable[[str, int, int], None]
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
@@ -600,14 +600,9 @@ def _encode_jobs(group: list[tuple]) -> list[FileSummary]:
 # --------------------------------------------------------------------------- the whole dataset
 
 
-def _check_out(src: LeRobotSource, out: Path, overwrite: bool) -> None:
-    root = src.root
-    if out == root or root in out.parents or out in root.parents:
-        raise DatasetError(f"{out}: the output must lie outside the source dataset {root} (and not contain it); choose another --out.")
-    if out.exists() and not overwrite:
-        raise DatasetError(f"{out}: already exists; choose another --out or pass --overwrite to replace it.")
-    if out.exists() and not out.is_dir():
-        raise DatasetError(f"{out}: exists and is not a folder; choose another --out.")
+def _check_out(src: LeRobotSource, tok_dir: Path, out: Path, overwrite: bool) -> Path:
+    """Refuse an --out that overlaps the inputs, or that exists and is not to be replaced; its real path."""
+    return prepare(out, kind="dataset", overwrite=overwrite, sources=[*src.inputs, tok_dir], option="--out")
 
 
 def _resolve_tokenizer(tok_dir: Path, scheme: str | None, vlm_tokenizer: str | None):
@@ -675,7 +670,7 @@ def encode_dataset(
         if fit_info.is_file():
             action_key = json.loads(fit_info.read_text()).get("action_key", "action")
     src = open_dataset(dataset, action_key=action_key)
-    _check_out(src, out, overwrite)
+    out = _check_out(src, tok_dir, out, overwrite)
     engines.check_engine(engine)
     unchanged_files.check_target(unchanged, src.root, out)
     tok, changed = _resolve_tokenizer(tok_dir, scheme, vlm_tokenizer)
@@ -694,13 +689,14 @@ def encode_dataset(
         raise DatasetError(f"{tok_dir}: the tokenizer records no horizon; pass --horizon.")
     pad_id = int(tok.pad_id)
 
-    tmp = partial_dir(out)  # also removes the partial folders of killed runs
-    scratch = tmp / ".advtok-scratch"
-    try:
+    # Built in a hidden folder beside --out and put in place whole; see advtok.atomic.
+    with new_directory(out, overwrite, kind="dataset", sources=[*src.inputs, tok_dir], option="--out") as tmp:
+        scratch = tmp / ".advtok-scratch"
         (tmp / "meta").mkdir(parents=True)
         tok_copy = tmp / TOKENIZER_DIR
         if changed:
-            tok.save(tok_copy)
+            tok_copy.mkdir()
+            tok.write_into(tok_copy)
         else:
             shutil.copytree(tok_dir, tok_copy)
         jobs = file_jobs(src, H, tok_copy, scratch)
@@ -770,17 +766,7 @@ def encode_dataset(
             },
             "warnings": list(src.warnings),
         }
-        (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")
-        if out.exists():  # --overwrite: swap in the finished copy, then drop the old one
-            trash = out.parent / f".{out.name}.advtok-old-{os.getpid()}"
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # last: it marks the output as advtok's
     seconds = time.perf_counter() - t0
     lengths_mean = total_tokens / max(1, frames)
     return EncodeResult(
@@ -904,7 +890,8 @@ def _run(fn, items: list, pool, stage: str, progress: Progress, size: Callable =
 def _copy_other_files(src: LeRobotSource, tmp: Path, progress: Progress, unchanged: str = "copy") -> None:
     data = {f.path for f in src.files}
     skip = {src.root / INFO_PATH}
-    others = [p for p in src.root.rglob("*") if p.is_file() and p not in data and p not in skip]
+    # Symlinked folders and files are followed; a copy (the default) is a real file, not dependent on the link.
+    others = [p for p in walk(src.root) if p not in data and p not in skip]
     progress("copy", 0, len(others))
     for n, p in enumerate(others):
         dst = tmp / p.relative_to(src.root)

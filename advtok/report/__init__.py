@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from advtok.report.compare import parse_schemes, report_chunks, to_json
 from advtok.report.dataset import report_dataset
-from advtok.report.html import render_html
+from advtok.report.html import render_html, write_html
 from advtok.report.metrics import evaluate, round_trip_bound
 from advtok.report.sweep import parse_sweep
 from advtok.report.table import render_table
@@ -29,4 +29,5 @@ __all__ = [
     "report_dataset",
     "round_trip_bound",
     "to_json",
+    "write_html",
 ]

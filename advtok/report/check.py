@@ -68,7 +68,7 @@ class EncodedDataset:
         import pyarrow.parquet as pq
 
         from advtok.lerobot import ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
-        from advtok.lerobot.reader import actions_from_column
+        from advtok.lerobot.reader import actions_from_column, walk
 
         root = Path(root).expanduser().resolve()
         meta_path = root / ADVTOK_META
@@ -89,7 +89,7 @@ class EncodedDataset:
             info = json.loads(info_path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             info = {}
-        paths = sorted(p for p in (root / "data").rglob("*.parquet") if p.is_file()) if (root / "data").is_dir() else []
+        paths = [p for p in walk(root / "data") if p.name.endswith(".parquet")] if (root / "data").is_dir() else []
         if not paths:
             raise DatasetError(f"{root / 'data'}: no parquet data files; expected the files 'advtok encode' wrote.")
 

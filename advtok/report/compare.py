@@ -322,7 +322,14 @@ def to_json(result: dict[str, Any], path=None, *, indent: int = 1) -> str:
 
     text = json.dumps(jsonable(result), indent=indent, allow_nan=False)
     if path is not None:
-        from pathlib import Path
-
-        Path(path).write_text(text + "\n", encoding="utf-8")
+        write_report(path, text + "\n", result, kind="report-json", option="--json")
     return text
+
+
+def write_report(path, text: str, result: dict[str, Any], *, kind: str, option: str) -> None:
+    """Write a report file atomically, never into the dataset or a tokenizer it read, nor over a file advtok did not write."""
+    from advtok.atomic import write_file
+
+    sources = [(result.get("source") or {}).get("path")]
+    sources += [s.get("source") for s in result.get("schemes") or [] if not s.get("fitted_here")]
+    write_file(path, text, kind=kind, sources=[s for s in sources if isinstance(s, str)], option=option)

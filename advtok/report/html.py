@@ -249,9 +249,17 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
     parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{escape(n)}</li>" for n in notes) + "</ul>")
     data = json.dumps(result, allow_nan=False, default=_json_default).replace("</", "<\\/")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<meta name=\"generator\" content=\"advtok report\">"  # lets a later run know it may replace the file
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>{escape(title)}</title>"
             f"<style>{CSS}</style></head><body><main>{''.join(parts)}</main>"
             f'<script type="application/json" id="advtok-report">{data}</script></body></html>\n')
+
+
+def write_html(result: dict[str, Any], path, *, title: str | None = None) -> None:
+    """Write ``render_html(result)`` to ``path`` atomically (see ``advtok.atomic.write_file``)."""
+    from advtok.report.compare import write_report
+
+    write_report(path, render_html(result, title=title), result, kind="report-html", option="--html")
 
 
 def _json_default(o):
