@@ -220,10 +220,10 @@ def _kill_loop(cmd, out: Path, complete, rounds: int, cwd: Path, budget: float) 
     """Run ``cmd`` and SIGKILL it at random times; after each kill ``out`` must be a complete output."""
     seen = set()
     rng = random.Random(1)
-    for _ in range(rounds):
+    for n in range(rounds):
         proc = subprocess.Popen([str(ADVTOK), *map(str, cmd)], cwd=cwd, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0, budget))
+        time.sleep(rng.uniform(0, budget) if n % 2 else rng.uniform(0.6 * budget, budget))  # half near the end
         proc.send_signal(signal.SIGKILL)
         code = proc.wait()
         seen.add("finished" if code == 0 else "killed")
