@@ -216,14 +216,36 @@ def _complete_dataset(path: Path, files: int) -> bool:
     return (path / "meta" / "advtok.json").is_file() and len(list((path / "data").rglob("*.parquet"))) == files
 
 
-def _kill_loop(cmd, out: Path, complete, rounds: int, cwd: Path, budget: float) -> set[str]:
-    """Run ``cmd`` and SIGKILL it at random times; after each kill ``out`` must be a complete output."""
+def _bulk_up(out: Path, files: int = 8000) -> None:
+    """Make the old output big, so that removing it takes a while (junk beside its own files)."""
+    if not (out / "junk-0").exists():
+        for i in range(files):
+            (out / f"junk-{i}").touch()
+
+
+def _kill_loop(cmd, out: Path, complete, rounds: int, cwd: Path, budget: float, before=None,
+               after_partial: float | None = None, last_file: str = "") -> set[str]:
+    """Run ``cmd`` and SIGKILL it at random times; after each kill ``out`` must be a complete output.
+
+    With ``after_partial``, every other kill comes at a random moment within that many seconds after the
+    hidden partial output (or ``last_file`` in it, the last file written) appears: around the moment the
+    output is put in place.
+    """
     seen = set()
     rng = random.Random(1)
     for n in range(rounds):
+        if before is not None:
+            before(out)
         proc = subprocess.Popen([str(ADVTOK), *map(str, cmd)], cwd=cwd, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0, budget) if n % 2 else rng.uniform(0.6 * budget, budget))  # half near the end
+        if after_partial and n % 2 == 0:
+            deadline = time.monotonic() + 120
+            partial = out.parent / f".{out.name}.advtok-partial-{proc.pid}" / last_file
+            while proc.poll() is None and time.monotonic() < deadline and not partial.exists():
+                time.sleep(0.001)
+            time.sleep(rng.uniform(0, after_partial))
+        else:
+            time.sleep(rng.uniform(0, budget) if n % 2 else rng.uniform(0.6 * budget, budget))  # half near the end
         proc.send_signal(signal.SIGKILL)
         code = proc.wait()
         seen.add("finished" if code == 0 else "killed")
@@ -235,18 +257,22 @@ def test_killed_overwrite_always_leaves_old_or_new_and_the_next_run_cleans_up(tm
     ds = copy_fixture(tmp_path)
     fit = tmp_path / "fit"
     run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", check=0)
+    _bulk_up(fit)
     t0 = time.monotonic()
     run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite", check=0)
     fit_time = time.monotonic() - t0
+    # The old tokenizer is made big each round: a run that deleted it before putting the new one in place
+    # (as fit-bpe once did) is then caught with neither complete.
     seen = _kill_loop(["fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite"],
-                      fit, _complete_tokenizer, 10, tmp_path, fit_time * 1.1)
+                      fit, _complete_tokenizer, 8, tmp_path, fit_time * 1.1, before=_bulk_up, after_partial=0.3)
     enc = tmp_path / "enc"
     run("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
     t0 = time.monotonic()
     run("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
     enc_time = time.monotonic() - t0
     seen |= _kill_loop(["encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite"], enc,
-                       lambda p: _complete_dataset(p, 1), 10, tmp_path, enc_time * 1.1)
+                       lambda p: _complete_dataset(p, 1), 6, tmp_path, enc_time * 1.1, before=_bulk_up,
+                       after_partial=0.3, last_file="meta/advtok.json")
     assert "killed" in seen
     # The next run removes every leftover of the killed ones.
     run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite", check=0)
