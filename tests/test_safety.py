@@ -136,6 +136,11 @@ def test_encode_export_and_report_refuse_outputs_that_overlap_an_input(tmp_path,
     refused(run("report", ds, "--tokenizer", mytok, "--html", ds / "r.html"), "--html", "lies inside", ds)
     refused(run("report", ds, "--tokenizer", mytok, "--json", ds / "meta" / "r.json"), "--json", "lies inside", ds)
     refused(run("report", ds, "--tokenizer", mytok, "--html", mytok / "r.html"), "lies inside", mytok)
+    npy = tmp_path / "chunks.npy"
+    np.save(npy, np.cumsum(np.random.default_rng(0).normal(size=(64, 4, 2)), axis=1))
+    npy_before = npy.read_bytes()
+    refused(run("report", npy, "--schemes", "bins", "--json", npy), "--json", "is the input", npy)
+    assert npy.read_bytes() == npy_before
     assert tree(ds) == before and tree(mytok) == tok_before
 
 
