@@ -555,7 +555,12 @@ class SymbolBPE:
         self._merger = Merger.from_tokenizer(model) if _symbol_kernels() else None
 
     @classmethod
-    def train(cls, codes: np.ndarray, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
+    def train(cls, codes, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
+        """Train on rows of symbols: an (N, K) array, or ragged ``(flat, lengths)`` (rows with escapes)."""
+        if isinstance(codes, tuple):
+            rows = ragged.split(np.asarray(codes[0], dtype=np.int64), codes[1])
+        else:
+            rows = np.asarray(codes, dtype=np.int64)
         if alphabet_size > cls.MAX_ALPHABET:
             raise AdvtokError(f"the code range needs {alphabet_size} symbols, more than the {cls.MAX_ALPHABET} "
                               "advtok's BPE supports; lower the scale")
@@ -574,7 +579,7 @@ class SymbolBPE:
             limit_alphabet=alphabet_size,
             max_token_length=None,
         )
-        tok.train_from_iterator((cls._row_str(r) for r in np.asarray(codes, dtype=np.int64)), trainer=trainer)
+        tok.train_from_iterator((cls._row_str(r) for r in rows), trainer=trainer)
         # Symbols the data never showed are still part of the alphabet: make sure each has an id.
         missing = [chr(cls.BASE + i) for i in range(alphabet_size) if chr(cls.BASE + i) not in tok.get_vocab()]
         if missing:
@@ -601,9 +606,34 @@ class SymbolBPE:
                 if len(results) == 1:
                     return results[0][:2]
                 return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
-        strs = [self._row_str(r) for r in np.asarray(codes, dtype=np.int64)]
+        return self._encode_hf(np.asarray(codes, dtype=np.int64))
+
+    def encode_ragged(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of different lengths (symbols in [0, alphabet)) -> (flat int32 ids, lengths), through HF
+        tokenizers, whose merge gives the same ids as the compiled loop."""
+        return self._encode_hf(ragged.split(np.asarray(flat, dtype=np.int64), lengths))
+
+    def _encode_hf(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        strs = [self._row_str(r) for r in rows]
         flat, lengths = ragged.concat([e.ids for e in self.tokenizer.encode_batch(strs)])
         return flat.astype(np.int32), lengths
+
+    def symbols(self, flat: np.ndarray, lengths: np.ndarray):
+        """Ragged ids -> (the symbols they spell, flat; symbols per row; rows holding an id outside the
+        vocabulary, whose symbols are meaningless)."""
+        n = len(lengths)
+        row_of = np.repeat(np.arange(n), lengths)
+        bad = (flat < 0) | (flat >= self.vocab_size)
+        vals, vlen = ragged.gather(self._flat, self._off, self._len, np.where(bad, 0, flat))
+        count = np.bincount(row_of, weights=vlen, minlength=n).astype(np.int64)
+        return vals, count, np.bincount(row_of[bad], minlength=n) > 0
+
+    def why_bad_id(self, flat: np.ndarray, lengths: np.ndarray, i: int) -> str:
+        """The reason row ``i`` (which holds an id outside the vocabulary) is invalid."""
+        start = int(np.sum(lengths[:i]))
+        seq = flat[start : start + int(lengths[i])]
+        out = seq[(seq < 0) | (seq >= self.vocab_size)]
+        return f"id {int(out[0])} is outside the vocabulary 0..{self.vocab_size - 1}"
 
     def decode(self, flat: np.ndarray, lengths: np.ndarray, k: int, dequant: tuple[int, float] | None = None):
         """Ragged ids -> (codes (N, K), valid (N,), reasons); every token is whole symbols.
@@ -611,12 +641,8 @@ class SymbolBPE:
         ``dequant=(offset, scale)`` gives float64 ``(code + offset) / scale`` instead (zeros where invalid).
         """
         n = len(lengths)
-        row_of = np.repeat(np.arange(n), lengths)
-        bad = (flat < 0) | (flat >= self.vocab_size)
-        safe = np.where(bad, 0, flat)
-        vals, vlen = ragged.gather(self._flat, self._off, self._len, safe)
-        count = np.bincount(row_of, weights=vlen, minlength=n).astype(np.int64)
-        valid = (np.bincount(row_of[bad], minlength=n) == 0) & (count == k)
+        vals, count, bad_id = self.symbols(flat, lengths)
+        valid = ~bad_id & (count == k)
         codes = np.zeros((n, k), dtype=np.int64)
         if valid.all():
             codes[:] = vals.reshape(n, k)
@@ -626,12 +652,8 @@ class SymbolBPE:
             if rows.size:
                 codes[rows] = vals[start[rows][:, None] + np.arange(k)]
         reasons: list[str | None] = [None] * n
-        offsets = np.concatenate([[0], np.cumsum(lengths)])
         for i in np.flatnonzero(~valid).tolist():
-            seq = flat[offsets[i] : offsets[i + 1]]
-            out = seq[(seq < 0) | (seq >= self.vocab_size)]
-            reasons[i] = (f"id {int(out[0])} is outside the vocabulary 0..{self.vocab_size - 1}" if out.size
-                          else f"decodes to {int(count[i])} values, expected {k}")
+            reasons[i] = self.why_bad_id(flat, lengths, i) if bad_id[i] else f"decodes to {int(count[i])} values, expected {k}"
         if dequant is not None:
             return np.where(valid[:, None], (codes + dequant[0]) / dequant[1], 0.0), valid, reasons
         return codes, valid, reasons

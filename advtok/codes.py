@@ -33,6 +33,10 @@ def _quantize_kernel(dtype):
     return _jit.quantize if _jit else None
 
 
+# Escape reach is kept below 2**30 so that quantized codes 0..2*reach fit the int32 the loops write.
+ESCAPE_REACH_CAP = (1 << 30) - 1
+
+
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
     """Map code id i onto ``tail_end - 1 - i``, the tail of a VLM vocabulary (its own inverse)."""
     return ids if tail_end is None else (tail_end - 1 - ids).astype(ids.dtype)
@@ -51,9 +55,15 @@ class FastCode(_Encodes):
     """FAST: DCT along time, ``round(coef * scale)``, frequency-major flatten, BPE.
 
     ``compat`` reproduces the reference processor: values below ``min_token``
-    clip to it and there is no upper clip. Otherwise codes are clipped to the
-    alphabet on both sides (and counted); with normalized input the alphabet
-    covers every possible coefficient, so nothing is clipped.
+    clip to it and there is no upper clip.
+
+    advtok's own code (``compat`` false) gives each value in ``min_token..-min_token``
+    one BPE symbol; with ``escape_digits`` m > 0 (every code fitted since escapes
+    exist) a value beyond that core is written as an escape symbol (one per sign)
+    followed by m base-(core size) digits of its distance past the core, so large
+    coefficients from values beyond q01/q99 are encoded, not clipped. Only values
+    beyond ``reach`` clip, and they are counted. Without escapes (artifacts saved
+    before them) codes clip to the alphabet on both sides, as they did.
     """
 
     bpe: "ByteLevelBPE | SymbolBPE"
@@ -62,29 +72,41 @@ class FastCode(_Encodes):
     alphabet_size: int
     compat: bool
     tail_end: int | None = None
+    escape_digits: int = 0
 
     @property
     def vocab_size(self) -> int:
         return self.bpe.vocab_size
 
-    def _quantized(self, x: np.ndarray) -> tuple[np.ndarray, int]:
-        """Codes ``round(DCT(x) * scale) - min_token`` (N, H*D), clipped to the alphabet, and how many were clipped.
+    @property
+    def reach(self) -> int:
+        """The largest ``|round(coef * scale)|`` the code represents (escape mode); beyond it values clip."""
+        r = -self.min_token
+        return r + (2 * r + 1) ** self.escape_digits
 
-        ``compat`` clips below only, as the reference does, and transforms as it does (pocketfft,
-        in the input's float type). advtok's own code transforms with ``DCT.sums``, in float64;
-        with the C library built, the transform and the quantization are one pass.
+    def _quantized(self, x: np.ndarray) -> tuple[np.ndarray, int]:
+        """Codes ``round(DCT(x) * scale) - offset`` (N, H*D) in ``0..high``, and how many were clipped to that.
+
+        Without escapes, offset is ``min_token`` and high the alphabet's last symbol (``compat`` clips
+        below only, as the reference does, and transforms as it does: pocketfft, in the input's float
+        type). With escapes the window is ``-reach..reach`` (offset ``-reach``). advtok's own code
+        transforms with ``DCT.sums``, in float64; with the C library built, transform and
+        quantization are one pass.
         """
         n, h, d = x.shape
-        high = -1 if self.compat else self.alphabet_size - 1
+        if self.escape_digits:
+            offset, high = -self.reach, 2 * self.reach
+        else:
+            offset, high = self.min_token, -1 if self.compat else self.alphabet_size - 1
         if not self.compat and _native.lib is not None:
-            v, below, above, _ = _native.dct_quantize(x, dct_matrix(h), self.scale, self.min_token, high)
+            v, below, above, _ = _native.dct_quantize(x, dct_matrix(h), self.scale, offset, high)
             return v, below + above
         coef = DCT().forward(x) if self.compat else DCT().sums(x)
         quantize = _quantize_kernel(coef.dtype)
         if quantize is not None:
-            v, below, above, _ = quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), self.min_token, high)
+            v, below, above, _ = quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), offset, high)
             return v, below + above
-        v = Pipeline((Quantize(self.scale), FrequencyMajor(h, d))).forward(coef).astype(np.int64) - self.min_token
+        v = Pipeline((Quantize(self.scale), FrequencyMajor(h, d))).forward(coef).astype(np.int64) - offset
         clipped = (v < 0) | (v > high) if high >= 0 else v < 0
         return np.clip(v, 0, high if high >= 0 else None), int(clipped.sum())
 
@@ -93,6 +115,9 @@ class FastCode(_Encodes):
 
     def encode_flat(self, x: np.ndarray):
         v, clipped = self._quantized(x)
+        if self.escape_digits:
+            flat, lengths = self._encode_escaped(v - self.reach)
+            return _tail(flat, self.tail_end), lengths, clipped
         if not self.compat:
             flat, lengths = self.bpe.encode_flat(v)
             return _tail(flat, self.tail_end), lengths, clipped
@@ -109,11 +134,104 @@ class FastCode(_Encodes):
                 "or refit on data like it")
         return _tail(flat, self.tail_end), lengths, clipped
 
+    def _encode_escaped(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed codes (N, K) -> ids. Rows within the core take the compiled merge of fixed-width rows;
+        the few rows holding an escape are ragged and go through HF tokenizers, which merges alike."""
+        r = -self.min_token
+        escaped = (np.abs(values) > r).any(axis=1)
+        if not escaped.any():
+            return self.bpe.encode_flat(values + r)
+        plain = self.bpe.encode_flat(values[~escaped] + r)
+        symbols = escape_symbols(values[escaped], r, self.escape_digits)
+        return ragged.merge_rows(escaped, plain, self.bpe.encode_ragged(*symbols))
+
     def decode(self, flat, lengths, h: int, d: int):
-        # Codes come back as (code + min_token) / scale: the inverse of Quantize, in the decoding pass.
-        coef, valid, reasons = self.bpe.decode(_tail(flat, self.tail_end), lengths, h * d,
-                                               dequant=(self.min_token, float(self.scale)))
+        ids = _tail(flat, self.tail_end)
+        if self.escape_digits:
+            coef, valid, reasons = self._decode_escaped(ids, lengths, h * d)
+        else:  # codes come back as (code + min_token) / scale: the inverse of Quantize, in the decoding pass
+            coef, valid, reasons = self.bpe.decode(ids, lengths, h * d, dequant=(self.min_token, float(self.scale)))
         return DCT().inverse(FrequencyMajor(h, d).inverse(coef)), valid, reasons
+
+    def _decode_escaped(self, ids, lengths, k: int):
+        n = len(lengths)
+        symbols, counts, bad_id = self.bpe.symbols(ids, lengths)
+        values, nvals, bad_escape = unescape_symbols(symbols, counts, -self.min_token, self.escape_digits)
+        valid = ~bad_id & ~bad_escape & (nvals == k)
+        coef = np.zeros((n, k))
+        if valid.all():
+            coef[:] = values.reshape(n, k) / float(self.scale)
+        else:
+            rows = np.flatnonzero(valid)
+            if rows.size:
+                start = np.cumsum(nvals) - nvals
+                coef[rows] = values[start[rows][:, None] + np.arange(k)] / float(self.scale)
+        reasons: list[str | None] = [None] * n
+        for i in np.flatnonzero(~valid).tolist():
+            reasons[i] = (self.bpe.why_bad_id(ids, lengths, i) if bad_id[i] else
+                          f"an escape symbol lacks its {self.escape_digits} digits" if bad_escape[i] else
+                          f"decodes to {int(nvals[i])} values, expected {k}")
+        return coef, valid, reasons
+
+
+def escape_digits_for(core_radius: int, needed: int, cap: int = ESCAPE_REACH_CAP) -> int:
+    """The fewest digits (at least 1) whose reach ``r + (2r+1)**m`` is at least ``needed``, within ``cap``."""
+    base, m = 2 * core_radius + 1, 1
+    while core_radius + base ** m < needed and core_radius + base ** (m + 1) <= cap:
+        m += 1
+    return m
+
+
+def escape_symbols(values: np.ndarray, r: int, digits: int) -> tuple[np.ndarray, np.ndarray]:
+    """Signed codes (N, K) -> symbol rows (flat, lengths): ``v + r`` for |v| <= r; otherwise the escape
+    ``2r+1`` (positive) or ``2r+2`` (negative), then ``|v| - r - 1`` in ``digits`` base-(2r+1) digits,
+    least significant first.
+
+    >>> flat, lengths = escape_symbols(np.array([[0, 3, -2]]), 1, 2)
+    >>> flat.tolist(), lengths.tolist()
+    ([1, 3, 1, 0, 4, 0, 0], [7])
+    """
+    v = np.asarray(values, dtype=np.int64)
+    base = 2 * r + 1
+    big = np.abs(v) > r
+    width = np.where(big, 1 + digits, 1)
+    lengths = width.sum(axis=1)
+    width, v, big = width.reshape(-1), v.reshape(-1), big.reshape(-1)
+    start = np.cumsum(width) - width
+    out = np.empty(int(width.sum()), dtype=np.int64)
+    out[start[~big]] = v[~big] + r
+    at, vb = start[big], v[big]
+    out[at] = np.where(vb > 0, base, base + 1)
+    mag = np.abs(vb) - r - 1
+    for j in range(digits):
+        out[at + 1 + j] = mag % base
+        mag //= base
+    return out, lengths
+
+
+def unescape_symbols(symbols: np.ndarray, counts: np.ndarray, r: int, digits: int):
+    """The inverse of ``escape_symbols`` on ragged rows: (values flat, values per row, rows whose escapes
+    are malformed: cut off by the row's end, or followed by an escape where a digit belongs)."""
+    n = len(counts)
+    base = 2 * r + 1
+    row = np.repeat(np.arange(n), counts)
+    end = np.repeat(np.cumsum(counts), counts)
+    bad = np.zeros(n, dtype=bool)
+    is_digit = np.zeros(symbols.size, dtype=bool)
+    values = symbols.astype(np.int64) - r
+    esc = np.flatnonzero(symbols >= base)
+    short = esc + digits >= end[esc]
+    bad[row[esc[short]]] = True
+    esc = esc[~short]
+    mag = np.zeros(esc.size, dtype=np.int64)
+    for j in range(digits, 0, -1):
+        digit = symbols[esc + j].astype(np.int64)
+        bad[row[esc + j][digit >= base]] = True
+        mag = mag * base + np.where(digit >= base, 0, digit)
+        is_digit[esc + j] = True
+    values[esc] = np.where(symbols[esc] == base, 1, -1) * (r + 1 + mag)
+    keep = ~is_digit
+    return values[keep], np.bincount(row[keep], minlength=n), bad
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,6 +23,27 @@ def gather(table_flat: np.ndarray, table_off: np.ndarray, table_len: np.ndarray,
     return table_flat[pos], lens
 
 
+def merge_rows(second: np.ndarray, first_rows, second_rows) -> tuple[np.ndarray, np.ndarray]:
+    """Interleave two ragged sets back into row order: row i comes from ``second_rows`` where
+    ``second[i]``, else from ``first_rows`` (each a (flat, lengths) pair, in row order).
+
+    >>> flat, lens = merge_rows(np.array([False, True, False]), (np.array([1, 2, 3]), np.array([1, 2])),
+    ...                         (np.array([9]), np.array([1])))
+    >>> flat.tolist(), lens.tolist()
+    ([1, 9, 2, 3], [1, 1, 2])
+    """
+    (fa, la), (fb, lb) = first_rows, second_rows
+    lengths = np.empty(second.size, dtype=np.int64)
+    lengths[~second], lengths[second] = la, lb
+    starts = np.cumsum(lengths) - lengths
+    out = np.empty(int(lengths.sum()), dtype=np.result_type(fa, fb))
+    for flat, lens, rows in ((fa, la, ~second), (fb, lb, second)):
+        lens = np.asarray(lens, dtype=np.int64)
+        within = np.arange(lens.sum()) - np.repeat(np.cumsum(lens) - lens, lens)
+        out[np.repeat(starts[rows], lens) + within] = flat
+    return out, lengths
+
+
 def split(flat: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
     """Cut ``flat`` into consecutive pieces of the given lengths."""
     bounds = np.concatenate([[0], np.cumsum(lengths)]).tolist()

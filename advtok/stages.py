@@ -12,7 +12,7 @@ running the inverses in reverse; nobody writes a decode chain by hand.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
 from typing import Protocol, Sequence
 
@@ -77,7 +77,10 @@ class Normalizer:
 
     ``low`` and ``high`` are the raw values that map to -1 and +1. A dimension
     with ``low == high`` is constant: it maps to 0 and decodes to ``low``.
-    Values that land outside [-1, 1] are clipped; ``clip_counts`` counts them.
+    With ``clip`` (what the finite grids of bins and vla0 need), values that land
+    outside [-1, 1] are clipped and ``clip_counts`` counts them. Without it (the
+    FAST codes, as openpi normalizes), they keep their place beyond +-1 and
+    nothing is clipped here. Artifacts saved before the flag existed clip.
 
     >>> n = Normalizer.fit(np.array([[0.0, 5.0], [10.0, 5.0]]), mode="minmax")
     >>> n.normalize(np.array([[5.0, 5.0]])).tolist()
@@ -90,9 +93,11 @@ class Normalizer:
     low: np.ndarray
     high: np.ndarray
     names: tuple | None = field(default=None)
+    clip: bool = True
 
     @classmethod
-    def fit(cls, frames: np.ndarray, mode: str = "quantile", names: Sequence[str] | None = None) -> "Normalizer":
+    def fit(cls, frames: np.ndarray, mode: str = "quantile", names: Sequence[str] | None = None,
+            clip: bool = True) -> "Normalizer":
         """Fit from raw frames of shape (F, D) or chunks (N, H, D)."""
         if mode not in NORMALIZATIONS:
             raise AdvtokError(
@@ -113,7 +118,11 @@ class Normalizer:
         else:
             mean, std = x.mean(axis=0), x.std(axis=0)
             low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
-        return cls(mode, low, high, tuple(names) if names is not None else None)
+        return cls(mode, low, high, tuple(names) if names is not None else None, bool(clip))
+
+    def with_clip(self, clip: bool) -> "Normalizer":
+        """The same statistics, clipping or not."""
+        return self if bool(clip) == self.clip else replace(self, clip=bool(clip))
 
     @property
     def action_dim(self) -> int:
@@ -139,7 +148,8 @@ class Normalizer:
         return mid, half, const, limit
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        """Raw (..., D) to [-1, 1], clipped; constant dims become 0."""
+        """Raw (..., D) to [-1, 1] (clipped if ``clip``, else values beyond the range stay beyond +-1);
+        constant dims become 0."""
         return self.normalize_counted(x)[0]
 
     def normalize_counted(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,6 +157,13 @@ class Normalizer:
         mid, half, const, limit = self._affine
         z = np.subtract(x, mid, dtype=np.float64)
         z /= half
+        if not self.clip:
+            # A constant dim still flattens: its fitted range holds one value, so a different one is lost.
+            counts = np.zeros(self.action_dim, np.int64)
+            if const.any():
+                counts[const] = (np.abs(z[..., const]) > limit[const]).reshape(-1, int(const.sum())).sum(axis=0)
+                z[..., const] = 0.0
+            return z, counts
         over = np.abs(z) > limit
         counts = over.reshape(-1, self.action_dim).sum(axis=0) if over.any() else np.zeros(self.action_dim, np.int64)
         np.clip(z, -1.0, 1.0, out=z)
@@ -159,6 +176,18 @@ class Normalizer:
         mid, half, const, _ = self._affine
         return np.where(const, self.low, np.asarray(y, dtype=np.float64) * half + mid)
 
+    @property
+    def range_policy(self) -> str:
+        """What happens to values beyond the fitted range, in words (summaries lead with it)."""
+        span = {"quantile": "q01..q99", "minmax": "min..max", "meanstd": "mean +- 3 std"}.get(self.mode, self.mode)
+        return f"values beyond {span} are clipped to it" if self.clip else f"values beyond {span} are kept"
+
+    def clipped(self, x: np.ndarray) -> np.ndarray:
+        """True where ``normalize`` loses a value: clips it to +-1, or flattens a constant dim's other value."""
+        mid, half, const, limit = self._affine
+        lost = np.abs(np.subtract(x, mid, dtype=np.float64) / half) > limit
+        return lost if self.clip else lost & const
+
     def clip_counts(self, x: np.ndarray) -> np.ndarray:
         """How many values per dim normalization clips (or flattens, for constant dims)."""
         return self.normalize_counted(x)[1]
@@ -167,7 +196,7 @@ class Normalizer:
     inverse = denormalize
 
     def to_json(self) -> dict:
-        out = {"mode": self.mode, "low": self.low.tolist(), "high": self.high.tolist()}
+        out = {"mode": self.mode, "low": self.low.tolist(), "high": self.high.tolist(), "clip": self.clip}
         if self.names is not None:
             out["names"] = list(self.names)
         return out
@@ -175,8 +204,9 @@ class Normalizer:
     @classmethod
     def from_json(cls, d: dict) -> "Normalizer":
         names = d.get("names")
+        # Manifests written before the flag existed clipped: absent means True, so they encode as they did.
         return cls(d["mode"], np.asarray(d["low"], dtype=np.float64), np.asarray(d["high"], dtype=np.float64),
-                   tuple(names) if names is not None else None)
+                   tuple(names) if names is not None else None, bool(d.get("clip", True)))
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from tokenizers import Tokenizer as HFTokenizer
 from advtok import ragged
 from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.codes import BinsCode, FastCode, TextualFastCode, Vla0Code
+from advtok.codes import BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for, escape_symbols
 from advtok.errors import AdvtokError, ArtifactError, ClipWarning, DecodeError, ShapeError
 from advtok.stages import DCT, Normalizer, Quantize, check_finite
 from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
@@ -433,6 +433,10 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 
         normalizer = None
     else:
         normalizer = Normalizer.fit(x, mode=normalization, names=names)
+    if normalizer is not None:
+        # Whether values beyond the fitted range clip is the code's to say, not the statistics': the
+        # finite grids of bins and vla0 need [-1, 1]; FAST encodes values beyond it, as openpi does.
+        normalizer = normalizer.with_clip(scheme in ("bins", "vla0"))
     if normalizer is None and not np.issubdtype(x.dtype, np.floating):
         x = x.astype(np.float64)
     z = normalizer.normalize(x) if normalizer is not None else x
@@ -446,6 +450,8 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 
         code = _fit_fast(z, scale, vocab_size, compat, tail_end)
         params.update(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
                       alphabet_size=code.alphabet_size, tail_end=tail_end)
+        if code.escape_digits:
+            params["escape_digits"] = code.escape_digits
     elif scheme == "bins":
         code = BinsCode(_positive_int(bins, "bins"), tail_end)
         params.update(bins=code.bins, tail_end=tail_end)
@@ -487,12 +493,20 @@ def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, 
                               f"{vocab_size}; normalize the chunks to [-1, 1], lower the scale or raise vocab_size")
         bpe = ByteLevelBPE.train((coef - lo).astype(np.int64), vocab_size, hi - lo + 1)
         return FastCode(bpe, scale, lo, hi - lo + 1, True, tail_end)
-    # advtok: in [-1, 1] no orthonormal DCT coefficient exceeds sqrt(H), so this alphabet covers
-    # every input; a wider fitted range (unnormalized input) widens it.
-    bound = int(math.ceil(math.sqrt(z.shape[1]) * scale))
-    r = max(bound, -lo, hi)
-    bpe = SymbolBPE.train((coef + r).astype(np.int64), vocab_size, 2 * r + 1)
-    return FastCode(bpe, scale, -r, 2 * r + 1, False, tail_end)
+    # advtok: in [-1, 1] no orthonormal DCT coefficient exceeds sqrt(H) (|c| <= ||x||_2 <= sqrt(H) max|x|),
+    # so the core alphabet -r..r holds every code of input within the fitted range. Values beyond it
+    # (quantile normalization leaves the tails beyond +-1) are written with escapes.
+    r = int(math.ceil(math.sqrt(z.shape[1]) * scale))
+    # The escapes reach every chunk whose values lie within twice the fitting data's largest |value|
+    # (at least 2): any window of those frames, end-of-episode padding included, and frames of the
+    # same robot the fit did not see (other episodes, windows left out by stride or max_chunks) up to
+    # twice as far out as the farthest it saw. A wider reach costs one digit per escaped value only.
+    extreme = max(1.0, float(np.abs(z).max()))
+    digits = escape_digits_for(r, int(math.ceil(2.0 * extreme * math.sqrt(z.shape[1]) * scale)))
+    code = FastCode(None, scale, -r, 2 * r + 3, False, tail_end, digits)
+    values = np.clip(coef, -code.reach, code.reach).astype(np.int64)
+    bpe = SymbolBPE.train(escape_symbols(values, r, digits), vocab_size, code.alphabet_size)
+    return FastCode(bpe, scale, -r, code.alphabet_size, False, tail_end, digits)
 
 
 # -- load -----------------------------------------------------------------------------------
@@ -549,7 +563,7 @@ def _load_artifact(path: Path, vlm_tokenizer=None) -> Tokenizer:
         hf = HFTokenizer.from_file(str(path / BPE_FILE))
         bpe = ByteLevelBPE(hf) if compat else SymbolBPE(hf, params["alphabet_size"])
         code = FastCode(bpe, float(params["scale"]), int(params["min_token"]), int(params["alphabet_size"]),
-                        bool(compat), params.get("tail_end"))
+                        bool(compat), params.get("tail_end"), int(params.get("escape_digits") or 0))
         tok = Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=normalizer,
                         params={k: v for k, v in params.items() if k != "separator"}, compat=compat)
         if scheme == "textual-fast":

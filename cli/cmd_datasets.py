@@ -116,11 +116,13 @@ def fit_bpe(
     tpc = result.tokens_per_chunk
     t.add_row("dataset", f"{result.dataset} ({result.frames} frames, {result.episodes} episodes)")
     t.add_row("fitted on", f"{result.chunks_fitted} of {result.windows_available} full windows, normalization {result.normalization}")
+    t.add_row("clipping", result.clipped.get("policy", ""))
     t.add_row("tokens per chunk", f"mean {tpc['mean']:.1f}, median {tpc['median']:.0f}, max {tpc['max']}")
     rt = result.roundtrip
     bound = result.bound.get("value")
     t.add_row("round-trip error", f"max {rt['max_abs_error']:.4g} in action units; {rt['max_error_normalized']:.4g} "
-              f"normalized ({rt['metric_normalized'].replace('_', ' ')}" + (f", bound {bound:.4g})" if bound else ")"))
+              f"normalized ({rt['metric_normalized'].replace('_', ' ')}" + (f", bound {bound:.4g}" if bound else "")
+              + f"), over all {rt.get('evaluated_chunks', result.chunks_fitted)} fitted chunks")
     cl = result.clipped
     clipped = "nothing" if not (cl["normalization_total"] or cl["code_range"]) else (
         f"{cl['normalization_total']} of {cl['values']} values at the normalization range, {cl['code_range']} at the code range")
@@ -165,7 +167,8 @@ def encode(
     t.add_row("frames past episode end", str(result.padded_frames))
     cl = result.clipped
     t.add_row("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
-              f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range")
+              f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range"
+              f" ({100 * cl.get('share', 0.0):.2f}% of the chunk values)")
     t.add_row("speed", f"{result.frames_per_second:,.0f} frames/s ({result.seconds:.1f} s)")
     t.add_row("written", result.out)
     out_console.print(t)

@@ -99,8 +99,11 @@ def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypa
     if compat:
         kw.update(compat=compat, normalization="quantile")
     tok = advtok.fit(RAW, scheme=scheme, **kw)
-    # Beyond the fitted range, so both paths count clipping (compat refuses codes it has no bytes for).
+    # Beyond the fitted range, so both paths count clipping (compat refuses codes it has no bytes for);
+    # FAST's escapes keep values beyond q01/q99, so one chunk goes past even their reach.
     x = RAW * (1.0 if compat else 1.5)
+    if not compat:
+        x[0] *= 1e6
 
     def run():
         with warnings.catch_warnings():
@@ -119,7 +122,7 @@ def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypa
     np.testing.assert_array_equal(compiled[1], plain[1])
     np.testing.assert_array_equal(compiled[2]["normalization"], plain[2]["normalization"])
     assert compiled[2]["code_range"] == plain[2]["code_range"]
-    assert compiled[2]["normalization"].sum() > 0 or compat
+    assert compiled[2]["normalization"].sum() + compiled[2]["code_range"] > 0 or compat
     np.testing.assert_allclose(compiled[3], plain[3], rtol=0, atol=1e-12)
 
 

@@ -76,7 +76,7 @@ def _check_loader(dst_root, repo_id, dataset_dir, key, fps):
         assert chunks.shape[1:] == (HORIZON, tok.action_dim)
         assert (batch[f"{key}_is_pad"].numpy().sum(axis=1) == batch[PAD_STEPS_COLUMN].numpy().reshape(-1)).all()
         decoded = tok.decode(tokens.numpy(), lengths=lengths)
-        z, z_hat = np.clip(tok.normalize(chunks), -1, 1), tok.normalize(decoded)
+        z, z_hat = tok.normalize(chunks), tok.normalize(decoded)  # bins and vla0 clip, FAST does not
         b = tok.bound
         err = (np.sqrt(((z_hat - z) ** 2).sum(axis=(1, 2))) if b["kind"] == "l2_per_chunk" else np.abs(z_hat - z).max(axis=(1, 2)))
         assert err.max() <= b["value"] + 1e-6, (float(err.max()), b)

@@ -24,8 +24,9 @@ _SOURCE_HASHES = {p.name: tree_hash(p) for p, _ in CASES[:: len(SCHEMES)]}
 
 
 def _within_bound(tok, decoded: np.ndarray, chunks: np.ndarray) -> tuple[bool, float, float]:
-    """The core's round-trip bound, in normalized space, for the (clipped) normalized input."""
-    z = np.clip(tok.normalize(chunks), -1.0, 1.0)
+    """The core's round-trip bound, in normalized space, for the normalized input (clipped where the
+    tokenizer's normalization clips: bins and vla0)."""
+    z = tok.normalize(chunks)
     z_hat = tok.normalize(decoded)
     bound = tok.bound
     if bound["kind"] == "l2_per_chunk":

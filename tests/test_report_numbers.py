@@ -75,8 +75,15 @@ def independent(tok, chunks):
     lengths = np.array([len(s) for s in ids])
     dec = np.asarray(tok.decode(ids), dtype=np.float64)
     err_phys = dec - chunks
-    ref = np.clip(np.asarray(tok.normalize(chunks), dtype=np.float64), -1, 1)
-    err_norm = np.asarray(tok.normalize(dec), dtype=np.float64) - ref
+    # Normalized error is against the original before any clipping: the affine map alone.
+    low, high = tok.normalizer.low, tok.normalizer.high
+    const = (high - low) <= 1e-12 * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
+    half_n = np.where(const, 1.0, (high - low) / 2)
+
+    def affine(x):
+        return np.where(const, 0.0, (x - (high + low) / 2) / half_n)
+
+    err_norm = affine(dec) - affine(chunks)
     flat = chunks.reshape(-1, chunks.shape[2])
     half = (np.quantile(flat, 0.99, axis=0) - np.quantile(flat, 0.01, axis=0)) / 2
     half[half <= 0] = 1.0

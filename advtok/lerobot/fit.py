@@ -19,11 +19,10 @@ from advtok.atomic import check_disjoint, prepare
 from advtok.errors import DatasetError
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
 from advtok.lerobot.reader import open_dataset, read_actions
-from advtok.lerobot.stats import NORMALIZATIONS, frame_normalizer, scheme_default_normalization
+from advtok.lerobot.stats import NORMALIZATIONS, clip_policy, frame_normalizer, scheme_default_normalization
 
 # Written next to the tokenizer's own files; encode reads the action key from it.
 FIT_INFO = "advtok_dataset_fit.json"
-EVAL_CHUNKS = 4096  # round-trip and length statistics use at most this many fitted chunks
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -85,7 +84,8 @@ def fit_dataset(
     Normalization statistics come from all frames (not lerobot's averaged
     per-episode quantiles); the code is fitted on full H-step windows only,
     every ``stride``-th start, at most ``max_chunks`` of them (an even random
-    sample, fixed by ``seed``).
+    sample, fixed by ``seed``). The summary's token counts and round-trip errors
+    are measured on every fitted chunk, against the chunks before any clipping.
     """
     import advtok
 
@@ -147,23 +147,16 @@ def fit_dataset(
     tok = advtok.fit(chunks, **kwargs)
     progress("fit", 1, 1)
 
-    sample = chunks
-    if len(chunks) > EVAL_CHUNKS:
-        sample = chunks[np.sort(np.random.default_rng(seed + 1).choice(len(chunks), EVAL_CHUNKS, replace=False))]
+    # Every fitted chunk is evaluated: encoding them costs about what the fit's own pass over them did.
     with warnings.catch_warnings():  # clipping is counted below and reported, not warned per call
         warnings.simplefilter("ignore")
-        ids = tok.encode(sample)
-    lengths = np.array([len(x) for x in ids])
+        ids = tok.encode(chunks)
+    lengths = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
     decoded = tok.decode(ids)
-    # The code's own error, on the input as normalization clipped it; what was clipped is counted apart.
-    clipped_sample = np.clip(sample, *_norm_range(tok, sample))
-    err_raw = np.abs(decoded - clipped_sample)
-    diff_norm = tok.normalize(decoded) - tok.normalize(clipped_sample)
+    # Against the chunks as they were, before any clipping: what clipping took away counts as error.
+    err_raw = np.abs(decoded - chunks)
     bound = dict(getattr(tok, "bound", {}) or {})
-    if bound.get("kind") == "l2_per_chunk":  # FAST's bound is on each chunk's L2 norm
-        err_norm = np.sqrt((diff_norm**2).sum(axis=(1, 2)))
-    else:
-        err_norm = np.abs(diff_norm)
+    err_norm = normalized_error(tok, decoded, chunks, bound.get("kind"))
     clips = tok.clip_counts(chunks)
     progress("evaluate", 1, 1)
 
@@ -181,15 +174,17 @@ def fit_dataset(
         chunks_fitted=int(len(chunks)), vocab_size=int(tok.vocab_size), pad_id=int(tok.pad_id),
         tokens_per_chunk={
             "mean": float(lengths.mean()), "median": float(np.median(lengths)),
-            "min": int(lengths.min()), "max": int(lengths.max()), "evaluated_chunks": int(len(sample)),
+            "min": int(lengths.min()), "max": int(lengths.max()), "evaluated_chunks": int(len(chunks)),
         },
         roundtrip={
+            "evaluated_chunks": int(len(chunks)),
             "max_abs_error": float(err_raw.max()), "mean_abs_error": float(err_raw.mean()),
             "max_error_normalized": float(np.nanmax(err_norm)),
             "metric_normalized": bound.get("kind", "max_abs"),
             "max_abs_error_per_dim": err_raw.max(axis=(0, 1)).tolist(),
         },
         clipped={
+            "policy": clip_policy(tok),
             "normalization_per_dim": norm_clips.tolist(),
             "normalization_total": int(norm_clips.sum()),
             "code_range": int(clips.get("code_range", 0)),
@@ -205,11 +200,15 @@ def _exact_in_f32(x: np.ndarray) -> bool:
     return bool(np.array_equal(x.astype(np.float32).astype(np.float64), x))
 
 
-def _norm_range(tok, sample):
-    """Bounds to clip raw values to before comparing in normalized space (clipping is reported apart)."""
+def normalized_error(tok, decoded: np.ndarray, chunks: np.ndarray, kind: str | None) -> np.ndarray:
+    """Per chunk (FAST: L2 norm) or per value round-trip error in normalized units, against the
+    unclipped original: a chunk that lost values to clipping shows that loss."""
     n = tok.normalizer
     if n is None:
-        return -np.inf, np.inf
-    lo = n.denormalize(np.full(sample.shape[-1], -1.0))
-    hi = n.denormalize(np.full(sample.shape[-1], 1.0))
-    return np.minimum(lo, hi), np.maximum(lo, hi)
+        diff = np.asarray(decoded, dtype=np.float64) - chunks
+    else:
+        n = n.with_clip(False)
+        diff = n.normalize(decoded) - n.normalize(chunks)
+    if kind == "l2_per_chunk":  # FAST's bound is on each chunk's L2 norm
+        return np.sqrt((diff**2).sum(axis=(1, 2)))
+    return np.abs(diff)

@@ -30,3 +30,17 @@ def frame_normalizer(frames: np.ndarray, mode: str | None, names=None):
         return advtok.Normalizer.fit(frames, mode=mode, names=names)
     except TypeError:  # a core without the names argument
         return advtok.Normalizer.fit(frames, mode=mode)
+
+
+def clip_policy(tok) -> str:
+    """One line on what a tokenizer does with values beyond its normalization's fitted range.
+
+    Summaries (fit-bpe, report) lead with it: bins and vla0 clip there, FAST keeps them.
+    """
+    n = getattr(tok, "normalizer", None)
+    if n is None:
+        return "no normalization: the code sees the raw values"
+    if not getattr(n, "clip", True):
+        return n.range_policy + " (encoded beyond +-1)"
+    why = "a finite grid" if tok.scheme in ("bins", "vla0") else "saved before advtok kept them"
+    return n.range_policy + f" ({why})"

@@ -51,7 +51,7 @@ import numpy as np
 
 from advtok import _parallel
 from advtok.atomic import new_directory, prepare
-from advtok.errors import AdvtokError, DatasetError, require
+from advtok.errors import AdvtokError, ClipWarning, DatasetError, require
 from advtok.lerobot import engines, unchanged as unchanged_files
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import (
@@ -64,7 +64,8 @@ from advtok.lerobot.layouts import (
     TOKENS_COLUMN,
 )
 from advtok.lerobot.parquet_append import Unsupported, append_columns, int32_columns
-from advtok.lerobot.reader import READ, LeRobotSource, _short, actions_from_column, open_dataset, parquet_file, walk
+from advtok.lerobot.reader import (READ, DatasetWarning, LeRobotSource, _short, actions_from_column, open_dataset,
+                                   parquet_file, walk)
 
 Progress = Callable[[str, int, int], None]
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
@@ -735,6 +736,7 @@ def encode_dataset(
         clipped_norm = np.sum([s.clipped_normalization for s in summaries], axis=0).astype(int).tolist()
         clipped_code = int(sum(s.clipped_code_range for s in summaries))
         padded = int(sum(s.padded_frames for s in summaries))
+        clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
         _write_info(src, tmp, L)
         meta = {
             "format_version": 1,
@@ -763,8 +765,9 @@ def encode_dataset(
             "stats": {
                 "mean_tokens": total_tokens / max(1, frames), "max_tokens": L,
                 "padded_frames": padded, "clipped_normalization": clipped_norm, "clipped_code_range": clipped_code,
+                "clipped_share": clip_share,
             },
-            "warnings": list(src.warnings),
+            "warnings": list(src.warnings) + clip_warnings,
         }
         (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # last: it marks the output as advtok's
     seconds = time.perf_counter() - t0
@@ -775,10 +778,39 @@ def encode_dataset(
         token_length=L, pad_id=pad_id,
         tokens_per_frame={"mean": lengths_mean, "max": L},
         padded_frames=padded,
-        clipped={"normalization_per_dim": clipped_norm, "normalization_total": int(sum(clipped_norm)), "code_range": clipped_code},
+        clipped={"normalization_per_dim": clipped_norm, "normalization_total": int(sum(clipped_norm)), "code_range": clipped_code,
+                 "share": clip_share},
         seconds=seconds, frames_per_second=frames / seconds if seconds > 0 else float("inf"),
-        warnings=list(src.warnings),
+        warnings=list(src.warnings) + clip_warnings,
     )
+
+
+CLIP_WARN_SHARE = 0.001  # encode warns when more than this share of the chunk values clipped
+
+
+class ClipShareWarning(DatasetWarning, ClipWarning):
+    """Encoding a dataset clipped more than ``CLIP_WARN_SHARE`` of its values (shown by the CLI, recorded
+    in ``meta/advtok.json``)."""
+
+
+def clip_report(clipped_norm: list[int], clipped_code: int, values: int, tok) -> tuple[float, list[str]]:
+    """The share of the chunk values encoding clipped, and the warnings to record (issued here too).
+
+    A few clipped values are the tails of a dataset a bins or vla0 grid was fitted on; more than
+    0.1% means the tokenizer's range does not fit this data (fitted on another dataset, say).
+    """
+    total = int(sum(clipped_norm)) + int(clipped_code)
+    share = total / values if values else 0.0
+    if share <= CLIP_WARN_SHARE:
+        return share, []
+    dims = [f"dim {j}: {c}" for j, c in enumerate(clipped_norm) if c]
+    msg = (f"encoding clipped {total:,} of {values:,} chunk values ({share:.2%}, more than {CLIP_WARN_SHARE:.1%}): "
+           f"{int(sum(clipped_norm)):,} at the normalization range" + (f" ({', '.join(dims[:8])}"
+           + (", ..." if len(dims) > 8 else "") + ")" if dims else "") + f", {int(clipped_code):,} beyond the code range. "
+           "The tokenizer's fitted range does not cover this data (was it fitted on another dataset?); "
+           "refit it on this dataset with 'advtok fit-bpe', or check the data")
+    warnings.warn(ClipShareWarning(msg), stacklevel=3)
+    return share, [msg]
 
 
 def _version() -> str:

@@ -3,8 +3,8 @@
 Every frame's ``action.tokens`` (first ``action.token_len`` ids) must decode,
 with the tokenizer stored in the dataset, to that frame's action chunk within
 the quantization bound (a frame over it still passes when encoding its chunk
-gives exactly the stored ids: the code range clipped it, which the report
-counts); the ids after ``token_len`` must all be the pad id, and
+gives exactly the stored ids: encoding clipped it, which the report counts
+apart, as ``frames_over_bound_as_encoded``); the ids after ``token_len`` must all be the pad id, and
 ``action.pad_steps`` must count the chunk's steps past the episode end. Any
 frame that breaks one of these is named by row, episode and frame index.
 
@@ -167,7 +167,7 @@ class EncodedDataset:
         n_failed = 0
         counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
 
-        faithful = 0  # over the bound, but exactly what encoding the chunk gives (code-range clipping)
+        faithful = 0  # over the bound, but exactly what encoding the chunk gives (encode clipped it)
 
         def fail(i: int, kind: str, reason) -> None:
             nonlocal n_failed
@@ -187,6 +187,8 @@ class EncodedDataset:
             decoded, valid = tok.decode(seqs, on_error="mask", **decode_kwargs)
             decoded = np.asarray(decoded, dtype=np.float64)
             excess = chunk_bound_excess(tok, chunks, decoded)
+            over = np.flatnonzero(valid & good_len & (excess > 0)) if excess is not None else np.zeros(0, int)
+            as_encoded = _reencode_to(tok, chunks[over], [seqs[k] for k in over], over.tolist()) if over.size else {}
             for k, i in enumerate(rows):
                 i = int(i)
                 if not good_len[k]:
@@ -207,8 +209,8 @@ class EncodedDataset:
                         tok, seqs[k], decode_kwargs))
                     continue
                 if excess is not None and excess[k] > 0:
-                    if _reencodes_to(tok, chunks[k], seqs[k]):
-                        faithful += 1  # clipped to the code range by encode itself: not a corruption
+                    if as_encoded.get(k):
+                        faithful += 1  # clipped by encode itself (counted and reported): not a corruption
                         continue
                     fail(i, "out_of_bound", _bound_reason(bound, excess[k]))
         return {
@@ -226,16 +228,18 @@ class EncodedDataset:
         }
 
 
-def _reencodes_to(tok, chunk: np.ndarray, seq: np.ndarray) -> bool:
-    """Whether encoding ``chunk`` now gives exactly ``seq`` (so the stored tokens are faithful)."""
+def _reencode_to(tok, chunks: np.ndarray, seqs: list, rows=None) -> dict:
+    """For each of ``chunks``: does encoding it now give exactly its stored ``seqs`` entry (so the stored
+    tokens are faithful)? Returns {position in the batch: bool}, keyed by ``rows`` (default 0..)."""
     import warnings
 
     from advtok.errors import ClipWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ClipWarning)
-        ids = tok.encode(chunk[None])[0]
-    return len(ids) == len(seq) and bool(np.all(np.asarray(ids) == np.asarray(seq)))
+        ids = tok.encode(chunks)
+    return {k: len(a) == len(b) and bool(np.all(np.asarray(a) == np.asarray(b)))
+            for k, a, b in zip(rows if rows is not None else range(len(seqs)), ids, seqs)}
 
 
 def _decode_reason(tok, seq, decode_kwargs) -> str:

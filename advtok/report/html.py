@@ -96,7 +96,7 @@ def _check_section(c: dict) -> str:
                f'<code>{escape(c["column"])}</code> do not decode to their action chunk within the bound.</div>')
     if c.get("frames_over_bound_as_encoded"):
         box += (f'<div class="box info">{c["frames_over_bound_as_encoded"]:,} frames decode outside the bound only '
-                "because encoding clipped them to the code range; their stored tokens are what encoding gives.</div>")
+                "because encoding clipped them (see clipping); their stored tokens are what encoding gives.</div>")
     rows = "".join(
         f'<tr><td>{f.get("index", "")}</td><td>{f.get("episode_index", "")}</td><td>{f.get("frame_index", "")}</td>'
         f'<td>{escape(f["kind"])}</td><td class="l">{escape(f["reason"])}</td></tr>' for f in c["failures"][:50])
@@ -243,9 +243,10 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
     notes.append("Scaled error is the physical error divided by half of each dim's 1st-99th percentile range "
                  "of the scored data, the same scale for every tokenizer; clipping counts as error. The sweep, "
                  "the worst chunks and the target RMSE use it.")
-    notes.append("Normalized error is in each tokenizer's own [-1, 1] space against the original clipped as the "
-                 "encoder sees it, where the quantization bound holds; vla0 normalizes by min/max, the others "
-                 "by quantiles, so compare schemes on the scaled error instead.")
+    notes.append("Normalized error is in each tokenizer's own normalized units against the original before any "
+                 "clipping, where the quantization bound holds; a chunk that lost a value to clipping counts as "
+                 "over the bound. vla0 normalizes by min/max, the others by quantiles, so compare schemes on the "
+                 "scaled error instead.")
     parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{escape(n)}</li>" for n in notes) + "</ul>")
     data = json.dumps(result, allow_nan=False, default=_json_default).replace("</", "<\\/")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"

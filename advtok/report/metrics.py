@@ -6,10 +6,13 @@ data. The result is a plain dict of JSON types.
 
 Error is measured twice:
 
-* **normalized**: in the tokenizer's own normalized space, where the original is
-  clipped to [-1, 1] by the normalizer exactly as the encoder sees it. This is the space the
+* **normalized**: in the tokenizer's own normalized space (its affine map onto
+  [-1, 1]), against the original before any clipping. This is the space the
   quantization bounds of the contract are stated in, and the one that compares
-  across robots.
+  across robots. The bounds hold for what the code can represent: a chunk that
+  lost a value to clipping (bins and vla0 clip beyond the fitted range, FAST only
+  beyond its escapes' reach) counts as over the bound whatever its error, since
+  its physical error is not what the bound promises.
 * **physical**: in the dataset's units (radians, servo ticks, ...), against the
   unclipped original, so clipping by the normalizer shows up as error here.
 * **scaled**: the physical error divided by half of each dim's 1st..99th
@@ -28,6 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from advtok.errors import ClipWarning
+from advtok.lerobot.stats import clip_policy
 
 # Tolerance added to the quantization bounds: decode runs through float64 DCTs
 # and denormalization, which are exact only to a few ulps.
@@ -130,13 +134,31 @@ def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any] | Non
     return None
 
 
-def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
-    """The original chunks as the encoder sees them: normalized (and so clipped to [-1, 1]).
+def _unclipped_normalize(tok):
+    """The tokenizer's normalization map without its clipping (identity without normalization)."""
+    norm = getattr(tok, "normalizer", None)
+    if norm is not None and hasattr(norm, "with_clip"):
+        return norm.with_clip(False).normalize
+    return tok.normalize
 
-    A tokenizer without normalization (``compat="pi-fast"``) sees the raw values
-    and clips nothing, so neither does this.
+
+def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
+    """The original chunks in the tokenizer's normalized units, before any clipping.
+
+    A tokenizer without normalization (``compat="pi-fast"``) sees the raw values.
     """
-    return np.asarray(tok.normalize(chunks), dtype=np.float64)
+    return np.asarray(_unclipped_normalize(tok)(chunks), dtype=np.float64)
+
+
+def clipped_chunks(tok, chunks: np.ndarray) -> np.ndarray:
+    """(N,) True for chunks whose normalization clips a value. (A value past the code's range, FAST's
+    escape reach, decodes far enough off that the error itself is over the bound.)"""
+    n = len(chunks)
+    norm = getattr(tok, "normalizer", None)
+    lost = np.zeros(n, dtype=bool)
+    if norm is not None and hasattr(norm, "clipped"):
+        lost |= norm.clipped(chunks).reshape(n, -1).any(axis=1)
+    return lost
 
 
 def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray | None:
@@ -148,13 +170,16 @@ def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarr
     bound = round_trip_bound(tok, h, d)
     if bound is None:
         return None
-    err = np.asarray(tok.normalize(decoded), dtype=np.float64) - normalized_reference(tok, chunks)
+    err = np.asarray(_unclipped_normalize(tok)(decoded), dtype=np.float64) - normalized_reference(tok, chunks)
     if bound["kind"] == "l2":
         stat = np.sqrt(np.sum(err.reshape(n, -1) ** 2, axis=1))
     else:
         stat = np.max(np.abs(err.reshape(n, -1)), axis=1)
     stat = np.where(np.isfinite(stat), stat, np.inf)
-    return stat - (bound["value"] + BOUND_TOL)
+    excess = stat - (bound["value"] + BOUND_TOL)
+    # A clipped chunk is over the bound even when the clipped amount is small: the bound is the
+    # code's promise for what it can represent, and this chunk's data was not.
+    return np.where(clipped_chunks(tok, chunks), np.maximum(excess, np.finfo(float).tiny), excess)
 
 
 def data_scale(chunks: np.ndarray) -> dict[str, list[float]]:
@@ -295,7 +320,7 @@ def evaluate(
 
     ok = np.flatnonzero(valid)
     ref_n = normalized_reference(tok, chunks[ok])
-    err_n = np.asarray(tok.normalize(decoded[ok]), dtype=np.float64) - ref_n
+    err_n = np.asarray(_unclipped_normalize(tok)(decoded[ok]), dtype=np.float64) - ref_n
     err_p = decoded[ok] - chunks[ok]
     half = np.asarray(half_range if half_range is not None else data_scale(chunks)["half_range"], dtype=np.float64)
     err_s = err_p / half
@@ -375,6 +400,8 @@ def evaluate(
         "worst_trajectory": trajectory,
         "bound": within,
         "clipping": {
+            "policy": clip_policy(tok),
+            "clips": bool(getattr(getattr(tok, "normalizer", None), "clip", False)),
             "normalization": int(norm_clip.sum()),
             "normalization_per_dim": norm_clip.tolist(),
             "normalization_share": float(norm_clip.sum() / max(1, n * h * d)),

@@ -65,7 +65,7 @@ def check_renderables(c: dict) -> list:
     out = []
     if c.get("frames_over_bound_as_encoded"):
         out.append(Text(f'note: {c["frames_over_bound_as_encoded"]:,} frames decode outside the bound only because '
-                        "encoding clipped them to the code range; their stored tokens are what encoding gives",
+                        "encoding clipped them (see clipping); their stored tokens are what encoding gives",
                         style="yellow"))
     if c["ok"]:
         out.append(Text(f'check: all {c["frames_checked"]:,} frames of {c["column"]} decode to their chunk '
