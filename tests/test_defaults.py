@@ -209,7 +209,7 @@ def test_default_fit_and_encode_keep_every_frame_within_the_bound(root, scheme, 
     enc = _cli("encode", root, "--tokenizer", tmp_path / "tok", "--out", tmp_path / "enc")
     assert enc["clipped"]["normalization_total"] == 0 and enc["clipped"]["code_range"] == 0, enc["clipped"]
     meta = json.loads((tmp_path / "enc" / "meta" / "advtok.json").read_text())
-    assert meta["stats"]["clipped_share"] == 0.0
+    assert meta["stats"]["clipped_share"] == 0.0 and not any("clipped" in w for w in meta["warnings"])
 
     check = check_encoded(tmp_path / "enc")
     assert check["ok"], check["failures"][:3]
@@ -217,3 +217,24 @@ def test_default_fit_and_encode_keep_every_frame_within_the_bound(root, scheme, 
     assert check["frames_over_bound_as_encoded"] == 0  # nothing clipped, so no frame is over as encoded
     h, d = fit["horizon"], fit["action_dim"]
     assert check["bound"]["value"] == pytest.approx(0.5 * math.sqrt(h * d) / 10.0)
+
+
+def test_encode_warns_and_records_when_many_values_clip(tmp_path):
+    """A tokenizer whose range does not fit the data (here: fitted on half its amplitude) clips far more
+    than 0.1% of the values: encode still exits 0, but says so and writes it to meta/advtok.json."""
+    from advtok.lerobot.reader import open_dataset, read_actions
+
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "tiny-lerobot"
+    src = open_dataset(fixture)
+    actions = np.concatenate([read_actions(src, f) for f in src.files]).astype(np.float64)
+    windows = np.stack([actions[i : i + 10] for i in range(0, len(actions) - 10, 3)])
+    mid = np.median(actions, axis=0)
+    advtok.fit(mid + 0.5 * (windows - mid), scheme="bins").save(tmp_path / "tok")
+    proc = subprocess.run([str(ADVTOK), "encode", str(fixture), "--tokenizer", str(tmp_path / "tok"),
+                           "--out", str(tmp_path / "enc")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    said = " ".join((proc.stdout + proc.stderr).split())
+    assert "more than 0.1%" in said and "fitted on another dataset" in said, said
+    meta = json.loads((tmp_path / "enc" / "meta" / "advtok.json").read_text())
+    assert meta["stats"]["clipped_share"] > 0.001
+    assert any("more than 0.1%" in w for w in meta["warnings"]), meta["warnings"]
