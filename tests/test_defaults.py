@@ -238,3 +238,22 @@ def test_encode_warns_and_records_when_many_values_clip(tmp_path):
     meta = json.loads((tmp_path / "enc" / "meta" / "advtok.json").read_text())
     assert meta["stats"]["clipped_share"] > 0.001
     assert any("more than 0.1%" in w for w in meta["warnings"]), meta["warnings"]
+
+
+def test_the_report_counts_clipped_chunks_over_the_bound_and_says_first_what_clips():
+    from advtok.report.metrics import evaluate
+    from advtok.report.rows import summary_rows
+
+    x = _legacy_chunks()
+    probe = x.copy()
+    probe[:5] *= 3.0  # beyond the fitted range: bins clip these, fast keeps them
+    bins, fast = advtok.fit(x, scheme="bins"), advtok.fit(x, scheme="fast")
+    lost = bins.normalizer.clipped(probe).reshape(len(probe), -1).any(axis=1)
+    assert lost[:5].all()
+    mb, mf = evaluate(bins, probe), evaluate(fast, probe)
+    # Every chunk bins clipped is over its bound, however little was clipped; nothing else is.
+    assert mb["bound"]["out_of_bound"] == int(lost.sum())
+    assert mf["bound"]["out_of_bound"] == 0 and mf["clipping"]["normalization"] == 0
+    rows = summary_rows({"schemes": [dict(mb, horizon=8), dict(mf, horizon=8)]})
+    section, label, cells, alarms = rows[0]
+    assert section == "normalization" and cells == ["clipped (finite grid)", "kept"] and alarms == [True, False]

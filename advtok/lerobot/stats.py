@@ -32,15 +32,16 @@ def frame_normalizer(frames: np.ndarray, mode: str | None, names=None):
         return advtok.Normalizer.fit(frames, mode=mode)
 
 
-def clip_policy(tok) -> str:
-    """One line on what a tokenizer does with values beyond its normalization's fitted range.
+def clip_policy(tok, short: bool = False) -> str:
+    """What a tokenizer does with values beyond its normalization's fitted range, in a line (or, with
+    ``short``, in a table cell).
 
     Summaries (fit-bpe, report) lead with it: bins and vla0 clip there, FAST keeps them.
     """
     n = getattr(tok, "normalizer", None)
     if n is None:
-        return "no normalization: the code sees the raw values"
+        return "raw input" if short else "no normalization: the code sees the raw values"
     if not getattr(n, "clip", True):
-        return n.range_policy + " (encoded beyond +-1)"
-    why = "a finite grid" if tok.scheme in ("bins", "vla0") else "saved before advtok kept them"
-    return n.range_policy + f" ({why})"
+        return "kept" if short else n.range_policy + " (encoded beyond +-1)"
+    why = "finite grid" if tok.scheme in ("bins", "vla0") else "saved before advtok kept them"
+    return f"clipped ({why})" if short else n.range_policy + f" ({why})"

@@ -228,6 +228,10 @@ def report_chunks(
         notes.append(f"Tokenizers fitted here were trained on {fitting(default_h).shape[0]:,} chunks and scored on "
                      f"{scored(default_h)[0].shape[0]:,} held-out ones (--holdout {holdout:g}).")
 
+    if any(m["clipping"].get("clips") for m in results):
+        notes.append("Chunks over the bound are measured against the original before any clipping, and every "
+                     "chunk that lost a value to clipping counts as over: the bound holds only for what a code "
+                     "represents.")
     _unique_names(results)
 
     sweep_results = []

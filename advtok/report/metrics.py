@@ -401,6 +401,7 @@ def evaluate(
         "bound": within,
         "clipping": {
             "policy": clip_policy(tok),
+            "beyond_range": clip_policy(tok, short=True),
             "clips": bool(getattr(getattr(tok, "normalizer", None), "clip", False)),
             "normalization": int(norm_clip.sum()),
             "normalization_per_dim": norm_clip.tolist(),

@@ -41,7 +41,7 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
 
     cl = [s["clipping"] for s in S]
     # First, so nobody reads the error rows without knowing whether the tails were cut off.
-    add("normalization", "beyond the fitted range", [c.get("policy", "–") for c in cl],
+    add("normalization", "beyond the fitted range", [c.get("beyond_range", "–") for c in cl],
         [bool(c.get("clips")) and c["normalization"] > 0 for c in cl])
     tk = [s["tokens"] for s in S]
     add("tokens", "horizon H × dims D", [f'{s["horizon"]} × {len(s["error"]["normalized"]["per_dim"]["names"])}'
@@ -71,7 +71,7 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
         rule = f"L2 ≤ {limit}" if b["bound"]["kind"] == "l2" else f"each ≤ {limit}"
         bounds.append(f'{b["out_of_bound"]} ({rule})')
         alarms.append(b["out_of_bound"] > 0)
-    add("error, tokenizer-normalized", "chunks over the bound (clipped ones count)", bounds, alarms)
+    add("error, tokenizer-normalized", "chunks over the bound", bounds, alarms)
     add("error, physical units", "RMSE", [num(e["rmse"]) for e in ep])
     add("error, physical units", "MAE", [num(e["mae"]) for e in ep])
     add("error, physical units", "max abs", [num(e["max_abs"]) for e in ep])
