@@ -1,7 +1,7 @@
-"""The optional C accelerator of the FAST encode path (advtok/_native.c); everything else is in pyproject.toml.
+"""advtok's optional C library of hot loops (advtok/_native.c); everything else is in pyproject.toml.
 
 The library is loaded with ctypes, not imported. Without a C compiler the build skips it and advtok
-falls back to numba (the ``speed`` extra), then to array code and HF tokenizers.
+runs its reference backend (advtok/_reference.py: numpy and HF tokenizers), with the same ids.
 """
 
 import os

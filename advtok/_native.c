@@ -1,14 +1,18 @@
-/* The FAST encode path without numba: quantize and advtok's symbol BPE, compiled when advtok is installed.
+/* advtok's hot loops, compiled when advtok is installed: every loop that runs per value or per token.
  *
  * Plain C99 loaded with ctypes (advtok/_native.py), which releases the GIL around every call. Each
- * function is a line-for-line port of a numba kernel, so both give the same bits:
+ * function gives the same bits as its readable counterpart in advtok/_reference.py (numpy and HF
+ * tokenizers), which the tests use as the oracle:
  *
- *   quantize_f32 / quantize_f64   advtok/_kernels.py::quantize
+ *   quantize_f32 / quantize_f64   rint(coef * scale) - offset, clipped and counted
  *   dct_f64, dct_quantize_f64     advtok/stages.py::DCT.sums, then quantize (advtok's own FAST)
- *   build_table                   advtok/_merge_jit.py::build_table
- *   encode_symbol_rows            advtok/_merge_jit.py::encode_symbol_rows and what it calls
+ *   build_table, encode_rows      the BPE merge: advtok's symbol BPE and the reference byte-level BPE
+ *                                 (GPT-2 split and UTF-8 bytes included), HF tokenizers' ids
+ *   tokens_to_values              decode: ids -> code values -> (value + offset) / scale
+ *   gather_bytes                  decode: ids -> the bytes of their tokens
+ *   text_ids                      integers -> VLM ids through a per-integer table (vla0, textual-fast)
+ *   layout_rows                   advtok/verify.py's row layout (ids, masks, positions)
  *
- * Read the docstrings there for the run-node merge; the comments here only mark where C differs.
  * Arrays come in C-contiguous with the dtypes the loader checks; callers own every output array.
  */
 
@@ -124,7 +128,19 @@ EXPORT void dct_quantize_f64(const double *x, int64_t n, int64_t h, int64_t d, c
 }
 
 /* ---------------------------------------------------------------------------------------------- */
-/* The merge table. */
+/* The BPE merge.
+ *
+ * HF tokenizers merges each word with a priority queue ordered by (merge rank, position). A BPE merge
+ * table has one property that makes a queue unneeded: a pair that contains the token a merge just made
+ * always ranks after that merge (the token did not exist before it). So every word applies its merges
+ * in non-decreasing rank order, and all words of a block can be processed together, rank by rank, from
+ * buckets. Inside a bucket the order matters only for a pair of two equal symbols (x, x), whose
+ * occurrences can overlap; the queue then pairs each run of x from its left end, and so does the loop
+ * here. Should a table break the rank property, the encoder says so and the caller falls back to HF
+ * tokenizers. Words of a block live in one linked list of run nodes (node i: cnt[i] copies of sym[i]);
+ * a word-start flag on a node stops pairs from forming across it.
+ *
+ * The merge table: open addressing from pair key (left * n_ids + right) to merge rank. */
 
 static inline int64_t slot(int64_t key, int64_t mask) {
     return (int64_t)(((uint64_t)key * UINT64_C(0x9E3779B97F4A7C15)) >> 40) & mask;
@@ -172,7 +188,7 @@ static inline int64_t rank_of(const Table *t, int64_t left, int64_t right) {
 /* ---------------------------------------------------------------------------------------------- */
 /* Run nodes of one block, and the per-rank queues. */
 
-#define BLOCK (1 << 12) /* symbols merged together, as advtok._merge_jit.BLOCK */
+#define BLOCK (1 << 12) /* symbols merged together; small enough to stay in cache */
 
 typedef struct {
     int32_t *sym, *cnt, *nxt, *prv;
@@ -356,6 +372,123 @@ static int64_t merge_runs(Nodes *b, int64_t n, const Table *t) {
     return n;
 }
 
+/* ---------------------------------------------------------------------------------------------- */
+/* The reference's byte-level split: GPT-2 words of code points, then UTF-8 bytes.  */
+
+enum { C_L, C_N, C_O, C_W, C_P }; /* letter, number, other, whitespace, the plain space */
+
+typedef struct {
+    const int8_t *classes;                /* per code point */
+    const uint8_t *first_b, *last_b;      /* per code point: first and last UTF-8 byte */
+    const int8_t *width;                  /* per code point: UTF-8 bytes */
+    const uint8_t *inner;                 /* (256, 256): byte pairs that occur inside some token */
+    const int32_t *byte_ids;              /* per byte: its symbol id, -1 when the vocabulary has none */
+    int8_t *cls;                          /* scratch, k each */
+    unsigned char *start;
+    int64_t *apos;
+} Split;
+
+/* start[:k]: where the reference splits a row of code points into words. Words follow the GPT-2
+ * pattern 's|'t|'re|'ve|'m|'ll|'d| ?\p{L}+| ?\p{N}+| ?[^\s\p{L}\p{N}]+|\s+(?!\S)|\s+ and are cut further
+ * where no token holds the byte pair, so no merge can cross the cut. */
+static void word_starts(const int32_t *row, int64_t k, const Split *sp) {
+    int8_t *cls = sp->cls;
+    unsigned char *start = sp->start;
+    for (int64_t j = 0; j < k; j++)
+        cls[j] = sp->classes[row[j]];
+    for (int64_t j = 0; j < k; j++) {
+        int g = cls[j] >= C_W ? C_W : cls[j];
+        int gp = j ? (cls[j - 1] >= C_W ? C_W : cls[j - 1]) : -1;
+        start[j] = j == 0 || g != gp;
+    }
+    for (int64_t j = 0; j + 1 < k; j++)
+        if (cls[j] >= C_W && cls[j + 1] < C_W) { /* the last whitespace before a word stands alone ... */
+            start[j] = 1;
+            if (cls[j] == C_P) /* ... and a plain space there joins the next word */
+                start[j + 1] = 0;
+        }
+    /* Contractions where an apostrophe starts a word (all found first, then applied). */
+    int64_t n_apos = 0;
+    for (int64_t j = 0; j < k; j++)
+        if (row[j] == '\'' && start[j])
+            sp->apos[n_apos++] = j;
+    for (int64_t t = 0; t < n_apos; t++) {
+        int64_t a = sp->apos[t], length = 0;
+        if (a + 1 < k) {
+            int32_t c1 = row[a + 1];
+            if (c1 == 's' || c1 == 't' || c1 == 'm' || c1 == 'd')
+                length = 2;
+            else if (a + 2 < k) {
+                int32_t c2 = row[a + 2];
+                if ((c1 == 'r' && c2 == 'e') || (c1 == 'v' && c2 == 'e') || (c1 == 'l' && c2 == 'l'))
+                    length = 3;
+            }
+        }
+        if (length) {
+            for (int64_t s = a + 1; s < a + length; s++)
+                start[s] = 0;
+            if (a + length < k)
+                start[a + length] = 1;
+        }
+    }
+    for (int64_t j = 1; j < k; j++)
+        if (!sp->inner[sp->last_b[row[j - 1]] * 256 + sp->first_b[row[j]]])
+            start[j] = 1;
+}
+
+/* Append the run nodes of one row's UTF-8 bytes, split into words; returns the new node count. A byte
+ * without an id is dropped, as the reference drops it, and the row marked incomplete. */
+static int64_t byte_nodes(const int32_t *row, int64_t k, int64_t m, const Split *sp, Nodes *b, uint8_t *complete) {
+    int64_t first = m;
+    int carry = 0; /* a word start waiting for the word's first byte that has an id */
+    word_starts(row, k, sp);
+    for (int64_t j = 0; j < k; j++) {
+        int32_t cp = row[j];
+        carry = carry || sp->start[j];
+        int nb = sp->width[cp];
+        for (int i = 0; i < nb; i++) {
+            int byte;
+            if (nb == 1)
+                byte = cp;
+            else if (i == 0)
+                byte = (nb == 2 ? 0xC0 : nb == 3 ? 0xE0 : 0xF0) | (cp >> (6 * (nb - 1)));
+            else
+                byte = 0x80 | ((cp >> (6 * (nb - 1 - i))) & 0x3F);
+            int32_t s = sp->byte_ids[byte];
+            if (s < 0) {
+                *complete = 0;
+                continue;
+            }
+            if (!carry && m > first && b->sym[m - 1] == s) {
+                b->cnt[m - 1] += 1; /* the run goes on */
+                continue;
+            }
+            b->sym[m] = s;
+            b->cnt[m] = 1;
+            b->wstart[m] = (unsigned char)carry;
+            carry = 0;
+            m++;
+        }
+    }
+    return m;
+}
+
+/* Append the run nodes of one row of codes, the whole row one word of the symbols symbol_ids[code]. */
+static int64_t symbol_nodes(const int32_t *row, int64_t k, int64_t m, const int32_t *symbol_ids, Nodes *b) {
+    for (int64_t j = 0; j < k; j++) {
+        int32_t s = symbol_ids[row[j]];
+        if (j && b->sym[m - 1] == s) {
+            b->cnt[m - 1] += 1; /* the run goes on */
+            continue;
+        }
+        b->sym[m] = s;
+        b->cnt[m] = 1;
+        b->wstart[m] = j == 0;
+        m++;
+    }
+    return m;
+}
+
 /* _flush: link and merge the m run nodes of a block holding rows row0 .. row0 + nb_rows - 1, then append
  * each row's ids to out. Returns the new write position, or -1 when the table is not rank-monotone.
  * out never grows: a row yields at most one id per symbol, and the caller sized out for all symbols. */
@@ -371,10 +504,14 @@ static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const i
         return -1;
     for (int64_t r = 0; r < nb_rows; r++) {
         int64_t i = row_first[r];
-        int64_t end = r + 1 < nb_rows ? row_first[r + 1] : m;
-        if (i == end)
+        if (i == row_first[r + 1])
             continue; /* a row with no symbols */
-        int64_t stop = r + 1 < nb_rows ? end : -1;
+        /* A row's first node starts a word and is never unlinked, so the walk stops at the next
+         * nonempty row's first node; merges add nodes at m and beyond, so the last one walks to -1. */
+        int64_t next = r + 1;
+        while (next < nb_rows && row_first[next] == row_first[next + 1])
+            next++;
+        int64_t stop = next < nb_rows ? row_first[next] : -1;
         while (i != stop) {
             int32_t c = b->cnt[i];
             for (int32_t j = 0; j < c; j++)
@@ -386,25 +523,27 @@ static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const i
     return o;
 }
 
-/* encode_symbol_rows: (n, k) rows of codes, each row one word of the symbols symbol_ids[code], through
- * the merge table. out holds n * k ids, lengths n zeros. Returns the ids written, -1 when the table is
- * not rank-monotone (the caller falls back to HF tokenizers), -2 when memory runs out. */
-EXPORT int64_t encode_symbol_rows(const int32_t *codes, int64_t n, int64_t k, const int32_t *symbol_ids,
-                                  const int64_t *table_keys, int64_t n_keys, const int32_t *table_ranks,
-                                  const int32_t *left_of, const int32_t *right_of, const int32_t *new_of,
-                                  const int32_t *self_rank, int64_t n_ranks, int64_t n_ids, int32_t *out,
-                                  int64_t *lengths) {
-    Table t = {n_keys ? table_keys : NULL, n_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ranks, n_ids};
-    int64_t total = n * k, longest = n ? k : 0;
+/* encode_rows: (n, k) rows of codes through the merge table, each row either one word of the symbols
+ * symbol_ids[code] (split NULL: advtok's BPE) or the reference's byte-level words of code points.
+ * needs[i] bounds the symbols of row i; out holds sum(needs) ids, lengths n zeros, complete n ones.
+ * Returns the ids written, -1 when the table is not rank-monotone (the caller falls back to HF
+ * tokenizers), -2 when memory runs out. */
+static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int64_t *needs, const int32_t *symbol_ids,
+                           Split *sp, const Table *t, int32_t *out, int64_t *lengths, uint8_t *complete) {
+    int64_t total = 0, longest = 0;
+    for (int64_t i = 0; i < n; i++) {
+        total += needs[i];
+        longest = MAX(longest, needs[i]);
+    }
     int64_t cap = MAX(MAX(MIN((int64_t)BLOCK, total), longest), 1); /* small batches touch small buffers */
     int64_t max_rows = MIN(cap, n) + 1;
     Nodes b;
     int64_t *row_first = malloc((size_t)(max_rows + 1) * sizeof(int64_t));
-    int ok = nodes_alloc(&b, cap, n_ranks) && row_first;
+    int ok = nodes_alloc(&b, cap, t->n_ranks) && row_first;
     int64_t o = 0, m = 0, filled = 0, nb_rows = 0, row0 = 0;
     for (int64_t i = 0; ok && i <= n; i++) {
-        if (i == n || filled + k > cap || nb_rows == max_rows) {
-            o = flush(&b, m, row0, nb_rows, row_first, out, o, lengths, &t);
+        if (i == n || filled + needs[i] > cap || nb_rows == max_rows) {
+            o = flush(&b, m, row0, nb_rows, row_first, out, o, lengths, t);
             if (o < 0 || i == n)
                 break;
             m = 0;
@@ -412,24 +551,166 @@ EXPORT int64_t encode_symbol_rows(const int32_t *codes, int64_t n, int64_t k, co
             nb_rows = 0;
             row0 = i;
         }
-        filled += k;
+        filled += needs[i];
         row_first[nb_rows] = m;
-        const int32_t *row = codes + i * k;
-        for (int64_t j = 0; j < k; j++) {
-            int32_t s = symbol_ids[row[j]];
-            if (j && b.sym[m - 1] == s) {
-                b.cnt[m - 1] += 1; /* the run goes on */
-                continue;
-            }
-            b.sym[m] = s;
-            b.cnt[m] = 1;
-            b.wstart[m] = j == 0;
-            m++;
-        }
+        m = sp ? byte_nodes(codes + i * k, k, m, sp, &b, complete + i)
+               : symbol_nodes(codes + i * k, k, m, symbol_ids, &b);
         nb_rows++;
         row_first[nb_rows] = m;
     }
     nodes_free(&b);
     free(row_first);
     return ok ? o : -2;
+}
+
+EXPORT int64_t encode_symbol_rows(const int32_t *codes, int64_t n, int64_t k, const int32_t *symbol_ids,
+                                  const int64_t *table_keys, int64_t n_keys, const int32_t *table_ranks,
+                                  const int32_t *left_of, const int32_t *right_of, const int32_t *new_of,
+                                  const int32_t *self_rank, int64_t n_ranks, int64_t n_ids, int32_t *out,
+                                  int64_t *lengths, const int64_t *needs) {
+    Table t = {n_keys ? table_keys : NULL, n_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ranks, n_ids};
+    return encode_rows(codes, n, k, needs, symbol_ids, NULL, &t, out, lengths, NULL);
+}
+
+/* The reference byte-level BPE: needs[i] is row i's UTF-8 byte count; complete (n) comes filled with 1. */
+EXPORT int64_t encode_byte_rows(const int32_t *codes, int64_t n, int64_t k, const int8_t *classes,
+                                const uint8_t *first_b, const uint8_t *last_b, const int8_t *width,
+                                const uint8_t *inner, const int32_t *byte_ids, const int64_t *table_keys,
+                                int64_t n_keys, const int32_t *table_ranks, const int32_t *left_of,
+                                const int32_t *right_of, const int32_t *new_of, const int32_t *self_rank,
+                                int64_t n_ranks, int64_t n_ids, int32_t *out, int64_t *lengths, uint8_t *complete,
+                                const int64_t *needs) {
+    Table t = {n_keys ? table_keys : NULL, n_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ranks, n_ids};
+    Split sp = {classes, first_b, last_b, width, inner, byte_ids, malloc((size_t)MAX(k, 1)),
+                malloc((size_t)MAX(k, 1)), malloc((size_t)MAX(k, 1) * sizeof(int64_t))};
+    int64_t o = -2;
+    if (sp.cls && sp.start && sp.apos)
+        o = encode_rows(codes, n, k, needs, NULL, &sp, &t, out, lengths, complete);
+    free(sp.cls);
+    free(sp.start);
+    free(sp.apos);
+    return o;
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Decode. */
+
+/* Ragged ids (row i: flat[starts[i] .. starts[i] + lengths[i])) -> out[i, :k] = (value + offset) / scale,
+ * through each token's own code values (vals[off[id] .. off[id] + len[id]]). state[i]: 0 valid; 1 an id
+ * out of range; 2 the wrong number of values; 3 a token that is not whole values (whole[id] == 0; the
+ * caller decodes that row another way). Rows that are not valid hold zeros. */
+EXPORT void tokens_to_values(const int64_t *flat, const int64_t *starts, const int64_t *lengths, int64_t n, int64_t k,
+                             const int64_t *vals, const int64_t *off, const int64_t *len, const uint8_t *whole,
+                             int64_t n_vocab, double offset, double scale, double *out, int8_t *state) {
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t *ids = flat + starts[i];
+        double *row = out + i * k;
+        int64_t count = 0;
+        int8_t st = 0;
+        for (int64_t t = 0; t < lengths[i]; t++) {
+            int64_t id = ids[t];
+            if (id < 0 || id >= n_vocab) {
+                st = 1;
+                break;
+            }
+            if (!whole[id]) {
+                st = 3;
+                break;
+            }
+            int64_t c = len[id];
+            if (count + c > k) {
+                st = 2;
+                break;
+            }
+            const int64_t *v = vals + off[id];
+            for (int64_t j = 0; j < c; j++)
+                row[count + j] = ((double)v[j] + offset) / scale;
+            count += c;
+        }
+        if (st == 0 && count != k)
+            st = 2;
+        if (st)
+            for (int64_t j = 0; j < k; j++)
+                row[j] = 0.0;
+        state[i] = st;
+    }
+}
+
+/* out = the bytes table[offsets[id] .. offsets[id] + lengths[id]) of every id, back to back. */
+EXPORT void gather_bytes(const int64_t *ids, int64_t n, const uint8_t *table, const int64_t *offsets,
+                         const int64_t *lengths, uint8_t *out) {
+    int64_t o = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const uint8_t *src = table + offsets[ids[i]];
+        for (int64_t j = 0; j < lengths[ids[i]]; j++)
+            out[o++] = src[j];
+    }
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Rows of integers -> VLM ids: each value's ids from the table (t_flat[t_off[v] .. + t_len[v])), the
+ * separator's ids between values. With out NULL, returns the ids it would write, or -1 when a value has
+ * no table entry (the caller then renders the rows as text); else writes them and the row lengths. */
+EXPORT int64_t text_ids(const int64_t *vals, const int64_t *counts, int64_t n_rows, const int64_t *t_flat,
+                        const int64_t *t_off, const int64_t *t_len, int64_t n_table, const int64_t *sep, int64_t n_sep,
+                        int32_t *out, int64_t *lengths) {
+    int64_t total = 0, n_vals = 0;
+    for (int64_t i = 0; i < n_rows; i++) {
+        n_vals += counts[i];
+        if (counts[i] > 1)
+            total += (counts[i] - 1) * n_sep;
+    }
+    for (int64_t j = 0; j < n_vals; j++) {
+        if (vals[j] < 0 || vals[j] >= n_table)
+            return -1;
+        total += t_len[vals[j]];
+    }
+    if (!out)
+        return total;
+    int64_t o = 0, j = 0;
+    for (int64_t i = 0; i < n_rows; i++) {
+        int64_t start = o;
+        for (int64_t t = 0; t < counts[i]; t++, j++) {
+            if (t)
+                for (int64_t s = 0; s < n_sep; s++)
+                    out[o++] = (int32_t)sep[s];
+            for (int64_t s = t_off[vals[j]]; s < t_off[vals[j]] + t_len[vals[j]]; s++)
+                out[o++] = (int32_t)t_flat[s];
+        }
+        lengths[i] = o - start;
+    }
+    return total;
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* advtok/verify.py's rows: head + actions[m] + suffix, padded to width on the left or right. ids comes
+ * filled with pad_id, attention and loss with zeros. The loss mask is True on [lo_in, len - n_suf +
+ * hi_extra) of each row's own tokens; position_ids are max(col - start, 0); loss_rows/loss_cols list the
+ * loss mask's cells in row-major order. */
+EXPORT void layout_rows(const int64_t *head, int64_t n_head, const int64_t *flat, const int64_t *act_len,
+                        int64_t m_rows, const int64_t *suffix, int64_t n_suf, int left, int64_t lo_in,
+                        int64_t hi_extra, int64_t width, int64_t *ids, int64_t *attention, uint8_t *loss,
+                        int64_t *position, int64_t *starts, int64_t *loss_rows, int64_t *loss_cols) {
+    int64_t o = 0, t_loss = 0;
+    for (int64_t m = 0; m < m_rows; m++) {
+        int64_t seq = n_head + act_len[m] + n_suf, s = left ? width - seq : 0;
+        int64_t *row = ids + m * width, c = s;
+        starts[m] = s;
+        for (int64_t i = 0; i < n_head; i++)
+            row[c++] = head[i];
+        for (int64_t i = 0; i < act_len[m]; i++)
+            row[c++] = flat[o + i];
+        o += act_len[m];
+        for (int64_t i = 0; i < n_suf; i++)
+            row[c++] = suffix[i];
+        for (c = s; c < s + seq; c++)
+            attention[m * width + c] = 1;
+        for (c = s + lo_in; c < s + n_head + act_len[m] + hi_extra; c++) {
+            loss[m * width + c] = 1;
+            loss_rows[t_loss] = m;
+            loss_cols[t_loss++] = c;
+        }
+        for (c = 0; c < width; c++)
+            position[m * width + c] = c > s ? c - s : 0;
+    }
 }

@@ -1,14 +1,13 @@
-"""The FAST encode path in C (``advtok/_native.c``, built at install time when a compiler is there).
+"""advtok's hot loops in C (``advtok/_native.c``, built at install time when a compiler is there).
 
-numba spends about 0.4 s of every fresh process on its first call, even with
-cached kernels; the encode command as a whole takes less. This library holds
-ports of the kernels that encoding a non-compat FAST tokenizer needs, with the
-same results bit for bit, and costs a ``dlopen``. ctypes releases the GIL
-around each call, so ``advtok._parallel.run_parts`` still threads over rows.
+Loaded with ctypes: a ``dlopen``, no start-up cost. ctypes releases the GIL around each call, so
+``advtok._parallel.run_parts`` threads over rows. Every function gives the same bits as its
+counterpart in ``advtok._reference`` (numpy and HF tokenizers); ``advtok.backend`` picks one of
+the two once per process.
 
-``lib`` is None when the library was not built (no compiler at install time),
-does not load, or ``ADVTOK_NATIVE=0`` is set; ``why_not`` then says which.
-Callers fall back to numba, then to array code or HF tokenizers.
+``lib`` is None when the library was not built (no compiler at install time), does not load, or
+``ADVTOK_NATIVE=0`` is set; ``why_not`` then says which. ``ADVTOK_NATIVE_LIB`` names another
+build of the same source to load (the sanitizer test uses it).
 """
 
 from __future__ import annotations
@@ -30,6 +29,8 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
         return None, "ADVTOK_NATIVE=0 is set"
     here = Path(__file__).resolve().parent
     found = [here / f"_native_lib{s}" for s in EXTENSION_SUFFIXES if (here / f"_native_lib{s}").is_file()]
+    if os.environ.get("ADVTOK_NATIVE_LIB"):
+        found = [Path(os.environ["ADVTOK_NATIVE_LIB"])]
     if not found:
         return None, f"advtok/_native.c was not built (no _native_lib library in {here}; reinstall with a C compiler)"
     try:
@@ -45,8 +46,16 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.dct_f64.restype = lib.dct_quantize_f64.restype = None
     lib.build_table.argtypes = [p, p, i64, p, p, i64]
     lib.build_table.restype = None
-    lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p]
-    lib.encode_symbol_rows.restype = i64
+    lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p, p]
+    lib.encode_byte_rows.argtypes = [p, i64, i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, i64, i64, p, p, p, p]
+    lib.encode_symbol_rows.restype = lib.encode_byte_rows.restype = i64
+    lib.tokens_to_values.argtypes = [p, p, p, i64, i64, p, p, p, p, i64, ctypes.c_double, ctypes.c_double, p, p]
+    lib.gather_bytes.argtypes = [p, i64, p, p, p, p]
+    lib.tokens_to_values.restype = lib.gather_bytes.restype = None
+    lib.text_ids.argtypes = [p, p, i64, p, p, p, i64, p, i64, p, p]
+    lib.text_ids.restype = i64
+    lib.layout_rows.argtypes = [p, i64, p, p, i64, p, i64, ctypes.c_int, i64, i64, i64, p, p, p, p, p, p, p]
+    lib.layout_rows.restype = None
     return lib, None
 
 
@@ -58,7 +67,8 @@ def _c(a: np.ndarray, dtype) -> np.ndarray:
 
 
 def quantize(coef: np.ndarray, scale, offset: int, high: int):
-    """``advtok._kernels.quantize`` in C: (N, H, D) float32/float64 -> (codes (N, H*D) int32, below, above, top).
+    """(N, H, D) float32/float64 -> (codes (N, H*D) int32 ``rint(coef * scale) - offset`` clipped to [0, high]
+    (no upper clip when high < 0), values clipped below, values clipped above, largest code).
 
     ``scale`` is cast to the coefficients' type, in which ``coef * scale`` is computed.
     """
@@ -76,7 +86,7 @@ def quantize(coef: np.ndarray, scale, offset: int, high: int):
 
 
 def dct(x: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``advtok.stages.DCT.sums`` in C: (N, H, D) -> float64 coefficients, threaded over chunks."""
+    """``advtok.stages.DCT.sums``: (N, H, D) -> float64 coefficients, threaded over chunks."""
     x, c = _c(x, np.float64), _c(c, np.float64)
     n, h, d = x.shape
     coef = np.empty_like(x)
@@ -101,7 +111,7 @@ def dct_quantize(x: np.ndarray, c: np.ndarray, scale: float, offset: int, high: 
 
 
 def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``advtok._merge_jit.build_table`` in C: pair keys -> (table_keys, table_ranks).
+    """Open-addressing hash table from pair key (left * n_ids + right) to merge rank: (table_keys, table_ranks).
 
     A pair listed twice keeps its last rank, as HF tokenizers' merge map does."""
     keys, ranks = _c(keys, np.int64), _c(ranks, np.int32)
@@ -115,24 +125,109 @@ def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.nda
     return table_keys, table_ranks
 
 
-def encode_symbol_rows(codes, symbol_ids, table_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ids):
-    """``advtok._merge_jit.encode_symbol_rows`` in C: (N, K) codes -> (flat int32 ids, int64 lengths, ok).
-
-    ``ok`` is False when the table is not rank-monotone. Codes must index ``symbol_ids`` (callers check).
-    """
-    codes = _c(codes, np.int32)
+def _merge_call(fn, codes, needs, first_args, merger_args, complete=None):
+    """One C merge call over (n, k) rows: (flat int32 ids, int64 lengths, ok)."""
+    keys, ranks, left, right, new, self_r, n_ids = merger_args
+    tables = [_c(a, t) for a, t in ((keys, np.int64), (ranks, np.int32), (left, np.int32), (right, np.int32),
+                                    (new, np.int32), (self_r, np.int32))]
+    keys, ranks, left, right, new, self_r = tables
     n, k = codes.shape
-    tables = [_c(a, t) for a, t in ((symbol_ids, np.int32), (table_keys, np.int64), (table_ranks, np.int32),
-                                    (left_of, np.int32), (right_of, np.int32), (new_of, np.int32),
-                                    (self_rank, np.int32))]
-    symbols, keys, ranks, left, right, new, self_r = tables
-    out = np.empty(n * k, dtype=np.int32)  # a row yields at most one id per symbol
+    needs = _c(needs, np.int64)
+    out = np.empty(max(int(needs.sum()), 1), dtype=np.int32)  # a row yields at most one id per symbol
     lengths = np.zeros(n, dtype=np.int64)
-    o = lib.encode_symbol_rows(codes.ctypes.data, n, k, symbols.ctypes.data, keys.ctypes.data, keys.size,
-                               ranks.ctypes.data, left.ctypes.data, right.ctypes.data, new.ctypes.data,
-                               self_r.ctypes.data, left.size, int(n_ids), out.ctypes.data, lengths.ctypes.data)
+    extra = [] if complete is None else [complete.ctypes.data]
+    o = fn(codes.ctypes.data, n, k, *[a.ctypes.data for a in first_args], keys.ctypes.data, keys.size,
+           ranks.ctypes.data, left.ctypes.data, right.ctypes.data, new.ctypes.data, self_r.ctypes.data, left.size,
+           int(n_ids), out.ctypes.data, lengths.ctypes.data, *extra, needs.ctypes.data)
     if o == -2:
         raise MemoryError("advtok's C BPE encoder could not allocate its block buffers")
     if o < 0:
         return out[:0], lengths, False
     return out[:o], lengths, True
+
+
+def encode_symbol_rows(codes, symbol_ids, *merger_args):
+    """advtok's BPE: (N, K) codes, each row one word of the symbols ``symbol_ids[code]`` -> (flat int32 ids,
+    int64 lengths, ok). ``ok`` is False when the table is not rank-monotone. Codes must index ``symbol_ids``
+    (callers check)."""
+    codes = _c(codes, np.int32)
+    needs = np.full(codes.shape[0], codes.shape[1], dtype=np.int64)
+    return _merge_call(lib.encode_symbol_rows, codes, needs, [_c(symbol_ids, np.int32)], merger_args)
+
+
+def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *merger_args):
+    """The reference byte-level BPE: (N, K) code points -> (flat int32 ids, lengths, complete, ok).
+
+    A row is incomplete when the vocabulary has no id for one of its bytes; the byte is dropped, as the
+    reference drops it. ``ok`` is False when the merge table is not rank-monotone."""
+    codes = _c(codes, np.int32)
+    width = _c(width, np.int8)
+    needs = width[codes].sum(axis=1, dtype=np.int64)
+    complete = np.ones(codes.shape[0], dtype=np.bool_)
+    first = [_c(classes, np.int8), _c(first_b, np.uint8), _c(last_b, np.uint8), width, _c(inner, np.uint8),
+             _c(byte_ids, np.int32)]
+    flat, lengths, ok = _merge_call(lib.encode_byte_rows, codes, needs, first, merger_args, complete)
+    return flat, lengths, complete, ok
+
+
+def tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale):
+    """Ragged ids -> ((N, K) float64 ``(value + offset) / scale``, int8 state per row), through each token's
+    own values ``vals[off[id]:off[id] + length[id]]``. State: 0 valid; 1 an id out of range; 2 the wrong
+    number of values; 3 a token that is not whole values. Rows that are not valid hold zeros."""
+    flat, lengths = _c(flat, np.int64), _c(lengths, np.int64)
+    vals, off, length, whole = _c(vals, np.int64), _c(off, np.int64), _c(length, np.int64), _c(whole, np.uint8)
+    n = lengths.size
+    starts = np.cumsum(lengths) - lengths
+    out = np.empty((n, k), dtype=np.float64)
+    state = np.empty(n, dtype=np.int8)
+    run_parts(lambda a, b: lib.tokens_to_values(flat.ctypes.data, starts[a:].ctypes.data, lengths[a:].ctypes.data,
+                                                b - a, k, vals.ctypes.data, off.ctypes.data, length.ctypes.data,
+                                                whole.ctypes.data, length.size, float(offset), float(scale),
+                                                out[a:].ctypes.data, state[a:].ctypes.data), n, out.size)
+    return out, state
+
+
+def gather_bytes(ids, table, offsets, lengths) -> bytes:
+    """The bytes ``table[offsets[i]:offsets[i] + lengths[i]]`` of every id, back to back."""
+    ids, offsets, lengths = _c(ids, np.int64), _c(offsets, np.int64), _c(lengths, np.int64)
+    table = _c(table, np.uint8)
+    out = np.empty(int(lengths[ids].sum()), dtype=np.uint8)
+    lib.gather_bytes(ids.ctypes.data, ids.size, table.ctypes.data, offsets.ctypes.data, lengths.ctypes.data,
+                     out.ctypes.data)
+    return out.tobytes()
+
+
+def text_ids(vals, counts, t_flat, t_off, t_len, sep):
+    """Rows of integers -> VLM ids: each value's ids from the table, ``sep`` between values.
+
+    Returns (flat int32, lengths, ok); ok is False when a value has no table entry."""
+    vals, counts = _c(vals, np.int64), _c(counts, np.int64)
+    t_flat, t_off, t_len, sep = _c(t_flat, np.int64), _c(t_off, np.int64), _c(t_len, np.int64), _c(sep, np.int64)
+    args = [vals.ctypes.data, counts.ctypes.data, counts.size, t_flat.ctypes.data, t_off.ctypes.data,
+            t_len.ctypes.data, t_len.size, sep.ctypes.data, sep.size]
+    total = lib.text_ids(*args, None, None)
+    if total < 0:
+        return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), False
+    out = np.empty(total, dtype=np.int32)
+    lengths = np.zeros(counts.size, dtype=np.int64)
+    lib.text_ids(*args, out.ctypes.data, lengths.ctypes.data)
+    return out, lengths, True
+
+
+def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, width):
+    """Rows ``head + actions[m] + suffix`` padded to ``width``: (input_ids, attention_mask, loss_mask,
+    position_ids, starts, loss_rows, loss_cols); see ``advtok._reference.layout_rows``."""
+    head, flat, act_len, suffix = (_c(a, np.int64) for a in (head, flat, act_len, suffix))
+    m = act_len.size
+    ids = np.full((m, width), pad_id, dtype=np.int64)
+    attention = np.zeros((m, width), dtype=np.int64)
+    loss = np.zeros((m, width), dtype=np.bool_)
+    position = np.empty((m, width), dtype=np.int64)
+    starts = np.empty(m, dtype=np.int64)
+    n_loss = int((head.size - lo_in + act_len + hi_extra).sum())
+    rows, cols = np.empty(n_loss, dtype=np.int64), np.empty(n_loss, dtype=np.int64)
+    lib.layout_rows(head.ctypes.data, head.size, flat.ctypes.data, act_len.ctypes.data, m, suffix.ctypes.data,
+                    suffix.size, int(bool(left)), int(lo_in), int(hi_extra), int(width), ids.ctypes.data,
+                    attention.ctypes.data, loss.ctypes.data, position.ctypes.data, starts.ctypes.data,
+                    rows.ctypes.data, cols.ctypes.data)
+    return ids, attention, loss, position, starts, rows, cols

@@ -7,18 +7,19 @@ Two flavours share one interface (``encode(codes) -> list of ids``,
     The reference FAST processor's tokenizer, bit for bit: codes become
     characters with ``chr``, a GPT-2 regex splits them into words, every word
     is UTF-8 encoded and merged byte-level. Encoding here reproduces its ids
-    exactly, with the split and the merge compiled (``advtok._merge_jit``, the
-    ``speed`` extra) over the whole batch and threaded over rows; without
-    numba the split runs as array code and each distinct word goes through HF
-    tokenizers once.
+    exactly, with the split and the merge in C (``advtok/_native.c``) over the
+    whole batch and threaded over rows; without the C library the split runs
+    as array code and each distinct word goes through HF tokenizers once.
     Decoding checks what the reference does not: ids out of range, byte
     sequences that are not UTF-8, and the wrong number of values.
 
 ``SymbolBPE``
     advtok's own BPE. Every code value is one symbol and merges may cross any
     symbol boundary, so nothing is unreachable, the vocab size is exact and
-    every token decodes to whole symbols. Encoding runs the same merge loop,
-    in C (``advtok/_native.c``, built at install time) or else numba.
+    every token decodes to whole symbols. Encoding runs the same merge loop in
+    C, or else HF tokenizers.
+
+Both decode through ``advtok.backend.tokens_to_values``.
 """
 
 from __future__ import annotations
@@ -29,24 +30,11 @@ from functools import lru_cache
 import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
-from advtok import _native, ragged
-from advtok._lazy import compiled
+from advtok import backend, ragged
 from advtok._parallel import run_parts as _run_parts
 from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
-
-# The compiled merge loop is the `speed` extra; without it each distinct word goes through HF.
-_jit = compiled("advtok._merge_jit")  # imported on first use
-
-def _symbol_kernels():
-    """advtok's own BPE loops (encode_symbol_rows, build_table): the C port when it was built (no numba
-    start-up), else numba, else None."""
-    if _native.lib is not None:
-        return _native.encode_symbol_rows, _native.build_table
-    if _jit:
-        return _jit.encode_symbol_rows, _jit.build_table
-    return None
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -174,7 +162,7 @@ DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 
 
 
 class Merger:
-    """The merge table of a BPE model, laid out for the compiled kernels (``advtok._merge_jit``, ``advtok/_native.c``).
+    """The merge table of a BPE model, laid out for the C merge (``advtok/_native.c``).
 
     A merge's rank is its position in the file. Per rank: the pair it merges
     (``left``, ``right``) and the token it makes (``new``). A dense array (small
@@ -194,7 +182,7 @@ class Merger:
             dense[keys] = ranks  # a pair listed twice keeps its last rank, as HF's merge map does
             self.table = (np.zeros(0, dtype=np.int64), dense)
         else:
-            self.table = _symbol_kernels()[1](keys, ranks)
+            self.table = backend.build_table(keys, ranks)
         self.self_rank = np.full(int(self.n), -1, dtype=np.int32)  # rank of (x, x) per symbol x
         same = np.flatnonzero(self.left == self.right)
         self.self_rank[self.left[same]] = same
@@ -236,7 +224,7 @@ class ByteLevelBPE:
         )
         vocab = (cfg.get("model") or {}).get("vocab") or {}
         self._byte_ids = np.array([vocab.get(BYTE_TO_CHAR[b], -1) for b in range(256)], dtype=np.int64)
-        if self._fast and _jit:
+        if self._fast and backend.NATIVE:
             self._merger = Merger.from_tokenizer(cfg["model"])
         self._token_bytes = self._decode_table(tokenizer)
         self.vocab_size = len(self._token_bytes)
@@ -248,7 +236,6 @@ class ByteLevelBPE:
         self._bytes_len = np.array([len(b) for b in self._token_bytes], dtype=np.int64)
         self._bytes_off = np.cumsum(self._bytes_len) - self._bytes_len
         self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
-        self._bytes_obj = np.array(self._token_bytes + [b""], dtype=object)
         self._bytes_u8 = self._bytes_flat.astype(np.uint8)
         # Code points of every token whose bytes are whole UTF-8 characters (most tokens).
         cps = []
@@ -358,7 +345,7 @@ class ByteLevelBPE:
     def _encode_fused(self, codes, top: int):
         """Split and merge in compiled code, every word as it comes (no search for repeats)."""
         tables = self._fused_tables(max(top, 255).bit_length())
-        results = _run_parts(lambda a, b: _jit.encode_byte_rows(codes[a:b], *tables), len(codes), codes.size)
+        results = _run_parts(lambda a, b: backend.encode_byte_rows(codes[a:b], *tables), len(codes), codes.size)
         if not all(r[3] for r in results):
             return None
         if len(results) == 1:
@@ -382,7 +369,7 @@ class ByteLevelBPE:
     def _merge_words(self, flat, starts, ends):
         """BPE ids of each word ``flat[s:e]`` through HF tokenizers, as ragged (flat, offsets, lengths, ok).
 
-        The path without the compiled merge. ``ok`` is False for words holding
+        The path without the C merge. ``ok`` is False for words holding
         a byte the vocabulary has no symbol for.
         """
         model = self.tokenizer.model
@@ -408,36 +395,27 @@ class ByteLevelBPE:
         when its ids are in range, its bytes are well-formed UTF-8 on their own,
         and it yields exactly K values.
         """
-        if dequant is not None:
-            offset, scale = dequant
-            if _jit:
-                out = np.empty((len(lengths), k), dtype=np.float64)
-                got = self._decode_compiled(flat, lengths, k, offset, scale, out)
-                if got is not None:
-                    return got
-            codes, valid, reasons = self.decode(flat, lengths, k)
+        offset, scale = dequant if dequant is not None else (0, 1.0)
+        got = self._decode_whole(flat, lengths, k, offset, scale)
+        if got is None:
+            codes, valid, reasons = self._decode_bytes(flat, lengths, k)
+            if dequant is None:
+                return codes, valid, reasons
             return np.where(valid[:, None], (codes + offset) / scale, 0.0), valid, reasons
-        if _jit:
-            got = self._decode_compiled(flat, lengths, k, 0, 1, np.empty((len(lengths), k), dtype=np.int64))
-            if got is not None:
-                return got
-        return self._decode_bytes(flat, lengths, k)
+        out, valid, reasons = got
+        return (out if dequant is not None else out.astype(np.int64)), valid, reasons
 
-    def _decode_compiled(self, flat, lengths, k, offset, scale, out):
+    def _decode_whole(self, flat, lengths, k, offset, scale):
         """Rows of whole-character tokens, straight to their code points; None when some token is not."""
-        n = len(lengths)
-        flat = np.asarray(flat)
-        starts = np.cumsum(lengths) - lengths
-        tables = (self._cp_flat, self._cp_off, self._cp_len, self._whole, self.vocab_size, offset, scale)
-        states = _run_parts(lambda a, b: _jit.tokens_to_codes(flat, starts[a:b], lengths[a:b], k, *tables, out[a:b]),
-                            n, out.size)
-        state = states[0] if len(states) == 1 else np.concatenate(states)
+        out, state = backend.tokens_to_values(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len,
+                                              self._whole, offset, scale)
         if (state == 3).any():
             return None
         valid = state == 0
-        reasons: list[str | None] = [None] * n
+        reasons: list[str | None] = [None] * len(lengths)
+        starts = np.cumsum(lengths) - lengths
         for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = self._why_invalid(flat[starts[i] : starts[i] + lengths[i]], k)
+            reasons[i] = self._why_invalid(np.asarray(flat)[starts[i] : starts[i] + lengths[i]], k)
         return out, valid, reasons
 
     def _decode_bytes(self, flat, lengths, k):
@@ -480,10 +458,8 @@ class ByteLevelBPE:
         Returns None when it is not, and the caller takes the general path.
         """
         n = len(lengths)
-        if _jit:  # ``safe`` uses vocab_size for "no id": an empty entry
-            joined = _jit.gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x).tobytes()
-        else:
-            joined = b"".join(self._bytes_obj[safe])
+        # ``safe`` uses vocab_size for "no id": an empty entry
+        joined = backend.gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x)
         try:
             text = joined.decode("utf-8")
         except UnicodeDecodeError:
@@ -549,10 +525,11 @@ class SymbolBPE:
         self._len = np.fromiter(map(len, pieces), dtype=np.int64, count=len(pieces))
         self._off = np.cumsum(self._len) - self._len
         self._flat = np.frombuffer("".join(pieces).encode("utf-32-le"), dtype=np.uint32).astype(np.int64) - self.BASE
+        self._whole = np.ones(self.vocab_size, dtype=np.bool_)  # every token is whole symbols
         self._symbol_ids = np.array([vocab.get(chr(self.BASE + i), -1) for i in range(self.alphabet_size)],
                                     dtype=np.int32)
         model = json.loads(tokenizer.to_str())["model"]
-        self._merger = Merger.from_tokenizer(model) if _symbol_kernels() else None
+        self._merger = Merger.from_tokenizer(model) if backend.NATIVE else None
 
     @classmethod
     def train(cls, codes, vocab_size: int, alphabet_size: int) -> "SymbolBPE":
@@ -599,8 +576,7 @@ class SymbolBPE:
         if codes.size and (codes.min() < 0 or codes.max() >= self.alphabet_size):
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
-            encode = _symbol_kernels()[0]
-            results = _run_parts(lambda a, b: encode(codes[a:b], self._symbol_ids, *self._merger.args),
+            results = _run_parts(lambda a, b: backend.encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
                                  len(codes), codes.size)
             if all(r[2] for r in results):
                 if len(results) == 1:
@@ -640,23 +616,16 @@ class SymbolBPE:
 
         ``dequant=(offset, scale)`` gives float64 ``(code + offset) / scale`` instead (zeros where invalid).
         """
-        n = len(lengths)
-        vals, count, bad_id = self.symbols(flat, lengths)
-        valid = ~bad_id & (count == k)
-        codes = np.zeros((n, k), dtype=np.int64)
-        if valid.all():
-            codes[:] = vals.reshape(n, k)
-        else:
-            start = np.cumsum(count) - count
-            rows = np.flatnonzero(valid)
-            if rows.size:
-                codes[rows] = vals[start[rows][:, None] + np.arange(k)]
-        reasons: list[str | None] = [None] * n
+        offset, scale = dequant if dequant is not None else (0, 1.0)
+        out, state = backend.tokens_to_values(flat, lengths, k, self._flat, self._off, self._len, self._whole,
+                                              offset, scale)
+        valid = state == 0
+        reasons: list[str | None] = [None] * len(lengths)
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
         for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = self.why_bad_id(flat, lengths, i) if bad_id[i] else f"decodes to {int(count[i])} values, expected {k}"
-        if dequant is not None:
-            return np.where(valid[:, None], (codes + dequant[0]) / dequant[1], 0.0), valid, reasons
-        return codes, valid, reasons
+            reasons[i] = (self.why_bad_id(flat, lengths, i) if state[i] == 1 else
+                          f"decodes to {int(self._len[flat[offsets[i] : offsets[i + 1]]].sum())} values, expected {k}")
+        return (out if dequant is not None else out.astype(np.int64)), valid, reasons
 
     def to_str(self) -> str:
         return self.tokenizer.to_str()

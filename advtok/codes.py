@@ -16,22 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from advtok import _native, ragged
-from advtok._lazy import compiled
+from advtok import backend, ragged
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.errors import AdvtokError
-from advtok.stages import DCT, FrequencyMajor, Integers, Pipeline, Quantize, UniformBins, dct_matrix
+from advtok.stages import DCT, FrequencyMajor, Integers, UniformBins, dct_matrix
 from advtok.vlm import IntegerText
-
-_jit = compiled("advtok._kernels")  # one-pass loops, the `speed` extra; imported on first use
-
-
-def _quantize_kernel(dtype):
-    """The one-pass quantize loop for these coefficients: C when built (no numba start-up), else numba, else None."""
-    if _native.lib is not None and dtype in _native.FLOATS:
-        return _native.quantize
-    return _jit.quantize if _jit else None
-
 
 # Escape reach is kept below 2**30 so that quantized codes 0..2*reach fit the int32 the loops write.
 ESCAPE_REACH_CAP = (1 << 30) - 1
@@ -90,25 +79,21 @@ class FastCode(_Encodes):
         Without escapes, offset is ``min_token`` and high the alphabet's last symbol (``compat`` clips
         below only, as the reference does, and transforms as it does: pocketfft, in the input's float
         type). With escapes the window is ``-reach..reach`` (offset ``-reach``). advtok's own code
-        transforms with ``DCT.sums``, in float64; with the C library built, transform and
-        quantization are one pass.
+        transforms with ``DCT.sums``, in float64, and transform and quantization are one pass
+        (``advtok.backend``).
         """
-        n, h, d = x.shape
         if self.escape_digits:
             offset, high = -self.reach, 2 * self.reach
         else:
             offset, high = self.min_token, -1 if self.compat else self.alphabet_size - 1
-        if not self.compat and _native.lib is not None:
-            v, below, above, _ = _native.dct_quantize(x, dct_matrix(h), self.scale, offset, high)
+        if not self.compat:
+            v, below, above, _ = backend.dct_quantize(x, dct_matrix(x.shape[1]), self.scale, offset, high)
             return v, below + above
-        coef = DCT().forward(x) if self.compat else DCT().sums(x)
-        quantize = _quantize_kernel(coef.dtype)
-        if quantize is not None:
-            v, below, above, _ = quantize(np.ascontiguousarray(coef), coef.dtype.type(self.scale), offset, high)
-            return v, below + above
-        v = Pipeline((Quantize(self.scale), FrequencyMajor(h, d))).forward(coef).astype(np.int64) - offset
-        clipped = (v < 0) | (v > high) if high >= 0 else v < 0
-        return np.clip(v, 0, high if high >= 0 else None), int(clipped.sum())
+        coef = np.ascontiguousarray(DCT().forward(x))
+        if coef.dtype not in backend.FLOATS:
+            coef = coef.astype(np.float64)
+        v, below, above, _ = backend.quantize(coef, coef.dtype.type(self.scale), offset, high)
+        return v, below + above
 
     def clipped(self, x: np.ndarray) -> int:
         return self._quantized(x)[1]

@@ -19,12 +19,9 @@ from typing import Protocol, Sequence
 import numpy as np
 from scipy import fft
 
-from advtok import _native
-from advtok._lazy import compiled
+from advtok import backend
 from advtok._parallel import run_parts
 from advtok.errors import AdvtokError
-
-_kernels = compiled("advtok._kernels")  # numba loops, the `speed` extra; imported on first use
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
@@ -236,26 +233,13 @@ class DCT:
         """The same transform in float64 as fixed-order sums, advtok's own FAST's forward transform.
 
         ``coef[k] = ((C[k, 0] x[0] + C[k, 1] x[1]) + ...) + C[k, H-1] x[H-1]`` with ``C = dct_matrix(H)``,
-        each product rounded before it is added. The C library (``advtok/_native.c``), the numba loop
-        (``advtok._kernels.dct_sums``) and the array code here compute the same sums in the same
-        order, so a code's ids are the same bits whichever of them runs; pocketfft (``forward``)
-        differs from them in the last bits, within 1e-15 of the input's scale.
+        each product rounded before it is added. Both backends (``advtok.backend``) compute the same
+        sums in the same order, so a code's ids are the same bits whichever runs; pocketfft
+        (``forward``) differs from them in the last bits, within 1e-15 of the input's scale.
         """
         x = np.ascontiguousarray(x, dtype=np.float64)
         c = dct_matrix(x.shape[-2])
-        if _native.lib is not None and x.ndim == 3:
-            return _native.dct(x, c)
-        if _kernels and x.ndim == 3:
-            out = np.empty_like(x)
-            run_parts(lambda a, b: _kernels.dct_sums(x[a:b], c, out[a:b]), len(x), x.size)
-            return out
-        out = np.empty_like(x)
-        for k in range(x.shape[-2]):
-            acc = out[..., k, :]
-            np.multiply(c[k, 0], x[..., 0, :], out=acc)
-            for t in range(1, x.shape[-2]):
-                acc += c[k, t] * x[..., t, :]
-        return out
+        return backend.dct(x.reshape((-1,) + x.shape[-2:]), c).reshape(x.shape)
 
     def inverse(self, y):
         """The inverse as one batched product with the (H, H) inverse-DCT matrix: about twice as fast

@@ -34,11 +34,9 @@ from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 
-from advtok import ragged
-from advtok._lazy import compiled
+from advtok import backend, ragged
 from advtok.errors import AdvtokError, ShapeError, require
 
-_kernels = compiled("advtok._kernels")  # the one-pass row layout, the `speed` extra; imported on first use
 
 __all__ = [
     "Framing",
@@ -379,26 +377,8 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
             "the framing has no prefix. Start the prompt with at least one token (e.g. BOS)."
         )
     head = np.concatenate([prompt, prefix])
-    if _kernels:
-        input_ids, attention, loss_mask, position_ids, starts, rows, cols = _kernels.layout_rows(
-            head, flat, act_len, suffix, int(pad_id), padding_side == "left", lo_in, hi_extra, L)
-    else:
-        starts = (L - seq_len) if padding_side == "left" else np.zeros(M, np.int64)
-        col = np.arange(L, dtype=np.int64)
-        s2 = starts[:, None]
-        attention = (col >= s2) & (col < (starts + seq_len)[:, None])
-        # Each row's real tokens are contiguous and in order, so the rows laid back to back fill
-        # the attention mask's True cells in row-major order: one concatenate, one masked store.
-        pieces = []
-        for a in np.split(flat, np.cumsum(act_len)[:-1]):
-            pieces += (head, a, suffix)
-        input_ids = np.full((M, L), pad_id, dtype=np.int64)
-        input_ids[attention] = np.concatenate(pieces)
-        attention = attention.astype(np.int64)
-        lo = (starts + lo_in)[:, None]
-        loss_mask = (col >= lo) & (col < (starts + P + n_pre + act_len + hi_extra)[:, None])
-        position_ids = np.maximum(col - s2, 0)
-        rows, cols = np.nonzero(loss_mask)
+    input_ids, attention, loss_mask, position_ids, starts, rows, cols = backend.layout_rows(
+        head, flat, act_len, suffix, int(pad_id), padding_side == "left", lo_in, hi_extra, L)
     return dict(
         input_ids=input_ids,
         attention_mask=attention,

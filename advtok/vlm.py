@@ -24,12 +24,10 @@ from pathlib import Path
 import numpy as np
 from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers
 
-from advtok import ragged
+from advtok import backend, ragged
 from advtok.bpe import BYTE_TO_CHAR
-from advtok._lazy import compiled
 from advtok.errors import AdvtokError, require
 
-_kernels = compiled("advtok._kernels")  # one-pass text rendering, the `speed` extra; imported on first use
 
 QWEN_NAME = "qwen2.5"
 QWEN_PATTERN = (
@@ -250,33 +248,13 @@ class IntegerText:
     def encode_flat(self, vals: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Like ``encode`` on ragged rows (values, per-row counts): (flat int32 ids, per-row lengths)."""
         tbl = self._tbl
-        if tbl is not None and _kernels:
-            out, lengths, ok = _kernels.text_ids(vals, counts, *tbl)
+        if tbl is not None:
+            out, lengths, ok = backend.text_ids(vals, counts, *tbl)
             if ok:
                 return out, lengths
-        if tbl is None or (vals.size and (vals.min() < 0 or vals.max() > self.max_value)):
-            rows = ragged.split(vals, counts)
-            out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))
-            return out.astype(np.int32), lengths
-        flat, off, lens, sep = tbl
-        # Append the separator as a pseudo-entry, interleave it between values, then gather.
-        sep_key = len(lens)
-        t_flat = np.concatenate([flat, sep])
-        t_off = np.append(off, flat.size)
-        t_len = np.append(lens, sep.size)
-        keys = np.full(max(2 * vals.size, 1), sep_key, dtype=np.int64)
-        keys[0 : 2 * vals.size : 2] = vals
-        # Drop the separator after each row's last value.
-        ends = np.cumsum(counts)
-        keep = np.ones(keys.size, dtype=bool)
-        keep[2 * ends[counts > 0] - 1] = False
-        if vals.size == 0:
-            keep[:] = False
-        keys = keys[keep]
-        ids, klen = ragged.gather(t_flat, t_off, t_len, keys)
-        per_key_row = np.repeat(np.arange(len(counts)), np.maximum(2 * counts - 1, 0))
-        per_row = np.bincount(per_key_row, weights=klen, minlength=len(counts)).astype(np.int64)
-        return ids.astype(np.int32), per_row
+        rows = ragged.split(vals, counts)
+        out, lengths = ragged.concat(self.vlm.encode_batch([self.render(r) for r in rows]))
+        return out.astype(np.int32), lengths
 
     def _digit_codes(self):
         """id -> 0..9 for digits, 10 for the separator, -1 otherwise; None unless every digit is one token."""

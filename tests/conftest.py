@@ -29,3 +29,18 @@ def qwen():
     import advtok
 
     return advtok.load_vlm_tokenizer("qwen2.5")
+
+
+def use_reference(monkeypatch, tok=None):
+    """Run the rest of a test on advtok's reference backend (numpy and HF tokenizers), as a process
+    without the C library would; ``tok``'s BPE drops its C merge table too."""
+    from advtok import _reference, backend
+
+    for name in ("quantize", "dct", "dct_quantize", "tokens_to_values", "gather_bytes", "text_ids", "layout_rows"):
+        monkeypatch.setattr(backend, name, getattr(_reference, name))
+    for name in ("encode_symbol_rows", "encode_byte_rows", "build_table"):
+        monkeypatch.setattr(backend, name, None)
+    monkeypatch.setattr(backend, "NATIVE", False)
+    fast = getattr(getattr(tok, "code", None), "fast", getattr(tok, "code", None))
+    if hasattr(fast, "bpe"):
+        monkeypatch.setattr(fast.bpe, "_merger", None)

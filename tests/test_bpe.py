@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -44,11 +41,11 @@ def trained():
     return ByteLevelBPE.train(codes, vocab_size=700, alphabet_size=201), SymbolBPE.train(codes, 500, 201)
 
 
-@pytest.fixture(scope="module", params=["compiled", "without-numba"])
+@pytest.fixture(scope="module", params=["backend", "reference"])
 def variants(request, trained):
-    """The compiled merge, and the path taken without the speed extra (distinct words through HF)."""
+    """The merge of the process's backend (C when built), and the reference path (distinct words through HF)."""
     byte_level, symbol = trained
-    if request.param == "without-numba":
+    if request.param == "reference":
         byte_level = ByteLevelBPE(byte_level.tokenizer)
         byte_level._merger = None
     return byte_level, symbol
@@ -74,7 +71,7 @@ def test_encode_matches_hf_encode(variants, rows):
         assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids
 
 
-# Runs of one value and repeated patterns: the compiled merge keeps runs as (symbol, count) nodes,
+# Runs of one value and repeated patterns: the C merge keeps runs as (symbol, count) nodes,
 # so self pairs (x, x), odd run lengths and runs that meet after a merge are where it could go wrong.
 RUN_VALUES = [48, 49, 55, 97, 39, 115, 32, 10, 33, 0x100, 0x3A9, 0x800, 7, 150]
 
@@ -127,14 +124,3 @@ def test_many_rows_of_one_run(trained_on_runs):
     symbols = np.full((4000, 127), 2, dtype=np.int64)
     want = symbol.tokenizer.encode(SymbolBPE._row_str(symbols[0])).ids
     assert all(ids.tolist() == want for ids in symbol.encode(symbols))
-
-
-@pytest.mark.skipif(os.environ.get("NUMBA_BOUNDSCHECK") == "1", reason="already running with bounds checks")
-def test_compiled_merge_stays_in_bounds(tmp_path):
-    """The run-heavy tests again, compiled with numba's bounds checks: the buffers' sizes must hold."""
-    pytest.importorskip("numba")
-    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", __file__,
-                           "-k", "many_rows or runs"], env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
-    assert " passed" in proc.stdout

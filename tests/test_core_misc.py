@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import advtok
+from conftest import use_reference
 
 RNG = np.random.default_rng(5)
 RAW = np.cumsum(RNG.normal(size=(200, 10, 3)), axis=1)
@@ -88,12 +89,9 @@ def test_docstring_examples_run(module):
 
 @pytest.mark.parametrize("scheme, compat", [("fast", "pi-fast"), ("fast", None), ("textual-fast", None), ("vla0", None),
                                             ("bins", None)])
-def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypatch):
-    """Without the speed extra, quantization, text rendering and decoding are array code:
-    the same ids, the same clip counts, the same decoded chunks."""
-    import advtok.bpe
-    import advtok.codes
-    import advtok.vlm
+def test_reference_backend_equals_the_c_library(scheme, compat, qwen, monkeypatch):
+    """On the reference backend (no C library), quantization, the BPE, text rendering and decoding
+    are array code and HF tokenizers: the same ids, the same clip counts, the same decoded chunks."""
 
     kw = {"vlm_tokenizer": qwen} if scheme in ("textual-fast", "vla0") else {}
     if compat:
@@ -112,27 +110,11 @@ def test_array_fallbacks_equal_the_compiled_loops(scheme, compat, qwen, monkeypa
             return flat, lengths, tok.clip_counts(x), tok.decode(tok.encode(x))
 
     compiled = run()
-    for module, name in ((advtok.codes, "_jit"), (advtok.vlm, "_kernels"), (advtok.bpe, "_jit")):
-        monkeypatch.setattr(module, name, None)
-    fast = getattr(tok.code, "fast", tok.code)
-    if hasattr(fast, "bpe"):  # built with the compiled merge table; without numba there is none
-        monkeypatch.setattr(fast.bpe, "_merger", None)
+    use_reference(monkeypatch, tok)
     plain = run()
     np.testing.assert_array_equal(compiled[0], plain[0])
     np.testing.assert_array_equal(compiled[1], plain[1])
     np.testing.assert_array_equal(compiled[2]["normalization"], plain[2]["normalization"])
     assert compiled[2]["code_range"] == plain[2]["code_range"]
     assert compiled[2]["normalization"].sum() + compiled[2]["code_range"] > 0 or compat
-    np.testing.assert_allclose(compiled[3], plain[3], rtol=0, atol=1e-12)
-
-
-def test_deferred_kernels_import_on_first_use_and_are_false_when_they_cannot():
-    from advtok._lazy import _Deferred
-
-    broken = _Deferred("advtok._no_such_kernels")  # stands for a numba that does not import
-    assert not broken
-    with pytest.raises(AttributeError, match="could not be imported"):
-        broken.quantize
-    pytest.importorskip("numba", reason="numba (the speed extra) is not installed")
-    kernels = _Deferred("advtok._kernels")
-    assert kernels and kernels.quantize is importlib.import_module("advtok._kernels").quantize
+    np.testing.assert_array_equal(compiled[3], plain[3])

@@ -1,4 +1,6 @@
-"""The C encode path (advtok/_native.c) against the numba kernels and HF tokenizers: the same bits, and no numba."""
+"""The C library (advtok/_native.c) against the reference module (advtok/_reference.py) and HF tokenizers:
+the same bits on every loop. Only these cross-checks need the C library; test_sanitizers.py runs them
+again on a build with AddressSanitizer and UndefinedBehaviorSanitizer."""
 
 from __future__ import annotations
 
@@ -7,14 +9,13 @@ import os
 import subprocess
 import sys
 import textwrap
-import types
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import advtok
-from advtok import _native, bpe, codes as codes_mod, ragged, stages
+from advtok import _native, _reference, bpe, ragged, stages
 from advtok.bpe import DENSE_PAIRS, Merger, SymbolBPE
 from advtok.codes import FastCode
 from conftest import needs_shared, shared_datasets
@@ -24,51 +25,38 @@ needs_native = pytest.mark.skipif(_native.lib is None, reason=f"the C library is
 pytestmark = needs_native
 
 
-@pytest.fixture(scope="module")
-def jit():
-    return pytest.importorskip("advtok._merge_jit", reason="numba (the speed extra) is not installed")
-
-
-@pytest.fixture(scope="module")
-def kernels():
-    return pytest.importorskip("advtok._kernels", reason="numba (the speed extra) is not installed")
-
-
-def _both(jit, symbol: SymbolBPE, codes: np.ndarray):
-    """(C result, numba result) of encode_symbol_rows on the same rows and tables."""
-    args = (symbol._symbol_ids, *symbol._merger.args)
-    return _native.encode_symbol_rows(codes, *args), jit.encode_symbol_rows(codes, *args)
-
-
-def _assert_same_as_numba_and_hf(jit, symbol: SymbolBPE, codes: np.ndarray):
-    (flat, lengths, ok), (j_flat, j_lengths, j_ok) = _both(jit, symbol, codes)
-    assert ok and j_ok
-    assert flat.dtype == j_flat.dtype == np.int32 and lengths.dtype == j_lengths.dtype == np.int64
-    assert np.array_equal(flat, j_flat) and np.array_equal(lengths, j_lengths)
+def _assert_same_as_hf(symbol: SymbolBPE, codes: np.ndarray):
+    flat, lengths, ok = _native.encode_symbol_rows(codes, symbol._symbol_ids, *symbol._merger.args)
+    assert ok and flat.dtype == np.int32 and lengths.dtype == np.int64
     for row, ids in zip(codes, ragged.split(flat, lengths)):
         assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids, row.tolist()
     # And what SymbolBPE.encode_flat itself returns (C, threaded over rows for big batches).
     got_flat, got_lengths = symbol.encode_flat(codes)
     assert np.array_equal(got_flat, flat) and np.array_equal(got_lengths, lengths)
+    return flat, lengths
+
+
+def _hf_rows(symbol: SymbolBPE, codes: np.ndarray):
+    return ragged.concat([e.ids for e in symbol.tokenizer.encode_batch([SymbolBPE._row_str(r) for r in codes])])
 
 
 @settings(max_examples=150, deadline=None)
 @given(rows=st.lists(SEGMENTS, min_size=1, max_size=12))
-def test_runs_match_numba_and_hf(jit, trained_on_runs, rows):
+def test_runs_match_hf(trained_on_runs, rows):
     """Runs of one symbol, odd lengths, runs that meet after a merge: the run-node merge, in C."""
     _, symbol = trained_on_runs
     raw = np.array([_runs_row(segs, 64) for segs in rows], dtype=np.int64)
-    _assert_same_as_numba_and_hf(jit, symbol, np.searchsorted(np.sort(RUN_VALUES), raw))
+    _assert_same_as_hf(symbol, np.searchsorted(np.sort(RUN_VALUES), raw))
 
 
 @settings(max_examples=40, deadline=None)
 @given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=70))
-def test_random_rows_match_numba_and_hf(jit, trained, rows):
+def test_random_rows_match_hf(trained, rows):
     _, symbol = trained
-    _assert_same_as_numba_and_hf(jit, symbol, np.array(rows, dtype=np.int64))
+    _assert_same_as_hf(symbol, np.array(rows, dtype=np.int64))
 
 
-def test_blocks_and_threads_match_numba(jit, trained_on_runs):
+def test_blocks_and_threads_match_hf(trained_on_runs):
     """Batches that span many blocks (and threads in encode_flat): rows cut where a block fills up."""
     _, symbol = trained_on_runs
     rng = np.random.default_rng(3)
@@ -77,13 +65,15 @@ def test_blocks_and_threads_match_numba(jit, trained_on_runs):
                          for _ in range(50)], dtype=np.int64)
         raw = pool[rng.integers(0, len(pool), size=max(300_000 // width, 3))]  # past PARALLEL_WORK: threads
         codes = np.searchsorted(np.sort(RUN_VALUES), raw).astype(np.int32)
-        (flat, lengths, ok), (j_flat, j_lengths, _) = _both(jit, symbol, codes)
-        assert ok and np.array_equal(flat, j_flat) and np.array_equal(lengths, j_lengths)
+        flat, lengths, ok = _native.encode_symbol_rows(codes, symbol._symbol_ids, *symbol._merger.args)
+        want_flat, want_lengths = _hf_rows(symbol, codes)
+        assert ok and np.array_equal(flat, want_flat) and np.array_equal(lengths, want_lengths)
         got_flat, got_lengths = symbol.encode_flat(codes)
         assert np.array_equal(got_flat, flat) and np.array_equal(got_lengths, lengths)
     for shape in ((0, 40), (5, 0)):  # no rows, and rows with no symbols
-        (flat, lengths, ok), (j_flat, j_lengths, _) = _both(jit, symbol, np.zeros(shape, dtype=np.int64))
-        assert ok and flat.size == j_flat.size == 0 and np.array_equal(lengths, j_lengths)
+        flat, lengths, ok = _native.encode_symbol_rows(np.zeros(shape, dtype=np.int64), symbol._symbol_ids,
+                                                       *symbol._merger.args)
+        assert ok and flat.size == 0 and lengths.tolist() == [0] * shape[0]
 
 
 @pytest.fixture(scope="module")
@@ -96,31 +86,19 @@ def big_vocab():
     return symbol, codes
 
 
-def test_hash_table_matches_numba_and_hf(jit, big_vocab):
+def test_hash_table_matches_hf(big_vocab):
     symbol, codes = big_vocab
-    _assert_same_as_numba_and_hf(jit, symbol, codes[:300])
-    (flat, lengths, _), (j_flat, j_lengths, _) = _both(jit, symbol, codes)
-    assert np.array_equal(flat, j_flat) and np.array_equal(lengths, j_lengths)
-
-
-def test_hash_table_built_as_numba_builds_it(jit, big_vocab):
-    symbol, _ = big_vocab
-    m = symbol._merger
-    keys = m.left.astype(np.int64) * m.n + m.right
-    ranks = np.arange(keys.size, dtype=np.int32)
-    got, want = _native.build_table(keys, ranks), jit.build_table(keys, ranks)
-    assert all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(got, want))
-    assert all(np.array_equal(a, b) for a, b in zip(got, m.table))
+    flat, lengths = _assert_same_as_hf(symbol, codes)
+    want_flat, want_lengths = _hf_rows(symbol, codes)
+    assert np.array_equal(flat, want_flat) and np.array_equal(lengths, want_lengths)
 
 
 @settings(max_examples=100, deadline=None)
 @given(keys=st.lists(st.integers(0, 5000), max_size=300))
-def test_build_table_keeps_last_rank_of_a_repeated_pair(jit, keys):
+def test_build_table_keeps_last_rank_of_a_repeated_pair(keys):
     keys = np.array(keys, dtype=np.int64)
     ranks = np.arange(keys.size, dtype=np.int32)
     table_keys, table_ranks = _native.build_table(keys, ranks)
-    want_keys, want_ranks = jit.build_table(keys, ranks)
-    assert np.array_equal(table_keys, want_keys) and np.array_equal(table_ranks, want_ranks)
     last = {int(k): int(r) for k, r in zip(keys, ranks)}
     held = table_keys >= 0
     assert dict(zip(table_keys[held].tolist(), table_ranks[held].tolist())) == last
@@ -138,7 +116,7 @@ def test_dense_and_hash_tables_give_the_same_ids(trained_on_runs, monkeypatch):
     assert a[2] and b[2] and np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
 
 
-def test_table_that_is_not_rank_monotone_falls_back(jit):
+def test_table_that_is_not_rank_monotone_falls_back():
     """(ab, c) ranked before (a, b), the merge that makes ab: the kernels say so, and encode_flat uses HF."""
     from tokenizers import Tokenizer, models
 
@@ -147,8 +125,7 @@ def test_table_that_is_not_rank_monotone_falls_back(jit):
     merger = Merger(np.array([4, 0]), np.array([2, 1]), np.array([3, 4]), 5)
     symbols = np.array([0, 1, 2], dtype=np.int32)
     codes = np.array([[0, 1, 2, 0, 1]])
-    for fn in (_native.encode_symbol_rows, jit.encode_symbol_rows):
-        assert fn(codes, symbols, *merger.args)[2] is False
+    assert _native.encode_symbol_rows(codes, symbols, *merger.args)[2] is False
     symbol = SymbolBPE.__new__(SymbolBPE)
     symbol.tokenizer, symbol.alphabet_size, symbol._symbol_ids, symbol._merger = tok, 3, symbols, merger
     symbol._row_str = lambda row: "".join("abc"[v] for v in row)
@@ -157,15 +134,6 @@ def test_table_that_is_not_rank_monotone_falls_back(jit):
 
 
 # -- quantize ---------------------------------------------------------------------------------
-
-class _NoDCT:
-    """Stands in for the DCT so that FastCode._quantized sees the coefficients the test chose."""
-
-    def forward(self, x):
-        return x
-
-    sums = forward
-
 
 @st.composite
 def coefficients(draw):
@@ -183,26 +151,14 @@ def coefficients(draw):
 
 @settings(max_examples=300, deadline=None)
 @given(case=coefficients())
-def test_quantize_matches_numba_and_arrays(kernels, case):
+def test_quantize_matches_the_reference(case):
     coef, scale, offset, high = case
     s = coef.dtype.type(scale)
     got = _native.quantize(coef, s, offset, high)
-    want = kernels.quantize(coef, s, offset, high)
+    want = _reference.quantize(coef, s, offset, high)
     n, h, d = coef.shape
     assert got[0].dtype == want[0].dtype == np.int32 and got[0].shape == want[0].shape == (n, h * d)
-    assert np.array_equal(got[0], want[0]) and got[1:] == tuple(int(v) for v in want[1:])
-    # FastCode._quantized on each path, the array fallback included.
-    code = FastCode(bpe=None, scale=scale, min_token=offset, alphabet_size=high + 1, compat=high < 0)
-    results = []
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(codes_mod, "DCT", _NoDCT)
-        mp.setattr(codes_mod, "_native", types.SimpleNamespace(lib=None))  # not the fused DCT + quantize
-        for kernel in (_native.quantize, kernels.quantize, None) if n else ():  # the array path cannot take N = 0
-            mp.setattr(codes_mod, "_quantize_kernel", lambda dtype, k=kernel: k)
-            results.append(code._quantized(coef))
-    for v, clipped in results[1:]:
-        assert np.array_equal(v, results[0][0]) and clipped == results[0][1]
-    assert not results or results[0][1] == got[1] + got[2]
+    assert np.array_equal(got[0], want[0]) and got[1:] == want[1:]
 
 
 @st.composite
@@ -219,23 +175,17 @@ def chunks(draw):
 
 @settings(max_examples=150, deadline=None)
 @given(case=chunks())
-def test_dct_sums_are_the_same_bits_on_every_path(kernels, case):
-    """advtok's own FAST transform: C, numba and array code give the same bits, and pocketfft's values."""
+def test_dct_sums_are_the_same_bits_on_both_backends(case):
+    """advtok's own FAST transform: C and the reference give the same bits, and pocketfft's values."""
     x, scale, offset, high = case
     c = stages.dct_matrix(x.shape[1])
     got = _native.dct(x, c)
-    numba_out = np.empty_like(got)
-    kernels.dct_sums(np.ascontiguousarray(x, dtype=np.float64), c, numba_out)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(stages, "_native", types.SimpleNamespace(lib=None))
-        mp.setattr(stages, "_kernels", None)
-        arrays = stages.DCT().sums(x)
-    assert got.dtype == np.float64 and np.array_equal(got, numba_out) and np.array_equal(got, arrays)
+    assert got.dtype == np.float64 and np.array_equal(got, _reference.dct(x, c))
     assert np.allclose(got, stages.DCT().forward(x.astype(np.float64)), rtol=0, atol=1e-12)
-    # The fused pass gives what quantizing the sums gives, clip counts and all.
+    # The fused pass gives what quantizing the sums gives, clip counts and all, on both backends.
     fused = _native.dct_quantize(x, c, scale, offset, high)
-    apart = kernels.quantize(got, scale, offset, high)
-    assert np.array_equal(fused[0], apart[0]) and fused[1:] == tuple(int(v) for v in apart[1:])
+    apart = _reference.dct_quantize(x, c, scale, offset, high)
+    assert np.array_equal(fused[0], apart[0]) and fused[1:] == apart[1:]
 
 
 def test_quantize_rounds_half_to_even_in_the_coefficients_type():
@@ -247,27 +197,102 @@ def test_quantize_rounds_half_to_even_in_the_coefficients_type():
     assert _native.quantize(coef.astype(np.float64), 25.0, 0, -1)[0].item() == 3
 
 
+# -- decode, text ids, layout ----------------------------------------------------------------------
+
+@st.composite
+def ragged_ids(draw):
+    """(flat, lengths, k, token tables): ids in and out of range, tokens of 0..3 values, some not whole."""
+    n_vocab = draw(st.integers(1, 12))
+    length = np.array(draw(st.lists(st.integers(0, 3), min_size=n_vocab, max_size=n_vocab)), dtype=np.int64)
+    whole = np.array(draw(st.lists(st.booleans(), min_size=n_vocab, max_size=n_vocab)), dtype=np.bool_)
+    whole |= draw(st.booleans())  # often every token is whole, as in advtok's BPE
+    vals = np.array(draw(st.lists(st.integers(0, 3000), min_size=int(length.sum()), max_size=int(length.sum()))),
+                    dtype=np.int64)
+    rows = draw(st.lists(st.lists(st.integers(-2, n_vocab + 1), max_size=8), max_size=8))
+    flat, lengths = ragged.concat(rows)
+    return flat, lengths, draw(st.integers(0, 6)), vals, np.cumsum(length) - length, length, whole
+
+
+@settings(max_examples=400, deadline=None)
+@given(case=ragged_ids(), offset=st.integers(-400, 0), scale=st.sampled_from([1.0, 10.0, 7.3]))
+def test_tokens_to_values_match_the_reference(case, offset, scale):
+    flat, lengths, k, vals, off, length, whole = case
+    got, state = _native.tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale)
+    want, want_state = _reference.tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale)
+    assert state.tolist() == want_state.tolist() and np.array_equal(got, want)
+
+
+@settings(max_examples=200, deadline=None)
+@given(ids=st.lists(st.integers(0, 5), max_size=30))
+def test_gather_bytes_matches_the_reference(ids):
+    table = np.frombuffer(b"abcdefghij", dtype=np.uint8)
+    offsets, lengths = np.array([0, 1, 3, 3, 6, 9]), np.array([1, 2, 0, 3, 3, 1])
+    ids = np.array(ids, dtype=np.int64)
+    assert _native.gather_bytes(ids, table, offsets, lengths) == _reference.gather_bytes(ids, table, offsets, lengths)
+
+
+@settings(max_examples=300, deadline=None)
+@given(rows=st.lists(st.lists(st.integers(-1, 12), max_size=6), max_size=6), sep=st.lists(st.integers(0, 9), max_size=2))
+def test_text_ids_match_the_reference(rows, sep):
+    t_len = np.array([1, 2, 0, 3, 1, 1, 2, 1, 1, 1, 2], dtype=np.int64)  # values 0..10
+    t_flat = np.arange(100, 100 + t_len.sum())
+    vals, counts = ragged.concat(rows)
+    args = (vals, counts, t_flat, np.cumsum(t_len) - t_len, t_len, np.array(sep, dtype=np.int64))
+    got, want = _native.text_ids(*args), _reference.text_ids(*args)
+    assert got[2] == want[2] == bool(not vals.size or (vals.min() >= 0 and vals.max() <= 10))
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[0].dtype == want[0].dtype
+
+
+@settings(max_examples=200, deadline=None)
+@given(act=st.lists(st.integers(0, 5), min_size=0, max_size=5), head=st.integers(1, 3), suf=st.integers(0, 2),
+       left=st.booleans(), lo_in=st.integers(1, 3), hi_extra=st.integers(0, 2), extra=st.integers(0, 3))
+def test_layout_rows_match_the_reference(act, head, suf, left, lo_in, hi_extra, extra):
+    act_len = np.array(act, dtype=np.int64)
+    lo_in, hi_extra = min(lo_in, head), min(hi_extra, suf)
+    flat = np.arange(1000, 1000 + act_len.sum())
+    width = head + int(act_len.max(initial=0)) + suf + extra
+    args = (np.arange(1, head + 1), flat, act_len, np.arange(50, 50 + suf), -7, left, lo_in, hi_extra, width)
+    for a, b in zip(_native.layout_rows(*args), _reference.layout_rows(*args)):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+
+
+# -- the byte-level encoder ----------------------------------------------------------------------
+
+@settings(max_examples=60, deadline=None)
+@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=40))
+def test_byte_level_encoder_matches_the_reference_split_and_hf(trained, rows):
+    """The C split and merge against the reference's array split with HF merging each word."""
+    byte_level, _ = trained
+    codes = np.array(rows, dtype=np.int64)
+    assert byte_level._merger is not None
+    got = byte_level._encode_fused(codes, int(codes.max()))
+    reference = bpe.ByteLevelBPE(byte_level.tokenizer)
+    reference._merger = None
+    want = reference.encode_flat(codes)
+    assert got is not None and all(np.array_equal(a, b) for a, b in zip(got, want))
+
+
 # -- a fresh process ----------------------------------------------------------------------------
 
 FRESH = textwrap.dedent("""
     import json, sys, numpy as np, advtok
+    from advtok import backend
     tok = advtok.load(sys.argv[1])
     chunks = np.load(sys.argv[2])
     flat, lengths = tok.encode_flat(chunks)
-    imported = "numba" in sys.modules  # before this script imports it below
-    from numba.core.registry import CPUDispatcher
-    mods = [sys.modules[m] for m in ("advtok._merge_jit", "advtok._kernels") if m in sys.modules]
-    used = [name for mod in mods for name, f in vars(mod).items() if isinstance(f, CPUDispatcher) and f.overloads]
-    print(json.dumps({"used": used, "numba": imported, "arraymath": "numba.np.arraymath" in sys.modules,
-                      "ids": flat.tolist(), "lengths": lengths.tolist()}))
+    back = tok.decode(tok.encode(chunks))
+    print(json.dumps({"native": backend.NATIVE, "numba": "numba" in sys.modules, "ids": flat.tolist(),
+                      "lengths": lengths.tolist(), "decoded": back.tolist()}))
 """)
 
 
-def test_fresh_process_encodes_without_numba(tmp_path, kernels):
-    """In a new interpreter, encoding with a FAST tokenizer never imports numba, let alone calls a kernel."""
+@pytest.mark.parametrize("compat", [None, "pi-fast"])
+def test_fresh_process_gives_the_same_bits_on_both_backends(tmp_path, compat):
+    """A new interpreter with the C library and one with ADVTOK_NATIVE=0: the same ids and decodes, no numba."""
     rng = np.random.default_rng(4)
     chunks = rng.normal(size=(400, 10, 3)).cumsum(axis=1)
-    advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=300).save(tmp_path / "tok")
+    advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=300, compat=compat,
+               normalization="quantile").save(tmp_path / "tok")
     np.save(tmp_path / "chunks.npy", chunks[:50])
     runs = {}
     for native in ("1", "0"):
@@ -276,10 +301,9 @@ def test_fresh_process_encodes_without_numba(tmp_path, kernels):
                               env=env, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         runs[native] = json.loads(proc.stdout.splitlines()[-1])
-    assert runs["1"]["used"] == [] and not runs["1"]["numba"] and not runs["1"]["arraymath"]
-    # The markers do see numba when it runs: with ADVTOK_NATIVE=0 the same encode goes through it.
-    assert set(runs["0"]["used"]) >= {"quantize", "encode_symbol_rows"} and runs["0"]["numba"] and runs["0"]["arraymath"]
+    assert runs["1"]["native"] and not runs["0"]["native"] and not runs["1"]["numba"] and not runs["0"]["numba"]
     assert runs["1"]["ids"] == runs["0"]["ids"] and runs["1"]["lengths"] == runs["0"]["lengths"]
+    assert runs["1"]["decoded"] == runs["0"]["decoded"]
 
 
 # -- real data ------------------------------------------------------------------------------------
@@ -295,20 +319,24 @@ def _full_chunks(root, horizon: int) -> np.ndarray:
 
 @needs_shared
 @pytest.mark.parametrize("root", shared_datasets(), ids=lambda p: p.name)
-def test_real_dataset_gives_numba_ids(root, jit, kernels, monkeypatch):
-    """Every full chunk of a real dataset: the same codes, ids and clip counts through C as through numba."""
+def test_real_dataset_same_bits_on_both_backends(root, monkeypatch):
+    """Every full chunk of a real dataset: the same codes, ids, clip counts and decodes through C as
+    through the reference."""
     pytest.importorskip("pyarrow", reason="the lerobot extra is not installed")
     from _lerobot_common import HORIZON, fitted
+    from conftest import use_reference
 
     tok = advtok.load(fitted(root, "fast"))
-    assert isinstance(tok.code.bpe, SymbolBPE)  # advtok's own BPE, the one with a C path
+    assert isinstance(tok.code.bpe, SymbolBPE)
     z, _ = tok._normalized(_full_chunks(root, HORIZON))
-    got = []
-    paths = ((_native.quantize, _native.encode_symbol_rows), (kernels.quantize, jit.encode_symbol_rows))
-    for quantize, encode in paths:
-        monkeypatch.setattr(codes_mod, "_quantize_kernel", lambda dtype, q=quantize: q)
-        monkeypatch.setattr(bpe, "_symbol_kernels", lambda e=encode: (e, None))
-        got.append((*tok.code._quantized(z), *tok.code.encode_flat(z)))
-    (v, clipped, flat, lengths, _), (j_v, j_clipped, j_flat, j_lengths, _) = got
-    assert len(z) > 100 and np.array_equal(v, j_v) and clipped == j_clipped
-    assert np.array_equal(flat, j_flat) and np.array_equal(lengths, j_lengths)
+
+    def run():
+        v, clipped = tok.code._quantized(z)
+        flat, lengths, _ = tok.code.encode_flat(z)
+        return v, clipped, flat, lengths, tok.code.decode(flat, lengths, z.shape[1], z.shape[2])[0]
+
+    got = run()
+    use_reference(monkeypatch, tok)
+    want = run()
+    assert len(z) > 100 and got[1] == want[1]
+    assert all(np.array_equal(a, b) for i, (a, b) in enumerate(zip(got, want)) if i != 1)

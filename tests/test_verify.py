@@ -112,13 +112,13 @@ def test_padding_to_the_longest_candidate(fast_tok, data, side):
 @pytest.mark.parametrize("side", ["right", "left"])
 @pytest.mark.parametrize("loss", ["actions", "actions+suffix", "all"])
 def test_compiled_layout_equals_the_array_layout(fast_tok, data, side, loss, monkeypatch):
-    """The one-pass layout (speed extra) and the array code it replaces give the same batch."""
-    import advtok.verify as verify
+    """The C layout and the reference's array code give the same batch."""
+    from advtok import _reference, backend
 
     cands, _ = _varlen(fast_tok, data)
     framing = Framing([300], [301, 302], loss=loss)
     compiled = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
-    monkeypatch.setattr(verify, "_kernels", None)
+    monkeypatch.setattr(backend, "layout_rows", _reference.layout_rows)
     plain = build_batch(fast_tok, [7, 8, 9], cands, framing=framing, padding_side=side)
     for name in ("input_ids", "attention_mask", "loss_mask", "position_ids", "lengths", "starts", "seq_lengths",
                  "_loss_rows", "_loss_cols"):
