@@ -131,6 +131,7 @@ def test_processor_save_pretrained_round_trips(processor, tmp_path):
 
     proc, case = processor
     chunks, golden = _golden(case)
+    proc.decode(golden[:3])  # the decode table it caches must not leak into the saved config
     proc.save_pretrained(str(tmp_path / "saved"))
     again = AutoProcessor.from_pretrained(str(tmp_path / "saved"), trust_remote_code=True)
     assert (again.time_horizon, again.action_dim) == chunks.shape[1:]
