@@ -582,17 +582,25 @@ class SymbolBPE:
                 if len(results) == 1:
                     return results[0][:2]
                 return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
-        return self._encode_hf(np.asarray(codes, dtype=np.int64))
-
-    def encode_ragged(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rows of different lengths (symbols in [0, alphabet)) -> (flat int32 ids, lengths), through HF
-        tokenizers, whose merge gives the same ids as the compiled loop."""
-        return self._encode_hf(ragged.split(np.asarray(flat, dtype=np.int64), lengths))
-
-    def _encode_hf(self, rows) -> tuple[np.ndarray, np.ndarray]:
-        strs = [self._row_str(r) for r in rows]
+        strs = [self._row_str(r) for r in np.asarray(codes, dtype=np.int64)]
         flat, lengths = ragged.concat([e.ids for e in self.tokenizer.encode_batch(strs)])
         return flat.astype(np.int32), lengths
+
+    def encode_ragged(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of different lengths (symbols in [0, alphabet)) -> (flat int32 ids, lengths): rows of one
+        length at a time through ``encode_flat``, put back in row order."""
+        lengths = np.asarray(lengths, dtype=np.int64)
+        flat = np.asarray(flat)
+        starts = np.cumsum(lengths) - lengths
+        ids = [np.zeros(0, np.int32)] * len(lengths)
+        out_len = np.zeros(len(lengths), dtype=np.int64)
+        for width in np.unique(lengths).tolist():
+            rows = np.flatnonzero(lengths == width)
+            f, l = self.encode_flat(flat[starts[rows][:, None] + np.arange(width)])
+            out_len[rows] = l
+            for row, piece in zip(rows.tolist(), ragged.split(f, l)):
+                ids[row] = piece
+        return (np.concatenate(ids).astype(np.int32, copy=False) if ids else np.zeros(0, np.int32)), out_len
 
     def symbols(self, flat: np.ndarray, lengths: np.ndarray):
         """Ragged ids -> (the symbols they spell, flat; symbols per row; rows holding an id outside the

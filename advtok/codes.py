@@ -196,27 +196,33 @@ def escape_symbols(values: np.ndarray, r: int, digits: int) -> tuple[np.ndarray,
 
 def unescape_symbols(symbols: np.ndarray, counts: np.ndarray, r: int, digits: int):
     """The inverse of ``escape_symbols`` on ragged rows: (values flat, values per row, rows whose escapes
-    are malformed: cut off by the row's end, or followed by an escape where a digit belongs)."""
+    are malformed: cut off by the row's end, or followed by an escape where a digit belongs).
+
+    Work beyond one pass over the symbols is proportional to the escapes, which are rare.
+    """
     n = len(counts)
     base = 2 * r + 1
-    row = np.repeat(np.arange(n), counts)
-    end = np.repeat(np.cumsum(counts), counts)
+    values = np.subtract(symbols, r, dtype=np.int64)
     bad = np.zeros(n, dtype=bool)
-    is_digit = np.zeros(symbols.size, dtype=bool)
-    values = symbols.astype(np.int64) - r
     esc = np.flatnonzero(symbols >= base)
-    short = esc + digits >= end[esc]
-    bad[row[esc[short]]] = True
-    esc = esc[~short]
+    if not esc.size:
+        return values, np.asarray(counts, dtype=np.int64), bad
+    ends = np.cumsum(counts)
+    row = np.searchsorted(ends, esc, side="right")
+    short = esc + digits >= ends[row]
+    bad[row[short]] = True
+    esc, row = esc[~short], row[~short]
     mag = np.zeros(esc.size, dtype=np.int64)
-    for j in range(digits, 0, -1):
+    for j in range(digits, 0, -1):  # most significant digit first
         digit = symbols[esc + j].astype(np.int64)
-        bad[row[esc + j][digit >= base]] = True
+        bad[row[digit >= base]] = True
         mag = mag * base + np.where(digit >= base, 0, digit)
-        is_digit[esc + j] = True
     values[esc] = np.where(symbols[esc] == base, 1, -1) * (r + 1 + mag)
-    keep = ~is_digit
-    return values[keep], np.bincount(row[keep], minlength=n), bad
+    drop = np.unique((esc[:, None] + np.arange(1, digits + 1)).reshape(-1))
+    keep = np.ones(symbols.size, dtype=bool)
+    keep[drop] = False
+    nvals = np.asarray(counts, dtype=np.int64) - np.bincount(np.searchsorted(ends, drop, side="right"), minlength=n)
+    return values[keep], nvals, bad
 
 
 @dataclass(frozen=True, eq=False)

@@ -169,6 +169,11 @@ def test_a_cut_escape_is_a_decode_error():
     single = code.bpe._symbol_ids[symbols[: first + 1]]
     with pytest.raises(advtok.DecodeError, match="escape"):
         tok.decode([single])
+    # Between good rows with escapes, the bad one leaves their values in place.
+    good = tok.encode(x[:2] * 40.0)
+    back, valid = tok.decode([good[0], single, good[1]], on_error="mask")
+    assert valid.tolist() == [True, False, True]
+    np.testing.assert_array_equal(back[[0, 2]], tok.decode(good))
 
 
 # -- the claim on real data: default fit-bpe + encode through the installed command ------------
