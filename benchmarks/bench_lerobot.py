@@ -70,7 +70,7 @@ def _rss_tree(pid: int) -> int:
     return total
 
 
-def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[float, int, float]:
+def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int, extra: tuple = ()) -> tuple[float, int, float]:
     """Encode seconds (as the command reports them), peak RSS and wall seconds of one ``advtok encode``.
 
     The encode seconds leave out the interpreter start and imports (about 2 s), as the
@@ -79,7 +79,7 @@ def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[f
     if out.exists():
         shutil.rmtree(out)
     cmd = [sys.executable, "-m", "advtok.cli.app", "encode", str(dataset), "--tokenizer", str(tok), "--out", str(out),
-           "--workers", str(workers), "--json"]
+           "--workers", str(workers), "--json", *extra]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     peak = 0
@@ -88,7 +88,7 @@ def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[f
         time.sleep(0.05)
     seconds = time.perf_counter() - t0
     stdout, stderr = proc.communicate()
-    if proc.returncode:
+    if proc.returncode or not stdout.strip():
         raise SystemExit(f"advtok encode failed ({proc.returncode}): {stderr.decode()[-2000:]}")
     return json.loads(stdout)["seconds"], peak, seconds
 
@@ -96,8 +96,9 @@ def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int) -> tuple[f
 # --------------------------------------------------------------------------- generated datasets
 
 
-def generate(root: Path, frames: int, seed: int = 0) -> Path:
-    """A LeRobot v3.0 dataset of ``frames`` frames: 6-dim smooth actions, 400-frame episodes."""
+def generate(root: Path, frames: int, seed: int = 0, frames_per_file: int = FRAMES_PER_FILE,
+             episode: int = EPISODE) -> Path:
+    """A LeRobot v3.0 dataset of ``frames`` frames: 6-dim smooth actions, ``episode``-frame episodes."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -105,7 +106,7 @@ def generate(root: Path, frames: int, seed: int = 0) -> Path:
         return root
     rng = np.random.default_rng(seed)
     D, fps = 6, 30
-    n_eps = -(-frames // EPISODE)
+    n_eps = -(-frames // episode)
     (root / "meta").mkdir(parents=True, exist_ok=True)
     features = {
         "action": {"dtype": "float32", "shape": [D], "names": None},
@@ -116,16 +117,16 @@ def generate(root: Path, frames: int, seed: int = 0) -> Path:
         "index": {"dtype": "int64", "shape": [1], "names": None},
         "task_index": {"dtype": "int64", "shape": [1], "names": None},
     }
-    eps_per_file = FRAMES_PER_FILE // EPISODE
+    eps_per_file = frames_per_file // episode
     ep_rows = {"episode_index": [], "data/chunk_index": [], "data/file_index": [], "dataset_from_index": [],
                "dataset_to_index": [], "length": []}
     for file_index, e0 in enumerate(range(0, n_eps, eps_per_file)):
         e1 = min(n_eps, e0 + eps_per_file)
-        g0, g1 = e0 * EPISODE, min(frames, e1 * EPISODE)
+        g0, g1 = e0 * episode, min(frames, e1 * episode)
         n = g1 - g0
         idx = np.arange(g0, g1)
-        ep = idx // EPISODE
-        fi = idx % EPISODE
+        ep = idx // episode
+        fi = idx % episode
         t = fi / fps
         amp = rng.uniform(5, 40, size=(e1 - e0, D))[ep - e0]
         freq = rng.uniform(0.05, 0.6, size=(e1 - e0, D))[ep - e0]
@@ -147,9 +148,9 @@ def generate(root: Path, frames: int, seed: int = 0) -> Path:
             ep_rows["episode_index"].append(e)
             ep_rows["data/chunk_index"].append(0)
             ep_rows["data/file_index"].append(file_index)
-            ep_rows["dataset_from_index"].append(e * EPISODE)
-            ep_rows["dataset_to_index"].append(min(frames, (e + 1) * EPISODE))
-            ep_rows["length"].append(min(frames, (e + 1) * EPISODE) - e * EPISODE)
+            ep_rows["dataset_from_index"].append(e * episode)
+            ep_rows["dataset_to_index"].append(min(frames, (e + 1) * episode))
+            ep_rows["length"].append(min(frames, (e + 1) * episode) - e * episode)
     (root / "meta/episodes/chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(ep_rows), root / "meta/episodes/chunk-000/file-000.parquet")
     info = {"codebase_version": "v3.0", "robot_type": "synthetic", "total_episodes": n_eps, "total_frames": frames,

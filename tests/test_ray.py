@@ -263,13 +263,16 @@ def _processes_of(session: str) -> list[int]:
 @needs_shared()
 def test_console_script_starts_and_stops_its_own_ray(tmp_path):
     root, scheme = DATA / "so101-record-test", "fast"
-    before = _sessions()
     out = tmp_path / "ray"
-    r = _run_cli("encode", root, "-t", fitted(root, scheme), "--out", out, "--engine", "ray", "--workers", "2", "--json")
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["frames"] > 0
+    proc = subprocess.Popen([str(ADVTOK), "encode", str(root), "-t", str(fitted(root, scheme)), "--out", str(out),
+                             "--engine", "ray", "--workers", "2", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    assert json.loads(stdout)["frames"] > 0
     assert tree_hash(out) == tree_hash(encoded(root, scheme))
-    new = _sessions() - before
+    # Ray names a session after the process that started it
+    new = [s for s in _sessions() if s.endswith(f"_{proc.pid}")]
     assert len(new) == 1, new  # one local instance was started for the command...
     [session] = new
     deadline = time.monotonic() + 10

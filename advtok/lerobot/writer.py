@@ -709,13 +709,13 @@ def encode_dataset(
         with engines.pool(engine, local, ray_address=ray_address, cpus=workers) as pool:
             if fixed:  # L is known before any file is read: one pass, each file read once
                 L = fixed
-                slots = getattr(pool, "slots", workers)
                 if pool is None:  # threads over files
                     with _threads(len(jobs)) as threads:
                         summaries = _run(_encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
                                          "encode", progress)
                 else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
-                    groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g] for g in _groups(jobs, parts=2 * slots)]
+                    groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
+                              for g in _groups(jobs, parts=2 * getattr(pool, "slots", workers))]
                     summaries = [s for g in _run(_encode_jobs, groups, pool, "encode", progress, size=len) for s in g]
             else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                 store = _TokenStore(TOKENS_IN_MEMORY) if pool is None else None
