@@ -1,4 +1,7 @@
-"""advtok's optional C library of hot loops (advtok/_native.c); everything else is in pyproject.toml.
+"""The package list and advtok's optional C library of hot loops (advtok/_native.c).
+
+Everything else is in pyproject.toml. The packages are found, not listed, so that a new
+subpackage cannot be forgotten; ``cli/`` ships as ``advtok.cli``, never as a top-level ``cli``.
 
 The library is loaded with ctypes, not imported. Without a C compiler the build skips it and advtok
 runs its reference backend (advtok/_reference.py: numpy and HF tokenizers), with the same ids.
@@ -6,7 +9,7 @@ runs its reference backend (advtok/_reference.py: numpy and HF tokenizers), with
 
 import os
 
-from setuptools import Extension, setup
+from setuptools import Extension, find_packages, setup
 from setuptools.command.build_ext import build_ext
 
 
@@ -23,4 +26,6 @@ class BuildExt(build_ext):
 
 native = Extension("advtok._native_lib", ["advtok/_native.c"], optional=True,
                    libraries=[] if os.name == "nt" else ["m"])
-setup(ext_modules=[native], cmdclass={"build_ext": BuildExt})
+packages = find_packages(include=["advtok", "advtok.*"])
+packages += ["advtok." + name for name in find_packages(include=["cli", "cli.*"])]
+setup(packages=packages, package_dir={"advtok.cli": "cli"}, ext_modules=[native], cmdclass={"build_ext": BuildExt})

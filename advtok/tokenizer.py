@@ -394,15 +394,60 @@ def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
 
 
 # -- fit ------------------------------------------------------------------------------------
-def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 10.0, vocab_size: int = 1024,
-        bins: int = 256, vla0_max: int = 1000, vlm_tokenizer=None, compat: str | None = None,
-        separator: str = " ", tail_end: int | None = None, names: Sequence[str] | None = None) -> Tokenizer:
+# The fit parameters each scheme takes, and their defaults; a value given for a scheme that does not
+# take it is refused rather than ignored.
+SCHEME_PARAMS = {
+    "fast": ("scale", "vocab_size", "tail_end"),
+    "textual-fast": ("scale", "vocab_size", "vlm_tokenizer", "separator"),
+    "bins": ("bins", "tail_end"),
+    "vla0": ("vla0_max", "vlm_tokenizer", "separator"),
+}
+FIT_DEFAULTS = {"scale": 10.0, "vocab_size": 1024, "bins": 256, "vla0_max": 1000, "separator": " ",
+                "tail_end": None, "vlm_tokenizer": None}
+
+
+def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given) -> dict:
+    """Refuse a scheme, compat or parameter that does not apply; return every parameter, defaults filled in.
+
+    ``given`` holds the caller's values, None meaning "not given"; ``spell`` renders a parameter
+    name in messages (the CLI passes one that writes ``--vocab-size``).
+
+    >>> check_fit_params("bins", bins=64)["bins"], check_fit_params("bins")["scale"]
+    (64, 10.0)
+    >>> check_fit_params("bins", bins=None, vocab_size=77)
+    Traceback (most recent call last):
+    advtok.errors.AdvtokError: vocab_size=77 does not apply to the bins scheme, which takes bins; leave it out or choose a scheme that uses it
+    """
+    if scheme not in SCHEMES:
+        raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")
+    if compat not in COMPATS:
+        raise AdvtokError(f"unknown compat {compat!r}: expected None (advtok's own BPE) or 'pi-fast'")
+    if compat and scheme not in ("fast", "textual-fast"):
+        raise AdvtokError(f"{spell('compat')}={compat!r} applies to the fast and textual-fast schemes, not {scheme!r}")
+    unknown = sorted(set(given) - set(FIT_DEFAULTS))
+    if unknown:
+        raise AdvtokError(f"unknown fit parameter(s) {', '.join(unknown)}; expected some of {', '.join(FIT_DEFAULTS)}")
+    takes = [n for n in SCHEME_PARAMS[scheme] if n in given]  # of the parameters this caller has
+    for name, value in given.items():
+        if value is not None and name not in takes:
+            raise AdvtokError(
+                f"{spell(name)}={value!r} does not apply to the {scheme} scheme, which takes "
+                f"{', '.join(spell(n) for n in takes) or 'none of these'}; leave it out or choose a scheme that uses it")
+    return {name: FIT_DEFAULTS[name] if given.get(name) is None else given[name] for name in FIT_DEFAULTS}
+
+
+def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | None = None,
+        vocab_size: int | None = None, bins: int | None = None, vla0_max: int | None = None, vlm_tokenizer=None,
+        compat: str | None = None, separator: str | None = None, tail_end: int | None = None,
+        names: Sequence[str] | None = None) -> Tokenizer:
     """Fit a tokenizer on raw action chunks (N, H, D).
 
     ``normalization`` is "quantile" (q01/q99, the default), "minmax",
     "meanstd", None (chunks already in [-1, 1]) or a fitted ``Normalizer``.
     VLA-0 defaults to "minmax"; ``compat="pi-fast"`` defaults to None like the
-    reference trainer, and reproduces its tokens exactly.
+    reference trainer, and reproduces its tokens exactly. Parameters left at None take the
+    defaults in ``FIT_DEFAULTS`` (scale 10, vocab_size 1024, bins 256, vla0_max 1000, separator
+    " "); one given to a scheme that does not use it (``bins`` for fast, say) is an error.
 
     >>> import numpy as np, advtok
     >>> x = np.random.default_rng(1).uniform(-1, 1, size=(200, 10, 2)).cumsum(axis=1) / 10
@@ -410,12 +455,9 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 
     >>> tok.decode(tok.encode(x[:3])).shape
     (3, 10, 2)
     """
-    if scheme not in SCHEMES:
-        raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")
-    if compat not in COMPATS:
-        raise AdvtokError(f"unknown compat {compat!r}: expected None (advtok's own BPE) or 'pi-fast'")
-    if compat and scheme not in ("fast", "textual-fast"):
-        raise AdvtokError(f"compat={compat!r} applies to the fast and textual-fast schemes, not {scheme!r}")
+    p = check_fit_params(scheme, compat, scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max,
+                         vlm_tokenizer=vlm_tokenizer, separator=separator, tail_end=tail_end)
+    scale, vocab_size, bins, vla0_max, separator = (p[k] for k in ("scale", "vocab_size", "bins", "vla0_max", "separator"))
     x = np.asarray(chunks)
     if x.ndim != 3 or x.shape[0] == 0 or 0 in x.shape:
         raise ShapeError(f"fit needs raw action chunks of shape (N, H, D) with N >= 1; got shape {x.shape}")
@@ -445,8 +487,6 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float = 
     if scheme in ("fast", "textual-fast"):
         scale = _positive(scale, "scale")
         vocab_size = _positive_int(vocab_size, "vocab_size")
-        if scheme == "textual-fast" and tail_end is not None:
-            raise AdvtokError("tail_end maps ids onto a VLM vocabulary tail; textual-fast writes ids as text instead")
         code = _fit_fast(z, scale, vocab_size, compat, tail_end)
         params.update(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
                       alphabet_size=code.alphabet_size, tail_end=tail_end)

@@ -79,23 +79,25 @@ def _dataset_warnings(show: bool):
 
 
 def fit_bpe(
-    dataset: Path = typer.Argument(..., help="LeRobot dataset folder (holding meta/info.json and data/)."),
+    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (holding meta/info.json and data/)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write the tokenizer artifact to."),
     scheme: Scheme = typer.Option(Scheme.fast, "--scheme", help="Action code to fit."),
-    horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length H in steps [default: 10]."),
-    horizon_seconds: Optional[float] = typer.Option(None, "--horizon-seconds", help="Chunk length in seconds (uses the dataset's fps)."),
-    vocab_size: int = typer.Option(1024, "--vocab-size", help="BPE vocabulary size (fast, textual-fast)."),
-    scale: float = typer.Option(10.0, "--scale", help="DCT coefficient scale (fast, textual-fast)."),
-    bins: int = typer.Option(256, "--bins", help="Number of bins (bins)."),
-    vla0_max: int = typer.Option(1000, "--vla0-max", help="Largest integer B (vla0)."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", show_default="10 steps", help="Chunk length H in steps."),
+    horizon_seconds: Optional[float] = typer.Option(None, "--horizon-seconds", help="Chunk length in seconds (uses the dataset's fps); replaces --horizon."),
+    vocab_size: Optional[int] = typer.Option(None, "--vocab-size", show_default="1024", help="BPE vocabulary size (fast, textual-fast only)."),
+    scale: Optional[float] = typer.Option(None, "--scale", show_default="10", help="DCT coefficient scale (fast, textual-fast only)."),
+    bins: Optional[int] = typer.Option(None, "--bins", show_default="256", help="Number of bins (bins only)."),
+    vla0_max: Optional[int] = typer.Option(None, "--vla0-max", show_default="1000", help="Largest integer B (vla0 only)."),
     normalization: str = typer.Option("auto", "--normalization", help="quantile | minmax | meanstd | none; auto = minmax for vla0, quantile otherwise."),
-    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes: qwen2.5, a tokenizer.json path or a hub name."),
-    compat: Optional[str] = typer.Option(None, "--compat", help="pi-fast: train exactly like the reference FAST trainer."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", show_default="qwen2.5",
+                                                help="VLM tokenizer (vla0, textual-fast only): qwen2.5, a tokenizer.json path or a hub name."),
+    compat: Optional[str] = typer.Option(None, "--compat", show_default="none: advtok's own BPE",
+                                         help="pi-fast: train exactly like the reference FAST trainer (fast, textual-fast only)."),
     action_key: str = typer.Option("action", "--action-key", help="The dataset's action column."),
     stride: int = typer.Option(1, "--stride", help="Use every stride-th full window for fitting."),
     max_chunks: int = typer.Option(200_000, "--max-chunks", help="Fit on at most this many windows (an even random sample)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out folder."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout (no table)."),
 ) -> None:
     """Fit a tokenizer on a LeRobot dataset's actions and save it."""
     from advtok.lerobot import fit_dataset
@@ -133,19 +135,23 @@ def fit_bpe(
 
 
 def encode(
-    dataset: Path = typer.Argument(..., help="LeRobot dataset folder to read (never modified)."),
+    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder to read (never modified)."),
     tokenizer: Path = typer.Option(..., "--tokenizer", "-t", help="Tokenizer folder from advtok fit-bpe."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for the new dataset with token columns."),
-    scheme: Optional[Scheme] = typer.Option(None, "--scheme", help="Render the artifact's code as another scheme where it allows that (fast <-> textual-fast)."),
-    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for text schemes."),
-    action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column [default: the one the tokenizer was fitted on]."),
-    horizon: Optional[int] = typer.Option(None, "--horizon", help="Chunk length, only for tokenizer folders that record none (pi-FAST reference folders)."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-w", help="Processes over data files [default: one per core; 1 for tokenizers with a VLM tokenizer, whose workers would start slowly]."),
+    scheme: Optional[Scheme] = typer.Option(None, "--scheme", show_default="the tokenizer's",
+                                            help="Render the artifact's code as another scheme where it allows that (fast <-> textual-fast)."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", show_default="the tokenizer's", help="VLM tokenizer for text schemes."),
+    action_key: Optional[str] = typer.Option(None, "--action-key", show_default="the one the tokenizer was fitted on", help="Action column."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", show_default="the tokenizer's",
+                                          help="Chunk length, only for tokenizer folders that record none (pi-FAST reference folders)."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-w", show_default="one per core; 1 for vla0 and textual-fast",
+                                          help="Processes over data files (tokenizers with a VLM tokenizer would start their workers slowly)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out dataset."),
     engine: Engine = typer.Option(Engine.local, "--engine", help="local: this machine's processes; ray: Ray tasks (the advtok[ray] extra)."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Join this Ray cluster (HOST:PORT) [default: start a local Ray instance of --workers CPUs for the command]."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", show_default="start a local Ray instance of --workers CPUs for the command",
+                                              help="Join this Ray cluster (HOST:PORT)."),
     unchanged: Unchanged = typer.Option(Unchanged.copy, "--unchanged", help="How files that are not rewritten (videos, meta) reach --out: copy, hardlink (shares the source's file) or symlink (breaks if the source moves)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout (no table)."),
 ) -> None:
     """Write a copy of a LeRobot dataset with action.tokens, action.token_len and action.pad_steps columns."""
     from advtok.lerobot import encode_dataset

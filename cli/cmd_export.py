@@ -41,7 +41,7 @@ def export(
     tokdir: Path = typer.Argument(..., help="Fitted advtok tokenizer folder (a compat-mode FAST tokenizer for pi-fast)."),
     out: Path = typer.Argument(..., help="Folder to write; must not exist unless --overwrite."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
-    json_out: bool = typer.Option(False, "--json", help="Print what was written as JSON (for scripts)."),
+    as_json: bool = typer.Option(False, "--json", help="Print what was written as JSON on stdout (no summary)."),
 ) -> None:
     """Write the tokenizer in TOKDIR to OUT in another project's layout.
 
@@ -63,7 +63,7 @@ def export(
     cfg = json.loads((written / CONFIG).read_text(encoding="utf-8"))
     files = sorted(p.name for p in written.iterdir())
     normalization = tok.normalizer.mode if tok.normalizer is not None else None
-    if json_out:
+    if as_json:
         typer.echo(json.dumps({"format": fmt, "out": str(written), "files": files, "processor_config": cfg,
                                "normalization": normalization}, indent=1))
         return

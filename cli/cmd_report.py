@@ -15,13 +15,15 @@ def report(
     dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
     tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", metavar="TOKDIR", help="Fitted tokenizer folder to score; repeatable."),
     schemes: Optional[str] = typer.Option(None, "--schemes", "-s", metavar="LIST", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
-    horizon: Optional[int] = typer.Option(None, "--horizon", "-H", help="Chunk length H for --schemes and for tokenizers that record none (default: the first tokenizer's, else 10)."),
-    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", help="VLM tokenizer for vla0 / textual-fast (default qwen2.5)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", metavar="FILE", help="Write every number as JSON to this file ('-' for stdout)."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", "-H", show_default="the first tokenizer's, else 10",
+                                          help="Chunk length H for --schemes and for tokenizers that record none."),
+    vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", show_default="qwen2.5", help="VLM tokenizer for vla0 / textual-fast."),
+    as_json: bool = typer.Option(False, "--json", help="Print every number as JSON on stdout (no table)."),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", metavar="FILE", help="Write every number as JSON to this file (the table still prints)."),
     html_out: Optional[Path] = typer.Option(None, "--html", metavar="FILE", help="Write a self-contained HTML page with the pictures to this file."),
     sweep: Optional[List[str]] = typer.Option(None, "--sweep", metavar="PARAM=V1,V2,..", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
     target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE is at most this (scaled: 1.0 = half a dim's q01..q99 range)."),
-    action_key: Optional[str] = typer.Option(None, "--action-key", help="Action column (default: action, or actions where only that exists)."),
+    action_key: Optional[str] = typer.Option(None, "--action-key", show_default="action, or actions where only that exists", help="Action column."),
     stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
     holdout: float = typer.Option(0.0, "--holdout", min=0.0, max=0.95, help="Fit --schemes/--sweep on the other episodes and score every tokenizer on this fraction of them (0: fit and score on all)."),
 ) -> None:
@@ -51,17 +53,16 @@ def report(
                                     vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
                                     action_key=action_key, stride=stride, holdout=holdout)
 
-    to_stdout = json_out is not None and str(json_out) == "-"
-    if to_stdout:
+    if as_json:
         typer.echo(rep.to_json(result))
     else:
         rep.render_table(result, Console())
-        if json_out is not None:
-            rep.to_json(result, json_out)
-            Console(stderr=True).print(f"wrote {json_out}")
+    if json_out is not None:
+        rep.to_json(result, json_out)
+        Console(stderr=True).print(f"wrote {json_out}", highlight=False, markup=False)
     if html_out is not None:
         rep.write_html(result, html_out)
-        Console(stderr=True).print(f"wrote {html_out}")
+        Console(stderr=True).print(f"wrote {html_out}", highlight=False, markup=False)
     check = result.get("check")
     if check is not None and not check["ok"]:
         from advtok.report.check import StoredTokensError

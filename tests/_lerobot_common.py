@@ -60,7 +60,8 @@ def fitted(root: Path, scheme: str) -> Path:
 
         out = _SCRATCH / f"tok-{root.name}-{scheme}"
         fit_dataset(root, out, scheme=scheme, horizon=HORIZON, action_key=action_key(root), max_chunks=FIT_CHUNKS,
-                    vlm_tokenizer="qwen2.5" if scheme in ("textual-fast", "vla0") else None, vocab_size=256)
+                    vlm_tokenizer="qwen2.5" if scheme in ("textual-fast", "vla0") else None,
+                    vocab_size=256 if scheme in ("fast", "textual-fast") else None)
         _CACHE[key] = out
     return _CACHE[key]
 

@@ -17,7 +17,8 @@ RAW = np.cumsum(RNG.normal(size=(300, 6, 2)), axis=1)
 
 @pytest.fixture(scope="module")
 def toks(qwen):
-    out = {s: advtok.fit(RAW, scheme=s, vlm_tokenizer=qwen) for s in advtok.SCHEMES}
+    out = {s: advtok.fit(RAW, scheme=s, vlm_tokenizer=qwen if s in ("vla0", "textual-fast") else None)
+           for s in advtok.SCHEMES}
     out["fast-compat"] = advtok.fit(advtok.Normalizer.fit(RAW, "minmax").normalize(RAW), scheme="fast",
                                     compat="pi-fast", vocab_size=500)
     return out

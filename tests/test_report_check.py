@@ -93,7 +93,7 @@ def run_report(root: Path, tmp_path: Path):
     from advtok.cli.app import main
 
     js = tmp_path / "check.json"
-    rc = main(["report", str(root), "--json", str(js)])
+    rc = main(["report", str(root), "--json-out", str(js)])
     return rc, json.loads(js.read_text())
 
 

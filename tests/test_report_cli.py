@@ -33,7 +33,7 @@ def test_help_names_every_option():
 
     res = CliRunner().invoke(app, ["report", "--help"], terminal_width=120)
     assert res.exit_code == 0
-    for opt in ("--tokenizer", "--schemes", "--horizon", "--vlm-tokenizer", "--json", "--html", "--sweep",
+    for opt in ("--tokenizer", "--schemes", "--horizon", "--vlm-tokenizer", "--json", "--json-out", "--html", "--sweep",
                 "--target-rmse", "--action-key"):
         assert opt in res.output
 
@@ -82,7 +82,7 @@ def test_npy_input_through_the_cli(chunks, tmp_path):
     from advtok.cli.app import main
 
     np.save(tmp_path / "c.npy", chunks[:120])
-    rc = main(["report", str(tmp_path / "c.npy"), "--schemes", "bins", "--json", str(tmp_path / "r.json")])
+    rc = main(["report", str(tmp_path / "c.npy"), "--schemes", "bins", "--json-out", str(tmp_path / "r.json")])
     assert rc == 0
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["n_chunks"] == 120 and r["schemes"][0]["tokens"]["mean"] == chunks.shape[1] * chunks.shape[2]

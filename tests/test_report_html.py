@@ -41,7 +41,7 @@ def page(tmp_path_factory):
     html, js = d / "report.html", d / "report.json"
     rc = main(["report", str(DATASET), "--schemes", "bins,fast,vla0,textual-fast", "--horizon", "10",
                "--sweep", "scale=5,10,20,50", "--sweep", "bins=64,256,1024", "--target-rmse", "0.01",
-               "--html", str(html), "--json", str(js)])
+               "--html", str(html), "--json-out", str(js)])
     assert rc == 0
     return html, json.loads(js.read_text())
 

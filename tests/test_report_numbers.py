@@ -108,7 +108,7 @@ def test_json_numbers_match_an_independent_computation(name, fitted, tmp_path):
     chunks = chunks[::stride]
     out = tmp_path / "report.json"
     rc = main(["report", str(DATA / name), "-t", str(dirs["fast"]), "-t", str(dirs["bins"]),
-               "--horizon", str(H), "--stride", str(stride), "--json", str(out)])
+               "--horizon", str(H), "--stride", str(stride), "--json-out", str(out)])
     assert rc == 0
     report = json.loads(out.read_text())
 

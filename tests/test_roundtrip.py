@@ -164,7 +164,7 @@ def test_save_load_gives_identical_tokens(tmp_path, qwen):
     raw = np.cumsum(rng.normal(size=(200, H, D)), axis=1)
     for scheme in ("fast", "bins", "vla0", "textual-fast"):
         for compat in ((None, "pi-fast") if scheme in ("fast", "textual-fast") else (None,)):
-            tok = advtok.fit(raw, scheme=scheme, compat=compat, vlm_tokenizer=qwen,
+            tok = advtok.fit(raw, scheme=scheme, compat=compat, vlm_tokenizer=qwen if scheme in ("vla0", "textual-fast") else None,
                              **({"normalization": "quantile"} if compat else {}))
             path = tok.save(tmp_path / f"{scheme}-{compat}")
             back = advtok.load(path)

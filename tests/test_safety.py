@@ -134,12 +134,12 @@ def test_encode_export_and_report_refuse_outputs_that_overlap_an_input(tmp_path,
     refused(run("export", "--format", "pi-fast", pi, pi / "pi"), "lies inside", pi)
     assert advtok.load(pi).compat == "pi-fast" and sorted(os.listdir(pi)) == sorted(os.listdir(compat_tok))
     refused(run("report", ds, "--tokenizer", mytok, "--html", ds / "r.html"), "--html", "lies inside", ds)
-    refused(run("report", ds, "--tokenizer", mytok, "--json", ds / "meta" / "r.json"), "--json", "lies inside", ds)
+    refused(run("report", ds, "--tokenizer", mytok, "--json-out", ds / "meta" / "r.json"), "--json-out", "lies inside", ds)
     refused(run("report", ds, "--tokenizer", mytok, "--html", mytok / "r.html"), "lies inside", mytok)
     npy = tmp_path / "chunks.npy"
     np.save(npy, np.cumsum(np.random.default_rng(0).normal(size=(64, 4, 2)), axis=1))
     npy_before = npy.read_bytes()
-    refused(run("report", npy, "--schemes", "bins", "--json", npy), "--json", "is the input", npy)
+    refused(run("report", npy, "--schemes", "bins", "--json-out", npy), "--json-out", "is the input", npy)
     assert npy.read_bytes() == npy_before
     assert tree(ds) == before and tree(mytok) == tok_before
 
@@ -169,10 +169,10 @@ def test_overwrite_replaces_only_what_advtok_wrote(tmp_path, tok, compat_tok):
     # Report files: an earlier report is replaced; any other file is not.
     page, notes = tmp_path / "r.html", tmp_path / "notes.html"
     notes.write_text("<p>my notes</p>")
-    run("report", ds, "--tokenizer", tok, "--html", page, "--json", tmp_path / "r.json", check=0)
-    run("report", ds, "--tokenizer", tok, "--html", page, "--json", tmp_path / "r.json", check=0)
+    run("report", ds, "--tokenizer", tok, "--html", page, "--json-out", tmp_path / "r.json", check=0)
+    run("report", ds, "--tokenizer", tok, "--html", page, "--json-out", tmp_path / "r.json", check=0)
     refused(run("report", ds, "--tokenizer", tok, "--html", notes), notes, "not an advtok report HTML page")
-    refused(run("report", ds, "--tokenizer", tok, "--json", notes), notes, "not an advtok report JSON file")
+    refused(run("report", ds, "--tokenizer", tok, "--json-out", notes), notes, "not an advtok report JSON file")
     assert notes.read_text() == "<p>my notes</p>" and leftovers(tmp_path) == []
 
 

@@ -66,10 +66,10 @@ def fit_dataset(
     horizon: int | None = None,
     horizon_seconds: float | None = None,
     normalization: str | None = "auto",
-    scale: float = 10.0,
-    vocab_size: int = 1024,
-    bins: int = 256,
-    vla0_max: int = 1000,
+    scale: float | None = None,
+    vocab_size: int | None = None,
+    bins: int | None = None,
+    vla0_max: int | None = None,
     vlm_tokenizer: str | None = None,
     compat: str | None = None,
     action_key: str = "action",
@@ -86,10 +86,15 @@ def fit_dataset(
     every ``stride``-th start, at most ``max_chunks`` of them (an even random
     sample, fixed by ``seed``). The summary's token counts and round-trip errors
     are measured on every fitted chunk, against the chunks before any clipping.
+    Code parameters left at None take ``advtok.fit``'s defaults; one that the
+    scheme does not use is refused before anything is read.
     """
     import advtok
+    from advtok.tokenizer import check_fit_params
 
     progress = progress or _noop
+    code_params = dict(scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max, vlm_tokenizer=vlm_tokenizer)
+    check_fit_params(scheme, compat, spell=lambda name: "--" + name.replace("_", "-"), **code_params)
     # Checked before any work: not the dataset, not inside it, not containing it; replaced only if advtok's own.
     out = prepare(out, kind="tokenizer", overwrite=overwrite, sources=[dataset], option="--out")
     src = open_dataset(dataset, action_key=action_key)
@@ -137,14 +142,7 @@ def fit_dataset(
     del frames
 
     progress("fit", 0, 1)
-    kwargs = dict(scheme=scheme, normalization=normalizer, vlm_tokenizer=vlm_tokenizer, compat=compat)
-    if scheme in ("fast", "textual-fast"):
-        kwargs.update(scale=scale, vocab_size=vocab_size)
-    elif scheme == "bins":
-        kwargs.update(bins=bins)
-    elif scheme == "vla0":
-        kwargs.update(vla0_max=vla0_max)
-    tok = advtok.fit(chunks, **kwargs)
+    tok = advtok.fit(chunks, scheme=scheme, normalization=normalizer, compat=compat, **code_params)
     progress("fit", 1, 1)
 
     # Every fitted chunk is evaluated: encoding them costs about what the fit's own pass over them did.

@@ -661,6 +661,9 @@ def encode_dataset(
     """
     progress = progress or _noop
     t0 = time.perf_counter()
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
+        raise DatasetError(f"--workers must be a whole number of processes, at least 1; got {workers!r}. "
+                           "Leave it out for one per core.")
     out = Path(out).expanduser().resolve()
     tok_dir = Path(tokenizer).expanduser().resolve()
     if not tok_dir.is_dir():

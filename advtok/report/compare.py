@@ -326,7 +326,7 @@ def to_json(result: dict[str, Any], path=None, *, indent: int = 1) -> str:
 
     text = json.dumps(jsonable(result), indent=indent, allow_nan=False)
     if path is not None:
-        write_report(path, text + "\n", result, kind="report-json", option="--json")
+        write_report(path, text + "\n", result, kind="report-json", option="--json-out")
     return text
 
 
