@@ -38,8 +38,8 @@ def _check_exportable(tok, tokdir: Path) -> None:
 def export(
     fmt: str = typer.Option(..., "--format", "-f", help="Target layout. pi-fast: the reference FAST processor's "
                             "processor_config.json + tokenizer.json."),
-    tokdir: Path = typer.Argument(..., help="Fitted advtok tokenizer folder (a compat-mode FAST tokenizer for pi-fast)."),
-    out: Path = typer.Argument(..., help="Folder to write; must not exist unless --overwrite."),
+    tokdir: Path = typer.Argument(..., metavar="TOKDIR", help="Fitted advtok tokenizer folder (a compat-mode FAST tokenizer for pi-fast)."),
+    out: Path = typer.Argument(..., metavar="OUT", help="Folder to write; must not exist unless --overwrite."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
     as_json: bool = typer.Option(False, "--json", help="Print what was written as JSON on stdout (no summary)."),
 ) -> None:
