@@ -100,7 +100,7 @@ def test_the_sdist_holds_every_module_and_the_c_source(dist):
 def test_the_installed_package_is_the_wheel_not_the_source_tree(installed):
     res = _check(_run([installed["bin"] / "python", "-c",
                        "import advtok, advtok.lerobot, advtok.report, advtok.cli.app, advtok._native as n; "
-                       "print(advtok.__file__); print(n._load()[1] or 'native ok')"],
+                       "print(advtok.__file__); print(n.why_not or 'native ok')"],
                       cwd=installed["work"], env=installed["env"]), "import advtok")
     path, native = res.stdout.splitlines()[:2]
     assert Path(path).resolve().is_relative_to(installed["venv"].resolve()), path
