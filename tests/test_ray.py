@@ -320,7 +320,7 @@ def two_nodes():
 
 
 @needs_shared()
-@pytest.mark.parametrize("name,scheme", [("dobot-cr5-81", "textual-fast"), ("lingzu-humanoid-50", "bins")])
+@pytest.mark.parametrize("name,scheme", [("dobot-cr5-81", "fast"), ("lingzu-humanoid-50", "bins")])
 def test_two_node_cluster_through_the_console_script(name, scheme, two_nodes, tmp_path):
     root = DATA / name
     out = tmp_path / "ray"
@@ -341,3 +341,35 @@ def test_two_node_cluster_failing_file_is_one_line_and_leaves_nothing(two_nodes,
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: "), r.stderr
     _nothing_at(out)
+
+
+@needs_shared()
+def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_path):
+    import signal
+
+    src = DATA / "dobot-cr5-81"
+    tok = fitted(src, "textual-fast")  # the slowest scheme: time to kill it in the middle
+    out = tmp_path / "enc"
+    proc = subprocess.Popen([str(ADVTOK), "encode", str(src), "-t", str(tok), "--out", str(out), "--engine", "ray",
+                             "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            stdin=subprocess.DEVNULL)
+    deadline, partial = time.monotonic() + 120, None
+    while time.monotonic() < deadline and proc.poll() is None:
+        found = [p for p in tmp_path.iterdir() if p.name.startswith(".enc.advtok-partial-")]
+        if found and any(found[0].rglob("*.npy")):  # the Ray tasks have started writing
+            partial = found[0]
+            break
+        time.sleep(0.02)
+    assert partial is not None and proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    [session] = [s for s in _sessions() if s.endswith(f"_{proc.pid}")]
+    deadline = time.monotonic() + 30
+    while _processes_of(session) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _processes_of(session), "Ray outlived the killed command"
+    assert not out.exists() and not (partial / "meta" / "info.json").exists()
+    # the next run removes the dead run's hidden folder and finishes
+    r = _run_cli("encode", src, "-t", tok, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert not partial.exists() and (out / "meta" / "info.json").is_file()
