@@ -139,6 +139,26 @@ class FastCode(_Encodes):
         return DCT().inverse(FrequencyMajor(h, d).inverse(coef)), valid, reasons
 
     def _decode_escaped(self, ids, lengths, k: int):
+        """Rows of k core symbols (nearly all) take the compiled decode; rows it refuses or that hold an
+        escape symbol are parsed here."""
+        r = -self.min_token
+        codes, valid, reasons = self.bpe.decode(ids, lengths, k)
+        parse = ~valid | (codes >= 2 * r + 1).any(axis=1)
+        coef = (codes - r) / float(self.scale)
+        if parse.any():
+            rows = np.flatnonzero(parse)
+            lengths = np.asarray(lengths, dtype=np.int64)
+            sub_len = lengths[rows]
+            within = np.arange(sub_len.sum()) - np.repeat(np.cumsum(sub_len) - sub_len, sub_len)
+            sub_ids = ids[np.repeat((np.cumsum(lengths) - lengths)[rows], sub_len) + within]
+            sub_coef, sub_valid, sub_reasons = self._parse_escaped(sub_ids, sub_len, k)
+            coef[rows], valid[rows] = sub_coef, sub_valid
+            for j, i in enumerate(rows.tolist()):
+                reasons[i] = sub_reasons[j]
+        coef[~valid] = 0.0
+        return coef, valid, reasons
+
+    def _parse_escaped(self, ids, lengths, k: int):
         n = len(lengths)
         symbols, counts, bad_id = self.bpe.symbols(ids, lengths)
         values, nvals, bad_escape = unescape_symbols(symbols, counts, -self.min_token, self.escape_digits)
