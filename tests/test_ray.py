@@ -239,7 +239,7 @@ def test_without_ray_the_error_names_the_extra(tmp_path):
 
     fit_dataset(REPO / "fixtures" / "tiny-lerobot", tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
     r = subprocess.run([sys.executable, "-c", cli], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "needs the 'ray' package" in r.stderr, r.stderr
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "pip install 'advtok[ray]'" in r.stderr, r.stderr
     _nothing_at(tmp_path / "out")
 
 
