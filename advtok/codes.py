@@ -18,7 +18,7 @@ import numpy as np
 
 from advtok import backend, ragged
 from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.errors import AdvtokError
+from advtok.errors import MAX_ID, AdvtokError, NonFiniteError
 from advtok.stages import DCT, FrequencyMajor, Integers, UniformBins, dct_matrix
 from advtok.vlm import IntegerText
 
@@ -29,6 +29,13 @@ ESCAPE_REACH_CAP = (1 << 30) - 1
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
     """Map code id i onto ``tail_end - 1 - i``, the tail of a VLM vocabulary (its own inverse)."""
     return ids if tail_end is None else (tail_end - 1 - ids).astype(ids.dtype)
+
+
+def _outside_unit(x: np.ndarray) -> int:
+    """How many values lie outside [-1, 1], which the bins and VLA-0 codes clip to (two reductions when none do)."""
+    if x.size == 0 or (x.min() >= -1.0 and x.max() <= 1.0):
+        return 0
+    return int(np.count_nonzero((x < -1.0) | (x > 1.0)))
 
 
 class _Encodes:
@@ -73,8 +80,36 @@ class FastCode(_Encodes):
         r = -self.min_token
         return r + (2 * r + 1) ** self.escape_digits
 
+    def _window(self) -> tuple[int, int]:
+        """(offset, high): codes are ``round(coef * scale) - offset`` in ``0..high`` (high < 0: no upper clip)."""
+        if self.escape_digits:
+            return -self.reach, 2 * self.reach
+        return self.min_token, -1 if self.compat else self.alphabet_size - 1
+
     def _quantized(self, x: np.ndarray) -> tuple[np.ndarray, int]:
-        """Codes ``round(DCT(x) * scale) - offset`` (N, H*D) in ``0..high``, and how many were clipped to that.
+        """``_quantize``, refusing codes too large to quantize (checked only when something clipped or was huge)."""
+        v, clipped, top = self._quantize(x)
+        if clipped or top > MAX_ID:
+            self._refuse_overflow(x)
+        return v, clipped
+
+    def _refuse_overflow(self, x: np.ndarray) -> None:
+        """The kernels turn an infinite, NaN or beyond-int64 ``coef * scale`` into the lowest code, a clip like
+        any other, and compat codes beyond int32 wrap around; finite input must not end there silently."""
+        offset = self._window()[0]
+        with np.errstate(over="ignore", invalid="ignore"):
+            coef = (DCT().forward(x) if self.compat else DCT().sums(x)).reshape(len(x), -1)
+            too_big = ~(np.abs(np.rint(coef * coef.dtype.type(self.scale)) - offset) <= MAX_ID)
+        if too_big.any():
+            i, j = (int(t) for t in np.argwhere(too_big)[0])
+            raise NonFiniteError(
+                f"chunk {i}: DCT coefficient {j} is {coef[i, j]}, and times the scale {self.scale} it is beyond the "
+                "32-bit codes; the input is far outside the range the tokenizer was fitted on. Normalize it the "
+                "way the fitting data was normalized")
+
+    def _quantize(self, x: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """Codes ``round(DCT(x) * scale) - offset`` (N, H*D) in ``0..high``, how many were clipped to that,
+        and the largest code as int64 (before the int32 store, so a compat code past int32 shows there).
 
         Without escapes, offset is ``min_token`` and high the alphabet's last symbol (``compat`` clips
         below only, as the reference does, and transforms as it does: pocketfft, in the input's float
@@ -82,18 +117,16 @@ class FastCode(_Encodes):
         transforms with ``DCT.sums``, in float64, and transform and quantization are one pass
         (``advtok.backend``).
         """
-        if self.escape_digits:
-            offset, high = -self.reach, 2 * self.reach
-        else:
-            offset, high = self.min_token, -1 if self.compat else self.alphabet_size - 1
-        if not self.compat:
-            v, below, above, _ = backend.dct_quantize(x, dct_matrix(x.shape[1]), self.scale, offset, high)
-            return v, below + above
-        coef = np.ascontiguousarray(DCT().forward(x))
-        if coef.dtype not in backend.FLOATS:
-            coef = coef.astype(np.float64)
-        v, below, above, _ = backend.quantize(coef, coef.dtype.type(self.scale), offset, high)
-        return v, below + above
+        offset, high = self._window()
+        with np.errstate(invalid="ignore"):  # inf and NaN become the lowest int64, counted below and refused
+            if not self.compat:
+                v, below, above, top = backend.dct_quantize(x, dct_matrix(x.shape[1]), self.scale, offset, high)
+                return v, below + above, top
+            coef = np.ascontiguousarray(DCT().forward(x))
+            if coef.dtype not in backend.FLOATS:
+                coef = coef.astype(np.float64)
+            v, below, above, top = backend.quantize(coef, coef.dtype.type(self.scale), offset, high)
+        return v, below + above, top
 
     def clipped(self, x: np.ndarray) -> int:
         return self._quantized(x)[1]
@@ -257,12 +290,14 @@ class BinsCode(_Encodes):
         return self.bins
 
     def clipped(self, x: np.ndarray) -> int:
-        return 0  # normalization already clipped to [-1, 1]; the bins cover it
+        return _outside_unit(x)
 
     def encode_flat(self, x: np.ndarray):
-        ids = UniformBins(self.bins).forward(x.reshape(-1)).astype(np.int32)
+        out = _outside_unit(x)
+        ids = UniformBins(self.bins).forward(np.clip(x, -1.0, 1.0).reshape(-1) if out else x.reshape(-1))
+        ids = ids.astype(np.int32)
         n = x.shape[0]
-        return _tail(ids, self.tail_end), np.full(n, ids.size // max(n, 1), dtype=np.int64), 0
+        return _tail(ids, self.tail_end), np.full(n, ids.size // max(n, 1), dtype=np.int64), out
 
     def decode(self, flat, lengths, h: int, d: int):
         k = h * d
@@ -302,12 +337,13 @@ class Vla0Code(_Encodes):
         return self.text.vlm.vocab_size
 
     def clipped(self, x: np.ndarray) -> int:
-        return 0
+        return _outside_unit(x)
 
     def encode_flat(self, x: np.ndarray):
-        ints = Integers(self.b).forward(x.reshape(-1))
+        out = _outside_unit(x)
+        ints = Integers(self.b).forward(np.clip(x, -1.0, 1.0).reshape(-1) if out else x.reshape(-1))
         n = x.shape[0]
-        return (*self.text.encode_flat(ints, np.full(n, ints.size // max(n, 1), dtype=np.int64)), 0)
+        return (*self.text.encode_flat(ints, np.full(n, ints.size // max(n, 1), dtype=np.int64)), out)
 
     def decode(self, flat, lengths, h: int, d: int):
         k = h * d

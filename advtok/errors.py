@@ -6,6 +6,10 @@ The CLI turns any ``AdvtokError`` into one red line and exit code 1.
 
 from __future__ import annotations
 
+import math
+
+MAX_ID = 2**31 - 1  # ids are int32; counts and sizes that become ids or array sizes stay below this
+
 
 class AdvtokError(ValueError):
     """Base class of every error advtok raises for bad input or bad data."""
@@ -63,6 +67,61 @@ def require(module: str, extra: str, purpose: str):
             f"{purpose} needs the '{module}' package, which is not installed. "
             f"Install it with: pip install 'advtok[{extra}]'"
         ) from exc
+
+
+# -- argument checks -------------------------------------------------------------------------
+# One implementation for public arguments (fit, decode, encode_padded) and for the manifest fields
+# that hold the same values: ``name`` is what the user wrote (an argument or a manifest field).
+# ``bool`` is an ``int`` in Python, and JSON ``true`` loads as one, so it is refused explicitly.
+
+
+def is_integer(v) -> bool:
+    """True for ints (Python or numpy), never for bools."""
+    import numpy as np
+
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def integer(v, name: str, low: int | None = None, high: int = MAX_ID) -> int:
+    """``v`` as an int in [low, high], or an AdvtokError naming ``name``.
+
+    >>> integer(3, "horizon", 1)
+    3
+    """
+    if is_integer(v) and (low is None or v >= low) and v <= high:
+        return int(v)
+    if low == 1:
+        want = "a positive integer"
+    elif low is not None:
+        want = f"an integer >= {low}"
+    else:
+        want = "an integer"
+    if high != MAX_ID or (is_integer(v) and v > high):
+        want += f" (at most {high})"
+    raise AdvtokError(f"{name} must be {want}; got {_shown(v)}")
+
+
+def positive_int(v, name: str, high: int = MAX_ID) -> int:
+    """``v`` as an int in 1..high; refuses bools, floats and strings."""
+    return integer(v, name, 1, high)
+
+
+def positive_number(v, name: str) -> float:
+    """``v`` as a finite float > 0; refuses bools, strings, NaN and inf."""
+    f = float("nan")
+    if not isinstance(v, (bool, str)):
+        try:
+            f = float(v)
+        except (TypeError, ValueError, OverflowError):
+            pass
+    if not (f > 0 and math.isfinite(f)):
+        raise AdvtokError(f"{name} must be a positive number; got {_shown(v)}")
+    return f
+
+
+def _shown(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 class ClipWarning(UserWarning):

@@ -12,12 +12,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tokenizers import Tokenizer as HFTokenizer
-
 from advtok.atomic import new_directory
-from advtok.bpe import ByteLevelBPE
 from advtok.codes import FastCode
-from advtok.errors import AdvtokError, ArtifactError
+from advtok.errors import MAX_ID, AdvtokError, ArtifactError, integer, positive_int, positive_number
 from advtok.export import add_processor_files
 
 CONFIG = "processor_config.json"
@@ -31,30 +28,46 @@ def _tokenizer_file(path: Path) -> Path:
 
 
 def load_reference(path) -> "Tokenizer":
-    """A reference processor folder as a compat-mode ``fast`` Tokenizer without normalization."""
-    from advtok.tokenizer import Tokenizer
+    """A reference processor folder as a compat-mode ``fast`` Tokenizer without normalization.
+
+    Every config value is checked (type and range) and the tokenizer file must be a BPE; a damaged
+    folder is an ArtifactError naming the file and the field.
+    """
+    from advtok.tokenizer import Tokenizer, _Fields, _read_json, chunk_shape, read_bpe
 
     path = Path(path)
+    file = path / CONFIG
     try:
-        cfg = json.loads((path / CONFIG).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise ArtifactError(f"{path / CONFIG} is not readable JSON ({exc})") from exc
-    missing = [k for k in ("min_token", "scale") if cfg.get(k) is None]
-    if missing:
-        raise ArtifactError(f"{path / CONFIG} lacks {', '.join(missing)}; it is not a FAST processor config")
-    tfile = _tokenizer_file(path)
-    try:
-        hf = HFTokenizer.from_file(str(tfile))
-    except Exception as exc:
-        raise ArtifactError(f"{tfile} is not a readable tokenizers file ({exc})") from exc
-    bpe = ByteLevelBPE(hf)
-    h, d = cfg.get("time_horizon"), cfg.get("action_dim")
-    scale, min_token = float(cfg["scale"]), int(cfg["min_token"])
-    code = FastCode(bpe, scale, min_token, int(cfg.get("vocab_size") or bpe.vocab_size), True)
-    params = {"scale": scale, "vocab_size": cfg.get("vocab_size"), "min_token": min_token,
+        cfg = _Fields(_read_json(file), "")
+        # The reference's writer stores Python numbers; an integral float (16.0) is taken as the integer.
+        h = cfg.get("time_horizon", _whole(positive_int), optional=True)
+        d = cfg.get("action_dim", _whole(positive_int), optional=True)
+        if h is not None and d is not None:
+            chunk_shape(h, d)
+        scale = cfg.get("scale", positive_number)
+        min_token = cfg.get("min_token", _whole(integer), -MAX_ID)
+        vocab_size = cfg.get("vocab_size", _whole(positive_int), optional=True)
+    except ArtifactError:
+        raise
+    except AdvtokError as exc:
+        raise ArtifactError(f"{file}: {exc}; it is not a valid FAST processor config. Restore it from the "
+                            "original processor folder") from exc
+    bpe = read_bpe(_tokenizer_file(path), "pi-fast", 0)
+    code = FastCode(bpe, scale, min_token, vocab_size or bpe.vocab_size, True)
+    params = {"scale": scale, "vocab_size": vocab_size, "min_token": min_token,
               "alphabet_size": code.alphabet_size, "tail_end": None}
-    return Tokenizer("fast", code, horizon=int(h) if h else None, action_dim=int(d) if d else None,
-                     normalizer=None, params=params, compat="pi-fast")
+    return Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=None, params=params, compat="pi-fast")
+
+
+def _whole(check):
+    """``check`` that also takes an integral float (16.0) as its integer."""
+
+    def run(v, name, *args):
+        if isinstance(v, float) and v.is_integer() and abs(v) <= MAX_ID:
+            v = int(v)
+        return check(v, name, *args)
+
+    return run
 
 
 EXPORT_MARKER = "advtok_export.json"  # says advtok wrote the folder, so --overwrite may replace it

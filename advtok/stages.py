@@ -21,7 +21,7 @@ from scipy import fft
 
 from advtok import backend
 from advtok._parallel import run_parts
-from advtok.errors import AdvtokError
+from advtok.errors import AdvtokError, NonFiniteError
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
@@ -92,6 +92,32 @@ class Normalizer:
     names: tuple | None = field(default=None)
     clip: bool = True
 
+    def __post_init__(self):
+        # Checked here, so that a fitted, a hand-made and a loaded normalizer all hold a map that
+        # can be applied and inverted: finite bounds, low <= high, a span that is a float.
+        if self.mode not in NORMALIZATIONS:
+            raise AdvtokError(f"normalization mode must be one of {', '.join(NORMALIZATIONS)}; got {self.mode!r}")
+        low = np.asarray(self.low, dtype=np.float64)
+        high = np.asarray(self.high, dtype=np.float64)
+        if low.ndim != 1 or low.shape != high.shape or low.size == 0:
+            raise AdvtokError(f"normalization low and high must be two lists of one value per action dim; got shapes "
+                              f"{low.shape} and {high.shape}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            span = high - low
+        for name, v in (("low", low), ("high", high), ("high - low", span)):
+            bad = np.flatnonzero(~np.isfinite(v))
+            if bad.size:
+                raise NonFiniteError(f"normalization {name} of dim {int(bad[0])} is {v[bad[0]]}, not a finite number; "
+                                     "the actions are too large or non-finite to normalize")
+        bad = np.flatnonzero(low > high)
+        if bad.size:
+            i = int(bad[0])
+            raise AdvtokError(f"normalization low must not exceed high; dim {i} has low {low[i]} > high {high[i]}")
+        if self.names is not None and (len(self.names) != low.size or not all(isinstance(n, str) for n in self.names)):
+            raise AdvtokError(f"normalization names must be {low.size} strings, one per action dim; got {self.names!r:.80}")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
     @classmethod
     def fit(cls, frames: np.ndarray, mode: str = "quantile", names: Sequence[str] | None = None,
             clip: bool = True) -> "Normalizer":
@@ -108,13 +134,14 @@ class Normalizer:
             )
         x = x.reshape(-1, x.shape[-1])
         check_finite(x, what="frames")
-        if mode == "quantile":
-            low, high = np.quantile(x, [0.01, 0.99], axis=0)
-        elif mode == "minmax":
-            low, high = x.min(axis=0), x.max(axis=0)
-        else:
-            mean, std = x.mean(axis=0), x.std(axis=0)
-            low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
+        with np.errstate(over="ignore", invalid="ignore"):  # statistics that overflow are refused by __post_init__
+            if mode == "quantile":
+                low, high = np.quantile(x, [0.01, 0.99], axis=0)
+            elif mode == "minmax":
+                low, high = x.min(axis=0), x.max(axis=0)
+            else:
+                mean, std = x.mean(axis=0), x.std(axis=0)
+                low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
         return cls(mode, low, high, tuple(names) if names is not None else None, bool(clip))
 
     def with_clip(self, clip: bool) -> "Normalizer":
@@ -332,18 +359,16 @@ class Integers:
         return np.asarray(y, dtype=np.float64) * (2.0 / self.b) - 1.0
 
 
-def check_finite(x: np.ndarray, what: str = "chunks") -> None:
+def check_finite(x: np.ndarray, what: str = "chunks",
+                 hint: str = "Drop or repair those frames before tokenizing.") -> None:
     """Raise naming the first chunk and dim holding NaN or inf."""
     if x.dtype.kind in "iu" or np.isfinite(x).all():
         return
     bad = ~np.isfinite(x)
     if bad.any():
-        from advtok.errors import NonFiniteError
-
         pos = np.argwhere(bad)[0]
         value = x[tuple(pos)]
         where = f"chunk {pos[0]}, dim {pos[-1]}" if x.ndim == 3 else f"row {pos[0]}, dim {pos[-1]}"
         raise NonFiniteError(
-            f"{what} must be finite; found {value} at {where} ({int(bad.sum())} non-finite values in all). "
-            "Drop or repair those frames before tokenizing."
+            f"{what} must be finite; found {value} at {where} ({int(bad.sum())} non-finite values in all). {hint}"
         )

@@ -20,9 +20,11 @@ from tokenizers import Tokenizer as HFTokenizer
 from advtok import ragged
 from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.codes import BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for, escape_symbols
-from advtok.errors import AdvtokError, ArtifactError, ClipWarning, DecodeError, ShapeError
-from advtok.stages import DCT, Normalizer, Quantize, check_finite
+from advtok.codes import (ESCAPE_REACH_CAP, BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for,
+                          escape_symbols)
+from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, MissingExtraError, ShapeError,
+                           integer, is_integer, positive_int, positive_number)
+from advtok.stages import DCT, NORMALIZATIONS, Normalizer, Quantize, check_finite
 from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
 
 SCHEMES = ("bins", "fast", "vla0", "textual-fast")
@@ -139,7 +141,11 @@ class Tokenizer:
         """Normalized chunks and per-dim clip counts; without normalization the input as it is."""
         if self.normalizer is None:  # the reference keeps the input dtype (float32 stays float32)
             return x, np.zeros(x.shape[-1], dtype=np.int64)
-        return self.normalizer.normalize_counted(x)
+        z, counts = self.normalizer.normalize_counted(x)
+        # Finite input far outside the fitted range can overflow the affine map (one cheap pass).
+        check_finite(z, "normalized chunks", "The input is finite but too large for this tokenizer's normalization; "
+                     "normalize it to the range the tokenizer was fitted on.")
+        return z, counts
 
     def clip_counts(self, chunks) -> dict:
         """How many values encoding these chunks would clip: per dim by normalization, and by the code range."""
@@ -209,6 +215,10 @@ class Tokenizer:
         """
         if side not in ("left", "right"):
             raise AdvtokError(f"side must be 'left' or 'right'; got {side!r}")
+        if pad_id is not None:
+            integer(pad_id, "pad_id", -MAX_ID - 1)
+        if length is not None:
+            integer(length, "length", 0)
         pad = self.pad_id if pad_id is None else pad_id
         if _check_on_error(on_error) == "mask":
             flat, lengths, valid = self.encode_flat(chunks, on_error="mask")
@@ -231,11 +241,19 @@ class Tokenizer:
         if h is None or d is None:
             raise AdvtokError("this tokenizer records no horizon/action_dim (H/D); pass them: "
                               "decode(ids, horizon=H, action_dim=D)")
+        h, d = chunk_shape(h, d)
         if self.normalizer is not None and d != self.normalizer.action_dim:
             raise ShapeError(f"action_dim={d} does not match the fitted normalization's D={self.normalizer.action_dim}")
         flat, lens = _as_ragged(ids, lengths)
-        x, valid, reasons = self.code.decode(flat, lens, int(h), int(d))
-        x = self.denormalize(x)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow makes its row invalid, just below
+            x, valid, reasons = self.code.decode(flat, lens, h, d)
+            x = self.denormalize(x)
+        # A valid code can still leave the float range (a huge scale or normalization span): such a
+        # row is invalid like any other, never inf or NaN passed off as an action.
+        overflow = valid & ~np.isfinite(x).reshape(len(x), -1).all(axis=1)
+        for i in np.flatnonzero(overflow).tolist():
+            reasons[i] = "decodes to values beyond the float range"
+        valid = valid & ~overflow
         if on_error == "raise" and not valid.all():
             i = int(np.flatnonzero(~valid)[0])
             more = int((~valid).sum()) - 1
@@ -336,6 +354,28 @@ def _encode_rows(code, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, int
             return [], np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0
     a, b = _encode_rows(code, z[: n // 2]), _encode_rows(code, z[n // 2 :])
     return a[0] + b[0], np.concatenate([a[1], b[1]]), np.concatenate([a[2], b[2]]), a[3] + b[3]
+
+
+MAX_VLA0 = 1_000_000  # VLA-0 uses 1000; the text table holds every integer up to it
+MAX_CHUNK = 1 << 24  # scalars per chunk (H * D): far above any robot, low enough to refuse a typo before allocating
+
+
+def chunk_shape(horizon, action_dim, what: str = "") -> tuple[int, int]:
+    """(H, D) as positive ints whose product is at most ``MAX_CHUNK``, or an AdvtokError naming the argument."""
+    h = positive_int(horizon, f"{what}horizon")
+    d = positive_int(action_dim, f"{what}action_dim")
+    if h * d > MAX_CHUNK:
+        raise ShapeError(f"{what}horizon x {what}action_dim = {h} x {d} is more than {MAX_CHUNK} values per chunk; "
+                         "check the horizon and action_dim")
+    return h, d
+
+
+def check_tail_end(tail_end, name: str, n_ids: int) -> int:
+    """``tail_end`` maps code id i to ``tail_end - 1 - i``: it must leave all ``n_ids`` ids at 0 or above, in int32."""
+    if not (is_integer(tail_end) and n_ids <= tail_end <= MAX_ID + 1):
+        raise AdvtokError(f"{name} must be an integer from {n_ids} (the code's {n_ids} ids map to tail_end - 1 - id, "
+                          f"which must stay >= 0) to {MAX_ID + 1}; got {tail_end!r:.60}")
+    return int(tail_end)
 
 
 def _fast_of(code) -> FastCode | None:
@@ -485,21 +525,23 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | 
     params: dict = {}
     vlm = None
     if scheme in ("fast", "textual-fast"):
-        scale = _positive(scale, "scale")
-        vocab_size = _positive_int(vocab_size, "vocab_size")
+        scale = positive_number(scale, "scale")
+        vocab_size = positive_int(vocab_size, "vocab_size")
         code = _fit_fast(z, scale, vocab_size, compat, tail_end)
         params.update(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
                       alphabet_size=code.alphabet_size, tail_end=tail_end)
         if code.escape_digits:
             params["escape_digits"] = code.escape_digits
     elif scheme == "bins":
-        code = BinsCode(_positive_int(bins, "bins"), tail_end)
+        code = BinsCode(positive_int(bins, "bins"), tail_end)
         params.update(bins=code.bins, tail_end=tail_end)
     else:
-        b = _positive_int(vla0_max, "vla0_max")
+        b = positive_int(vla0_max, "vla0_max", MAX_VLA0)
         vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
         code = Vla0Code(IntegerText(vlm, separator, b))
         params.update(vla0_max=b, separator=separator)
+    if tail_end is not None:
+        check_tail_end(tail_end, "tail_end", code.vocab_size)
     tok = Tokenizer("fast" if scheme == "textual-fast" else scheme, code, horizon=h, action_dim=d,
                     normalizer=normalizer, params=params, vlm=vlm, compat=compat)
     if scheme == "textual-fast":
@@ -507,24 +549,11 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | 
     return tok
 
 
-def _positive(v, name) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        f = float("nan")
-    if not f > 0 or not math.isfinite(f):
-        raise AdvtokError(f"{name} must be a positive number; got {v!r}")
-    return f
-
-
-def _positive_int(v, name) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise AdvtokError(f"{name} must be a positive integer; got {v!r}")
-    return int(v)
-
-
 def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, tail_end: int | None) -> FastCode:
-    coef = Quantize(scale).forward(DCT().forward(z) if compat else DCT().sums(z)).reshape(z.shape[0], -1)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
+        coef = Quantize(scale).forward(DCT().forward(z) if compat else DCT().sums(z)).reshape(z.shape[0], -1)
+    check_finite(coef.reshape(z.shape), "the chunks' DCT coefficients times the scale",
+                 "Finite input this large overflows the transform: normalize the chunks to [-1, 1] or lower the scale.")
     lo, hi = int(coef.min()), int(coef.max())
     if compat:
         # The reference trainer: alphabet = the fitted range, byte-level BPE over chr(v - min).
@@ -571,58 +600,266 @@ def load(path, vlm_tokenizer=None) -> Tokenizer:
                         "(a pi-FAST processor); point at the folder that `save` or the reference wrote")
 
 
-def _read_json(p: Path) -> dict:
+def _read_json(p: Path):
     try:
         return json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
         raise ArtifactError(f"{p} is not readable JSON ({exc}); the tokenizer folder is damaged") from exc
 
 
+_DAMAGED = ("the tokenizer folder is damaged or was edited by hand: save it again from the fitted tokenizer, "
+            "or refit")
+
+
 def _load_artifact(path: Path, vlm_tokenizer=None) -> Tokenizer:
-    m = _read_json(path / MANIFEST)
-    if m.get("format") != FORMAT:
-        raise ArtifactError(f"{path / MANIFEST} is not an advtok manifest (format={m.get('format')!r})")
-    version = m.get("format_version")
-    if not isinstance(version, int) or version > FORMAT_VERSION:
+    """Every manifest field is checked (type, range, consistency with the others and with bpe.json)
+    before anything is built; a problem is an ArtifactError naming the file and the field."""
+    file = path / MANIFEST
+    raw = _read_json(file)
+    try:
+        return _from_manifest(path, _Fields(raw, ""), vlm_tokenizer)
+    except (ArtifactError, MissingExtraError):
+        raise
+    except AdvtokError as exc:
+        raise ArtifactError(f"{file}: {exc}; {_DAMAGED}") from exc
+
+
+class _Fields:
+    """One JSON object of a manifest, read field by field through the checks that also guard arguments.
+
+    ``get(key, check, *args)`` returns ``check(value, "parent.key", *args)``; ``optional`` lets the key
+    be absent or null (None then).
+    """
+
+    def __init__(self, obj, name: str):
+        if not isinstance(obj, dict):
+            raise AdvtokError(f"{name or 'the manifest'} must be a JSON object; got {_shown(obj)}")
+        self.obj, self.name = obj, name
+
+    def field(self, key: str) -> str:
+        return f"{self.name}.{key}" if self.name else key
+
+    def raw(self, key: str, optional: bool = False):
+        if key not in self.obj and not optional:
+            raise AdvtokError(f"{self.field(key)} is missing")
+        return self.obj.get(key)
+
+    def get(self, key: str, check, *args, optional: bool = False):
+        v = self.raw(key, optional)
+        return None if v is None and optional else check(v, self.field(key), *args)
+
+    def sub(self, key: str, optional: bool = False) -> "_Fields | None":
+        v = self.raw(key, optional)
+        return None if v is None and optional else _Fields(v, self.field(key))
+
+
+def _one_of(v, name: str, options):
+    if isinstance(v, str) and v in options:
+        return v
+    raise AdvtokError(f"{name} must be one of {', '.join(map(repr, options))}; got {_shown(v)}")
+
+
+def _boolean(v, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise AdvtokError(f"{name} must be true or false; got {_shown(v)}")
+    return v
+
+
+def _text(v, name: str) -> str:
+    if not isinstance(v, str):
+        raise AdvtokError(f"{name} must be a string; got {_shown(v)}")
+    return v
+
+
+def _reals(v, name: str) -> list:
+    """A list of JSON numbers (NaN and inf included: the Normalizer names those itself)."""
+    ok = isinstance(v, list) and all(isinstance(t, float) or is_integer(t) and abs(t) < 2**1023 for t in v)
+    if not ok:
+        raise AdvtokError(f"{name} must be a list of numbers; got {_shown(v)}")
+    return v
+
+
+def _sha256(v, name: str) -> str:
+    if isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v):
+        return v
+    raise AdvtokError(f"{name} must be a sha256 hex digest; got {_shown(v)}")
+
+
+def _shown(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _from_manifest(path: Path, m: _Fields, vlm_tokenizer=None) -> Tokenizer:
+    file = path / MANIFEST
+    if m.raw("format", optional=True) != FORMAT:
+        raise ArtifactError(f"{file} is not an advtok manifest (format={_shown(m.raw('format', optional=True))}, "
+                            f"expected {FORMAT!r})")
+    version = m.raw("format_version")
+    if is_integer(version) and version > FORMAT_VERSION:
         raise ArtifactError(f"{path} uses manifest format {version!r}; this advtok reads up to {FORMAT_VERSION}. "
                             "Upgrade advtok to load it")
-    for name, digest in (m.get("files") or {}).items():
+    m.get("format_version", positive_int)
+    m.get("advtok_version", _text, optional=True)
+    scheme = m.get("scheme", _one_of, SCHEMES)
+    fast_like = scheme in ("fast", "textual-fast")
+    compat = m.get("compat", _one_of, COMPATS[1:], optional=True)
+    if compat and not fast_like:
+        raise AdvtokError(f"compat is {compat!r}, which only the fast and textual-fast schemes have; scheme is {scheme!r}")
+    h = m.get("horizon", positive_int, optional=True)
+    d = m.get("action_dim", positive_int, optional=True)
+    if h is not None and d is not None:
+        chunk_shape(h, d)
+    _verify_files(path, m.sub("files", optional=True), required=(BPE_FILE,) if fast_like else ())
+    normalizer = _normalizer(m.sub("normalization", optional=True), d)
+    params = m.sub("params")
+    spec = m.sub("vlm", optional=True)
+    if (spec is not None) != (scheme in ("vla0", "textual-fast")):
+        raise AdvtokError(f"vlm must be {'an object naming the VLM tokenizer' if spec is None else 'null'} for the "
+                          f"{scheme} scheme")
+    vlm = _resolve_vlm(spec, vlm_tokenizer, file) if spec is not None else None
+    if fast_like:
+        scale = params.get("scale", positive_number)
+        min_token = params.get("min_token", integer, -MAX_ID)
+        alphabet = params.get("alphabet_size", positive_int, MAX_ID if compat else SymbolBPE.MAX_ALPHABET)
+        vocab_size = params.get("vocab_size", positive_int, optional=bool(compat))  # reference folders may lack it
+        digits = params.get("escape_digits", integer, 0, 32, optional=True) or 0  # absent: saved before escapes
+        if not compat:
+            _check_symbol_alphabet(min_token, alphabet, digits, scale, h)
+        bpe = read_bpe(path / BPE_FILE, compat, alphabet, f"{file}'s params.alphabet_size")
+        if not compat and bpe.vocab_size > vocab_size:
+            raise AdvtokError(f"params.vocab_size is {vocab_size}, but {BPE_FILE} holds {bpe.vocab_size} tokens")
+        tail_end = params.get("tail_end", check_tail_end, bpe.vocab_size, optional=True)
+        separator = params.get("separator", _text, optional=True)
+        if scheme == "textual-fast" and tail_end is not None:
+            raise AdvtokError("params.tail_end must be null for textual-fast, which writes ids as text")
+        code = FastCode(bpe, scale, min_token, alphabet, bool(compat), tail_end, digits)
+        kept = {k: v for k, v in params.obj.items() if k != "separator"}
+        kept.update(scale=scale, min_token=min_token, alphabet_size=alphabet, vocab_size=vocab_size, tail_end=tail_end)
+        tok = Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=normalizer, params=kept, compat=compat)
+        if scheme == "textual-fast":
+            tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm, separator=" " if separator is None else separator)
+        return tok
+    if scheme == "bins":
+        bins = params.get("bins", positive_int)
+        tail_end = params.get("tail_end", check_tail_end, bins, optional=True)
+        return Tokenizer("bins", BinsCode(bins, tail_end), horizon=h, action_dim=d, normalizer=normalizer,
+                         params={**params.obj, "bins": bins, "tail_end": tail_end})
+    b = params.get("vla0_max", positive_int, MAX_VLA0)
+    separator = params.get("separator", _text, optional=True)
+    separator = " " if separator is None else separator
+    code = Vla0Code(IntegerText(vlm, separator, b))
+    return Tokenizer("vla0", code, horizon=h, action_dim=d, normalizer=normalizer,
+                     params={**params.obj, "vla0_max": b, "separator": separator}, vlm=vlm)
+
+
+def _check_symbol_alphabet(min_token: int, alphabet: int, digits: int, scale: float, horizon: int | None) -> None:
+    """advtok's own FAST alphabet is the core ``-r..r`` (r = -min_token), plus two escape symbols when
+    ``escape_digits`` > 0, and its core holds every coefficient of [-1, 1] chunks: r >= ceil(sqrt(H) * scale)."""
+    r = -min_token
+    if r < 1 or alphabet != 2 * r + 1 + 2 * (digits > 0):
+        raise AdvtokError(f"params.alphabet_size {alphabet} does not fit params.min_token {min_token}: advtok's own "
+                          f"FAST code has the symbols -r..r{' and two escapes' if digits else ''}, so min_token = -r "
+                          f"<= -1 and alphabet_size = {2 * max(r, 1) + 1 + 2 * (digits > 0)}")
+    if digits and r + (2 * r + 1) ** digits > ESCAPE_REACH_CAP:
+        raise AdvtokError(f"params.escape_digits {digits} reach past the 32-bit codes for min_token {min_token}")
+    if horizon is not None and r < math.ceil(math.sqrt(horizon) * scale):
+        raise AdvtokError(f"params.min_token {min_token} is too small for params.scale {scale} over horizon {horizon}: "
+                          f"[-1, 1] chunks reach codes of +-{math.ceil(math.sqrt(horizon) * scale)}")
+
+
+def _verify_files(path: Path, files: "_Fields | None", required: tuple) -> None:
+    """Each listed file exists beside the manifest and matches its sha256; the scheme's own files are listed."""
+    listed = files.obj if files is not None else {}
+    for name in required:
+        if name not in listed:
+            raise AdvtokError(f"files must list {name}, which this scheme reads")
+    for name in listed:
+        digest = files.get(name, _sha256)
+        if not name or name in (".", "..") or "/" in name or "\\" in name:
+            raise AdvtokError(f"files lists {_shown(name)}, which is not a file name inside the folder")
         f = path / name
         if not f.is_file():
             raise ArtifactError(f"{path} lacks {name}, which its manifest lists; the folder is incomplete")
-        if hashlib.sha256(f.read_bytes()).hexdigest() != digest:
+        try:
+            data = f.read_bytes()
+        except OSError as exc:
+            raise ArtifactError(f"{f} is not readable ({exc})") from exc
+        if hashlib.sha256(data).hexdigest() != digest:
             raise ArtifactError(f"{f} does not match the hash in its manifest; the file was changed or damaged")
-    scheme, params = m["scheme"], m.get("params") or {}
-    normalizer = Normalizer.from_json(m["normalization"]) if m.get("normalization") else None
-    compat = m.get("compat")
-    h, d = m.get("horizon"), m.get("action_dim")
-    vlm = None
-    if m.get("vlm"):
-        vlm = _resolve_vlm(m["vlm"], vlm_tokenizer)
-    if scheme in ("fast", "textual-fast"):
-        hf = HFTokenizer.from_file(str(path / BPE_FILE))
-        bpe = ByteLevelBPE(hf) if compat else SymbolBPE(hf, params["alphabet_size"])
-        code = FastCode(bpe, float(params["scale"]), int(params["min_token"]), int(params["alphabet_size"]),
-                        bool(compat), params.get("tail_end"), int(params.get("escape_digits") or 0))
-        tok = Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=normalizer,
-                        params={k: v for k, v in params.items() if k != "separator"}, compat=compat)
-        if scheme == "textual-fast":
-            tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm, separator=params.get("separator", " "))
-        return tok
-    if scheme == "bins":
-        return Tokenizer("bins", BinsCode(int(params["bins"]), params.get("tail_end")), horizon=h, action_dim=d,
-                         normalizer=normalizer, params=params)
-    if scheme == "vla0":
-        code = Vla0Code(IntegerText(vlm, params.get("separator", " "), int(params["vla0_max"])))
-        return Tokenizer("vla0", code, horizon=h, action_dim=d, normalizer=normalizer, params=params, vlm=vlm)
-    raise ArtifactError(f"{path / MANIFEST} names an unknown scheme {scheme!r}")
 
 
-def _resolve_vlm(spec: dict, override=None) -> VLMTokenizer:
-    vlm = load_vlm_tokenizer(override if override is not None else spec["name"])
-    if vlm.sha256 != spec.get("sha256"):
+def _normalizer(f: "_Fields | None", action_dim: int | None) -> Normalizer | None:
+    if f is None:
+        return None
+    f.get("mode", _one_of, NORMALIZATIONS)
+    f.get("low", _reals)
+    f.get("high", _reals)
+    f.get("clip", _boolean, optional=True)
+    names = f.raw("names", optional=True)
+    if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+        raise AdvtokError(f"normalization.names must be a list of strings; got {_shown(names)}")
+    n = Normalizer.from_json(f.obj)  # checks the values themselves (finite, low <= high, one per dim)
+    if action_dim is not None and n.action_dim != action_dim:
+        raise AdvtokError(f"normalization has {n.action_dim} dims, but action_dim is {action_dim}")
+    return n
+
+
+def read_bpe(file: Path, compat, alphabet_size: int, source: str = "alphabet_size") -> "ByteLevelBPE | SymbolBPE":
+    """A FAST code's BPE from its tokenizers JSON, refused with an ArtifactError if it cannot be that BPE.
+
+    advtok's own BPE must hold exactly the alphabet's symbols and tokens made of them (anything else
+    would decode to codes outside the alphabet); the reference's byte-level BPE any BPE model.
+    Neither may use dropout, which makes encoding random.
+    """
+    try:
+        hf = HFTokenizer.from_file(str(file))
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # tokenizers raises a bare Exception, or a Rust panic (a BaseException), for bad files
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise ArtifactError(f"{file} is not a readable tokenizers JSON file ({why}); {_DAMAGED}") from exc
+    cfg = json.loads(hf.to_str())
+    model = cfg.get("model") or {}
+
+    def refuse(why: str):
+        raise ArtifactError(f"{file} {why}, so it is not this tokenizer's BPE; {_DAMAGED}")
+
+    if model.get("type") != "BPE":
+        refuse(f"holds a {model.get('type')!r} model, not BPE")
+    if model.get("dropout"):
+        refuse(f"sets BPE dropout {model.get('dropout')!r}, which makes encoding random")
+    if compat:
+        return ByteLevelBPE(hf)
+    extras = [k for k in ("normalizer", "pre_tokenizer", "post_processor") if cfg.get(k) is not None]
+    if extras or cfg.get("added_tokens") or model.get("continuing_subword_prefix") or model.get("end_of_word_suffix"):
+        refuse(f"has text processing advtok's symbol BPE never uses ({', '.join(extras) or 'added tokens or affixes'})")
+    vocab = hf.get_vocab(with_added_tokens=True)
+    if sorted(vocab.values()) != list(range(len(vocab))):
+        refuse("has token ids that are not 0..N-1")
+    base, top = SymbolBPE.BASE, SymbolBPE.BASE + alphabet_size
+    stray = next((t for t in vocab if not t or not all(base <= ord(c) < top for c in t)), None)
+    if stray is not None:
+        refuse(f"has the token {stray[:20]!r}, which is not made of the {alphabet_size} symbols of {source}")
+    missing = sum(chr(base + i) not in vocab for i in range(alphabet_size))
+    if missing:
+        refuse(f"lacks {missing} of the {alphabet_size} symbols of {source}")
+    return SymbolBPE(hf, alphabet_size)
+
+
+def _resolve_vlm(spec: _Fields, override=None, file: Path | None = None) -> VLMTokenizer:
+    name = spec.get("name", _text)
+    digest = spec.get("sha256", _sha256)
+    try:
+        vlm = load_vlm_tokenizer(override if override is not None else name)
+    except MissingExtraError:
+        raise
+    except AdvtokError as exc:
+        raise ArtifactError(f"{file} names the VLM tokenizer {_shown(name)}, which does not load ({exc}). Pass "
+                            "vlm_tokenizer= the tokenizer this one was fitted with") from exc
+    if vlm.sha256 != digest:
         raise ArtifactError(
             f"the VLM tokenizer {vlm.name!r} (sha256 {vlm.sha256[:12]}) is not the one this tokenizer was fitted "
-            f"with ({spec['name']!r}, sha256 {str(spec.get('sha256'))[:12]}); token ids would not mean the same. "
+            f"with ({name!r}, sha256 {digest[:12]}); token ids would not mean the same. "
             "Pass vlm_tokenizer= the original tokenizer")
     return vlm

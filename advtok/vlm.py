@@ -217,8 +217,9 @@ class IntegerText:
     def __post_init__(self):
         if not self.separator or any(c.isdigit() or c == "-" for c in self.separator):
             raise AdvtokError(f"the separator must be non-empty text without digits or '-'; got {self.separator!r}")
-        table = self._table()
-        object.__setattr__(self, "_tbl", table)
+        # Both tables are derived from the config once, here: decoding never depends on earlier calls.
+        object.__setattr__(self, "_tbl", self._table())
+        object.__setattr__(self, "_codes", self._digit_codes())
 
     def render(self, values) -> str:
         return self.separator.join(str(int(v)) for v in values)
@@ -279,13 +280,10 @@ class IntegerText:
 
     def decode_flat(self, flat: np.ndarray, lengths: np.ndarray) -> list["np.ndarray | str"]:
         """Like ``decode`` on ragged ids; rows that are plain digits and separators parse as arrays."""
-        codes = getattr(self, "_codes", None)
-        if codes is None:
-            codes = self._digit_codes()
-            object.__setattr__(self, "_codes", codes if codes is not None else False)
+        codes = self._codes
         bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         n = len(lengths)
-        if codes is False or flat.size == 0:
+        if codes is None or flat.size == 0:
             return self.decode([flat[bounds[i]:bounds[i + 1]] for i in range(n)])
         row = np.repeat(np.arange(n), lengths)
         in_vocab = (flat >= 0) & (flat < codes.size)

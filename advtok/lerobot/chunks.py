@@ -21,7 +21,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from advtok.errors import DatasetError
+from advtok.errors import MAX_ID, DatasetError, integer, positive_number
 
 
 def horizon_steps(horizon: int | None = None, horizon_seconds: float | None = None, fps: float | None = None) -> int:
@@ -37,9 +37,13 @@ def horizon_steps(horizon: int | None = None, horizon_seconds: float | None = No
             raise DatasetError(
                 f"--horizon-seconds {horizon_seconds} needs the dataset's fps, and meta/info.json has none; pass --horizon in steps."
             )
-        steps = int(round(float(horizon_seconds) * float(fps)))
+        steps = positive_number(horizon_seconds, "--horizon-seconds") * float(fps)  # NaN and inf refused here
+        if not steps < MAX_ID:
+            raise DatasetError(f"--horizon-seconds {horizon_seconds} at {fps} fps is {steps:.3g} steps, far more than any "
+                               "episode; pass a horizon of a few seconds at most.")
+        steps = int(round(steps))
     else:
-        steps = 10 if horizon is None else int(horizon)
+        steps = 10 if horizon is None else integer(horizon, "--horizon")
     if steps < 1:
         raise DatasetError(f"the horizon must be at least 1 step; got {steps}. Pass a larger --horizon or --horizon-seconds.")
     return steps

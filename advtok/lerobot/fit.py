@@ -137,7 +137,7 @@ def fit_dataset(
     del frames_parts, chunk_parts
 
     names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
-    names = names if isinstance(names, list) and len(names) == src.action_dim else None
+    names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
     normalizer = frame_normalizer(frames, normalization, names)
     del frames
 

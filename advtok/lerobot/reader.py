@@ -131,6 +131,14 @@ def _load_info(root: Path) -> dict:
         raise DatasetError(f"{info_path}: not readable JSON ({exc}); restore the file from the original dataset.") from None
     if not isinstance(info, dict):
         raise DatasetError(f"{info_path}: expected a JSON object, got {type(info).__name__}; restore the file.")
+    features = info.get("features")
+    if features is not None and not isinstance(features, dict):
+        raise DatasetError(f"{info_path}: \"features\" must be an object mapping column names to their dtype and "
+                           f"shape, got {type(features).__name__}; restore the file from the original dataset.")
+    for key, feature in (features or {}).items():
+        if not isinstance(feature, dict) or not isinstance(feature.get("shape", []), (list, type(None))):
+            raise DatasetError(f"{info_path}: features[{key!r}] must be an object with a list \"shape\", got "
+                               f"{json.dumps(feature)[:80]}; restore the file from the original dataset.")
     return info
 
 
@@ -225,7 +233,8 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
             "Check that the dataset was copied completely."
         )
     fps = info.get("fps")
-    fps = float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
+    usable = isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps < float("inf")
+    fps = float(fps) if usable else None
 
     _check_listed_files(root, info, layout, {p.relative_to(root).as_posix() for p in paths})
     src = LeRobotSource(
