@@ -94,18 +94,20 @@ class FastCode(_Encodes):
         return v, clipped
 
     def _refuse_overflow(self, x: np.ndarray) -> None:
-        """The kernels turn an infinite, NaN or beyond-int64 ``coef * scale`` into the lowest code, a clip like
-        any other, and compat codes beyond int32 wrap around; finite input must not end there silently."""
+        """The kernels turn an infinite, NaN or beyond-int64 ``coef * scale`` into the lowest code, a clip to
+        the wrong end, and compat codes (no upper clip) beyond int32 wrap around; finite input must not end
+        there silently. Anything short of that clips to the alphabet as usual, counted."""
         offset = self._window()[0]
+        limit = MAX_ID if self.compat else 2.0**62
         with np.errstate(over="ignore", invalid="ignore"):
             coef = (DCT().forward(x) if self.compat else DCT().sums(x)).reshape(len(x), -1)
-            too_big = ~(np.abs(np.rint(coef * coef.dtype.type(self.scale)) - offset) <= MAX_ID)
+            too_big = ~(np.abs(np.rint(coef * coef.dtype.type(self.scale)) - offset) <= limit)
         if too_big.any():
             i, j = (int(t) for t in np.argwhere(too_big)[0])
             raise NonFiniteError(
                 f"chunk {i}: DCT coefficient {j} is {coef[i, j]}, and times the scale {self.scale} it is beyond the "
-                "32-bit codes; the input is far outside the range the tokenizer was fitted on. Normalize it the "
-                "way the fitting data was normalized")
+                f"{'32' if self.compat else '64'}-bit codes; the input is far outside the range the tokenizer was "
+                "fitted on. Normalize it the way the fitting data was normalized")
 
     def _quantize(self, x: np.ndarray) -> tuple[np.ndarray, int, int]:
         """Codes ``round(DCT(x) * scale) - offset`` (N, H*D) in ``0..high``, how many were clipped to that,

@@ -137,14 +137,18 @@ class Tokenizer:
             x = x.astype(np.float64)
         return x
 
-    def _normalized(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Normalized chunks and per-dim clip counts; without normalization the input as it is."""
+    def _normalized(self, x: np.ndarray, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Normalized chunks and per-dim clip counts; without normalization the input as it is.
+
+        Finite input far outside the fitted range can overflow the affine map: ``check`` refuses
+        that (one cheap pass); without it the caller masks such rows.
+        """
         if self.normalizer is None:  # the reference keeps the input dtype (float32 stays float32)
             return x, np.zeros(x.shape[-1], dtype=np.int64)
         z, counts = self.normalizer.normalize_counted(x)
-        # Finite input far outside the fitted range can overflow the affine map (one cheap pass).
-        check_finite(z, "normalized chunks", "The input is finite but too large for this tokenizer's normalization; "
-                     "normalize it to the range the tokenizer was fitted on.")
+        if check:
+            check_finite(z, "normalized chunks", "The input is finite but too large for this tokenizer's "
+                         "normalization; normalize it to the range the tokenizer was fitted on.")
         return z, counts
 
     def clip_counts(self, chunks) -> dict:
@@ -183,7 +187,11 @@ class Tokenizer:
             return flat, lengths
         valid = np.isfinite(x).all(axis=(1, 2)) if x.dtype.kind == "f" else np.ones(len(x), dtype=bool)
         rows = np.flatnonzero(valid)
-        z, counts = self._normalized(x[rows] if rows.size < len(x) else x)
+        z, counts = self._normalized(x[rows] if rows.size < len(x) else x, check=False)
+        finite = np.isfinite(z).all(axis=(1, 2))
+        if not finite.all():
+            valid[rows[~finite]] = False
+            rows, z = rows[finite], z[finite]
         self._warn_normalization(counts, z.size)
         pieces, lens, ok, out = _encode_rows(self.code, z)
         self._warn_code_range(out)
@@ -250,7 +258,7 @@ class Tokenizer:
             x = self.denormalize(x)
         # A valid code can still leave the float range (a huge scale or normalization span): such a
         # row is invalid like any other, never inf or NaN passed off as an action.
-        overflow = valid & ~np.isfinite(x).reshape(len(x), -1).all(axis=1)
+        overflow = valid & ~np.isfinite(x).all(axis=(1, 2))
         for i in np.flatnonzero(overflow).tolist():
             reasons[i] = "decodes to values beyond the float range"
         valid = valid & ~overflow
@@ -763,9 +771,10 @@ def _check_symbol_alphabet(min_token: int, alphabet: int, digits: int, scale: fl
                           f"<= -1 and alphabet_size = {2 * max(r, 1) + 1 + 2 * (digits > 0)}")
     if digits and r + (2 * r + 1) ** digits > ESCAPE_REACH_CAP:
         raise AdvtokError(f"params.escape_digits {digits} reach past the 32-bit codes for min_token {min_token}")
-    if horizon is not None and r < math.ceil(math.sqrt(horizon) * scale):
+    need = math.sqrt(horizon) * scale if horizon is not None else 0.0
+    if need > MAX_ID or r < math.ceil(need):
         raise AdvtokError(f"params.min_token {min_token} is too small for params.scale {scale} over horizon {horizon}: "
-                          f"[-1, 1] chunks reach codes of +-{math.ceil(math.sqrt(horizon) * scale)}")
+                          f"[-1, 1] chunks reach codes of +-{need:.6g}")
 
 
 def _verify_files(path: Path, files: "_Fields | None", required: tuple) -> None:

@@ -327,8 +327,8 @@ def test_finite_input_that_overflows_is_an_error_not_nan():
                 advtok.fit(unit, scheme="fast", compat="pi-fast", vocab_size=300)):
         with pytest.raises(NonFiniteError, match="chunk 0"):
             tok.encode(huge)
-        with pytest.raises(NonFiniteError):
-            tok.encode(np.full((1, 6, 2), 1e15))  # finite coefficients, beyond 32-bit codes
+    with pytest.raises(NonFiniteError, match="32-bit"):  # compat has no upper clip: codes past int32 would wrap
+        tok.encode(np.full((1, 6, 2), 1e15))
     for mode in ("quantile", "minmax", "meanstd"):  # statistics whose span is not a float
         with pytest.raises(NonFiniteError, match="normalization"):
             advtok.fit(np.tanh(RAW) * 1.7e308, scheme="bins", normalization=mode)
