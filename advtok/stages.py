@@ -142,6 +142,8 @@ class Normalizer:
             else:
                 mean, std = x.mean(axis=0), x.std(axis=0)
                 low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
+        if names is not None and (isinstance(names, str) or not hasattr(names, "__iter__")):
+            raise AdvtokError(f"names must be a list of {x.shape[-1]} strings, one per action dim; got {names!r:.60}")
         return cls(mode, low, high, tuple(names) if names is not None else None, bool(clip))
 
     def with_clip(self, clip: bool) -> "Normalizer":

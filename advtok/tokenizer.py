@@ -397,8 +397,11 @@ def _fast_of(code) -> FastCode | None:
 def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
     """Sequences (or a padded array with lengths) -> (flat int64, lengths)."""
     if lengths is not None:
-        arr = np.asarray(ids)
-        lens = np.asarray(lengths, dtype=np.int64).reshape(-1)
+        arr, lens = np.asarray(ids), np.asarray(lengths).reshape(-1)
+        if lens.dtype.kind not in "iu" or (arr.size and arr.dtype.kind not in "iu"):
+            raise ShapeError(f"padded ids and their lengths must be integer arrays; got dtypes {arr.dtype} and "
+                             f"{lens.dtype}")
+        lens = lens.astype(np.int64)
         if arr.ndim != 2 or arr.shape[0] != lens.size or (lens < 0).any() or (lens > arr.shape[1]).any():
             raise ShapeError(f"padded ids must be (N, L) with N lengths in 0..L; got ids {arr.shape} and "
                              f"{lens.size} lengths")

@@ -215,7 +215,7 @@ class IntegerText:
     max_value: int = 1000
 
     def __post_init__(self):
-        if not self.separator or any(c.isdigit() or c == "-" for c in self.separator):
+        if not isinstance(self.separator, str) or not self.separator or any(c.isdigit() or c == "-" for c in self.separator):
             raise AdvtokError(f"the separator must be non-empty text without digits or '-'; got {self.separator!r}")
         # Both tables are derived from the config once, here: decoding never depends on earlier calls.
         object.__setattr__(self, "_tbl", self._table())

@@ -373,6 +373,14 @@ def test_other_public_arguments_are_checked(toks):
             advtok.fit(RAW, **kwargs)
     with pytest.raises(advtok.AdvtokError, match="low must not exceed high"):
         advtok.Normalizer("minmax", np.array([1.0]), np.array([0.0]))
+    for kwargs, name in (({"scheme": "bins", "names": 5}, "names"), ({"scheme": "bins", "names": [1, 2]}, "names"),
+                         ({"scheme": "vla0", "separator": 5}, "separator")):
+        with pytest.raises(advtok.AdvtokError, match=name):
+            advtok.fit(RAW, **kwargs)
+    ids, lengths = toks["bins"].encode_padded(RAW[:2])
+    for a, b in ((ids.astype(float), lengths), (ids, lengths.astype(float)), (ids, ["a", "b"])):
+        with pytest.raises(advtok.AdvtokError, match="integer arrays"):  # used to truncate floats silently
+            toks["bins"].decode(a, lengths=b)
 
 
 def test_bad_dataset_metadata_and_horizons_are_dataset_errors(tmp_path):
@@ -394,3 +402,26 @@ def test_bad_dataset_metadata_and_horizons_are_dataset_errors(tmp_path):
     for seconds in (float("nan"), float("inf"), -1.0, 1e300):
         with pytest.raises(advtok.AdvtokError, match="horizon-seconds"):
             horizon_steps(horizon_seconds=seconds, fps=30)
+
+
+@pytest.mark.parametrize("case", ["horizon-nan", "horizon-inf", "features-list"])
+def test_bad_horizons_and_metadata_are_one_red_line_through_the_console_script(tmp_path, case):
+    import shutil
+    import subprocess
+    import sys
+
+    pytest.importorskip("pyarrow")
+    ds = tmp_path / "ds"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "fixtures" / "tiny-lerobot", ds)
+    args = ["fit-bpe", str(ds), "--out", str(tmp_path / "tok"), "--scheme", "bins"]
+    if case == "features-list":
+        info = json.loads((ds / "meta" / "info.json").read_text())
+        (ds / "meta" / "info.json").write_text(json.dumps({**info, "features": list(info["features"])}))
+    else:
+        args += ["--horizon-seconds", case.split("-")[1]]
+    proc = subprocess.run([str(Path(sys.executable).parent / "advtok"), *args], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 1, (proc.stdout, proc.stderr)
+    out = proc.stdout + proc.stderr
+    assert "Traceback" not in out and ("horizon-seconds" in out or "features" in out), out
+    assert not (tmp_path / "tok").exists()
