@@ -237,7 +237,7 @@ def _digit_merging_tokenizers(tmp_path):
 def test_vlm_tokenizers_whose_digits_merge_decode_from_the_first_call(tmp_path, scheme):
     """The first decode used to crash (AttributeError in decode_flat); it must round-trip, like every later one."""
     for name, path in _digit_merging_tokenizers(tmp_path).items():
-        tok = advtok.fit(RAW, scheme=scheme, vlm_tokenizer=path, vocab_size=300)
+        tok = advtok.fit(RAW, scheme=scheme, vlm_tokenizer=path, **({"vocab_size": 300} if scheme != "vla0" else {}))
         ids = tok.encode(RAW[:40])
         assert any(len(tok.vlm.tokenizer.id_to_token(int(i)).strip("\u0120\u2581")) > 1 for s in ids for i in s)
         first = tok.decode(ids)

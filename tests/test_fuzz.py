@@ -34,8 +34,9 @@ VALUES = [None, True, 0, -1, 1.5, 1e308, float("nan"), float("inf"), 10**30, -(2
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory, qwen):
     base = tmp_path_factory.mktemp("fuzz")
-    toks = {s: advtok.fit(RAW, scheme=s, vlm_tokenizer=qwen, vocab_size=300) if s in ("fast", "textual-fast")
-            else advtok.fit(RAW, scheme=s, vlm_tokenizer=qwen) for s in advtok.SCHEMES}
+    extra = {"fast": {"vocab_size": 300}, "textual-fast": {"vocab_size": 300, "vlm_tokenizer": qwen},
+             "vla0": {"vlm_tokenizer": qwen}, "bins": {}}
+    toks = {s: advtok.fit(RAW, scheme=s, **extra[s]) for s in advtok.SCHEMES}
     toks["fast-compat"] = advtok.fit(UNIT, scheme="fast", compat="pi-fast", vocab_size=300)
     toks["bins-tail"] = advtok.fit(RAW, scheme="bins", bins=64, tail_end=1000)
     return {name: tok.save(base / name) for name, tok in toks.items()}
