@@ -631,8 +631,12 @@ class SymbolBPE:
         reasons: list[str | None] = [None] * len(lengths)
         offsets = np.concatenate([[0], np.cumsum(lengths)])
         for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = (self.why_bad_id(flat, lengths, i) if state[i] == 1 else
-                          f"decodes to {int(self._len[flat[offsets[i] : offsets[i + 1]]].sum())} values, expected {k}")
+            seq = flat[offsets[i] : offsets[i + 1]]
+            # The loop stops at the token that overflows K (state 2), so an out-of-range id after it is
+            # still in the row: name it rather than count values through it.
+            outside = ((seq < 0) | (seq >= self.vocab_size)).any()
+            reasons[i] = (self.why_bad_id(flat, lengths, i) if state[i] == 1 or outside else
+                          f"decodes to {int(self._len[seq].sum())} values, expected {k}")
         return (out if dequant is not None else out.astype(np.int64)), valid, reasons
 
     def to_str(self) -> str:

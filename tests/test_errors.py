@@ -158,6 +158,21 @@ def test_fuzzed_ids_raise_only_advtok_errors(toks, scheme):
     check()
 
 
+@pytest.mark.parametrize("scheme", ["fast", "textual-fast", "fast-compat", "bins", "vla0"])
+def test_an_out_of_range_id_after_a_full_chunk_is_a_decode_error(toks, scheme):
+    """A row that overflows K values and then holds an id past the vocabulary used to crash (IndexError)
+    while its reason was written."""
+    tok = toks[scheme]
+    ids = tok.encode(RAW[:2])
+    for extra in ([tok.vocab_size + 3], [-4], [int(ids[0][0]), tok.vocab_size]):
+        bad = [np.concatenate([ids[0], ids[0], extra]), ids[1]]
+        with pytest.raises(advtok.DecodeError) as info:
+            tok.decode(bad)
+        assert info.value.index == 0
+        _, valid = tok.decode(bad, on_error="mask")
+        assert valid.tolist() == [False, True]
+
+
 def test_non_integer_ids_are_a_decode_error(toks):
     with pytest.raises(advtok.AdvtokError):
         toks["bins"].decode([["a", "b"]])

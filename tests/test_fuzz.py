@@ -13,7 +13,9 @@ import copy
 import hashlib
 import json
 import shutil
+import os
 import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ import pytest
 import advtok
 from conftest import golden_cases
 
+SEED = int(os.environ.get("ADVTOK_FUZZ_SEED", "0"))  # another seed explores other id lists
 RNG = np.random.default_rng(10)
 RAW = np.cumsum(RNG.normal(size=(200, 6, 2)), axis=1)
 UNIT = advtok.Normalizer.fit(RAW, "minmax").normalize(RAW)
@@ -277,7 +280,7 @@ def test_random_id_lists_decode_or_raise_advtok_errors(folders, name):
         tok = _reference()
     else:
         tok = advtok.load(folders[name])
-    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    rng = np.random.default_rng([SEED, zlib.crc32(name.encode())])
     h, d = tok.horizon or H, tok.action_dim or D
     lists = _random_id_lists(tok, rng, N_LISTS)
     n_valid = 0
