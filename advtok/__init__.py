@@ -13,8 +13,24 @@ Four codes behind one interface: Action Bins, FAST, VLA-0 and Textual FAST.
 __version__ = "0.1.0"
 
 from advtok.errors import AdvtokError, DecodeError
-from advtok.stages import Normalizer
-from advtok.tokenizer import SCHEMES, Tokenizer, fit, load
-from advtok.vlm import load_vlm_tokenizer
 
 __all__ = ["fit", "load", "Tokenizer", "Normalizer", "AdvtokError", "DecodeError", "load_vlm_tokenizer", "SCHEMES"]
+
+# The rest of the public names import numpy, scipy and tokenizers, which take most of a second; they
+# are imported on first use, so that `advtok --help` and `from advtok.errors import ...` stay fast.
+_LAZY = {"fit": "advtok.tokenizer", "load": "advtok.tokenizer", "Tokenizer": "advtok.tokenizer",
+         "SCHEMES": "advtok.tokenizer", "Normalizer": "advtok.stages", "load_vlm_tokenizer": "advtok.vlm"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'advtok' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -60,9 +60,15 @@ static inline double rint_fast(double v) {
     return fabs(v) < 2251799813685248.0 ? (v + m) - m : rint(v);
 }
 
+/* The same for float: below 2^22, adding and taking away 1.5 * 2^23 rounds half to even. */
+static inline float rintf_fast(float v) {
+    const float m = 12582912.0f;
+    return fabsf(v) < 4194304.0f ? (v + m) - m : rintf(v);
+}
+
 EXPORT void quantize_f32(const float *coef, int64_t size, float scale, int64_t offset, int64_t high, int32_t *out,
                          int64_t *stats) {
-    QUANTIZE_BODY(rintf)
+    QUANTIZE_BODY(rintf_fast)
 }
 
 EXPORT void quantize_f64(const double *coef, int64_t size, double scale, int64_t offset, int64_t high, int32_t *out,

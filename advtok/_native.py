@@ -75,14 +75,20 @@ def quantize(coef: np.ndarray, scale, offset: int, high: int):
     coef = np.ascontiguousarray(coef)
     if coef.dtype not in FLOATS:
         raise TypeError(f"quantize takes float32 or float64 coefficients, not {coef.dtype}")
-    n, h, d = coef.shape
-    out = np.empty((n, h * d), dtype=np.int32)
-    stats = np.zeros(3, dtype=np.int64)
+    n = coef.shape[0]
+    k = int(np.prod(coef.shape[1:]))
+    out = np.empty((n, k), dtype=np.int32)
     fn = lib.quantize_f32 if coef.dtype == np.float32 else lib.quantize_f64
     scale = float(coef.dtype.type(scale))  # exact: ctypes passes it on in the coefficients' type
-    fn(coef.ctypes.data, coef.size, scale, int(offset), int(high), out.ctypes.data, stats.ctypes.data)
-    below, above, top = stats.tolist()
-    return out, below, above, top
+    flat = coef.reshape(n, k)
+
+    def part(a: int, b: int) -> list[int]:
+        stats = np.zeros(3, dtype=np.int64)
+        fn(flat[a:b].ctypes.data, (b - a) * k, scale, int(offset), int(high), out[a:b].ctypes.data, stats.ctypes.data)
+        return stats.tolist()
+
+    parts = run_parts(part, n, coef.size)
+    return out, sum(p[0] for p in parts), sum(p[1] for p in parts), max((p[2] for p in parts), default=0)
 
 
 def dct(x: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -63,35 +63,45 @@ def _codes_to_str(codes: np.ndarray) -> str:
     return codes.astype("<u4").tobytes().decode("utf-32-le")
 
 
+CLASS_BLOCK = 256  # code points probed together: a first encode probes only the blocks its codes reach
+
+
 @lru_cache(maxsize=None)
 def _class_block(block: int) -> np.ndarray:
-    """Classes of code points [block*4096, (block+1)*4096), read off the real pre-tokenizer.
+    """Classes of code points [block*CLASS_BLOCK, (block+1)*CLASS_BLOCK), read off the real pre-tokenizer.
 
     Probing the tokenizers library itself keeps the table faithful to the
     regex engine that the reference runs; nothing about Unicode is assumed.
     """
     pt = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
-    out = np.empty(4096, dtype=np.int8)
-    for i in range(4096):
-        cp = block * 4096 + i
-        if SURROGATES[0] <= cp <= SURROGATES[1] or cp > 0x10FFFF:
-            out[i] = -1
-            continue
-        c = chr(cp)
-        hits = [len(pt.pre_tokenize_str(p + c)) == 1 for p in ("a", "1", "!", "\t")]
+    cps = [cp for cp in range(block * CLASS_BLOCK, (block + 1) * CLASS_BLOCK)
+           if not (SURROGATES[0] <= cp <= SURROGATES[1] or cp > 0x10FFFF)]
+    chars = [chr(cp) for cp in cps]
+    # c is of p's class iff "p + c" is one word. For a letter, a digit or other, the word at p ends
+    # where the class does, whatever follows c, so one call tests every c, each probe behind a
+    # separator that ends any word before it: sep + p + c for every p and c, in one string.
+    probes = [("a", "\x00"), ("1", "\x00"), ("!", "a")]  # the separator also ends the previous probe's words
+    starts = {start for _, (start, _) in pt.pre_tokenize_str("".join(sep + p + c for p, sep in probes for c in chars))}
+    m = len(chars)
+    joined = [[3 * (g * m + i) + 2 not in starts for i in range(m)] for g in range(len(probes))]
+    out = np.full(CLASS_BLOCK, -1, dtype=np.int8)
+    for i, (cp, c) in enumerate(zip(cps, chars)):
+        hits = [j[i] for j in joined]
+        # Whitespace words depend on what follows, so that class keeps its own probe (a few dozen chars).
+        hits.append(not any(hits) and len(pt.pre_tokenize_str("\t" + c)) == 1)
         if sum(hits) != 1:
             raise RuntimeError(f"code point {cp:#x} has no single GPT-2 class: {hits}")
-        out[i] = _P if cp == 0x20 else hits.index(True)
+        out[cp - block * CLASS_BLOCK] = _P if cp == 0x20 else hits.index(True)
     return out
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=16)
 def _class_table(blocks: int) -> np.ndarray:
     return np.concatenate([_class_block(b) for b in range(blocks)])
 
 
 def _classes(codes: np.ndarray) -> np.ndarray:
-    return _class_table(int(codes.max(initial=0)) // 4096 + 1)[codes]
+    return _class_table(int(codes.max(initial=0)) // CLASS_BLOCK + 1)[codes]
 
 
 def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
@@ -357,7 +367,7 @@ class ByteLevelBPE:
         if bits not in self._tables:
             top = (1 << bits) - 1
             first_b, last_b, width = _utf8_tables(top)
-            self._tables[bits] = (_class_table(top // 4096 + 1), first_b, last_b, width, self._inner, self._byte_ids,
+            self._tables[bits] = (_class_table(top // CLASS_BLOCK + 1), first_b, last_b, width, self._inner, self._byte_ids,
                                   *self._merger.args)
         return self._tables[bits]
 

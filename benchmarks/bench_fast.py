@@ -3,15 +3,17 @@
 The baseline is the published FAST algorithm written the plain way, one chunk
 at a time: DCT, round, ``chr``, BPE through HF tokenizers; and back with
 ``decode``, ``ord``, reshape, inverse DCT. advtok loads the same tokenizer
-folder (reference pi-FAST layout) with ``advtok.load``. Ids must be identical.
+folder (reference pi-FAST layout) with ``advtok.load``, on every shared dataset.
+Ids must be identical. Decode is timed for each input form: advtok's own
+``encode`` output (a list of int32 arrays), lists of Python ints, and a padded
+array with lengths.
 
     python benchmarks/bench_fast.py [--repeats 5] [--shared ../shared]
 
 Prints medians (chunks/s) and the advtok/baseline ratios.
 
-A second table times advtok's own BPE (``compat=None``) in fresh processes,
-alternating the C path (``advtok/_native.c``) with ``ADVTOK_NATIVE=0`` (numba):
-the first ``encode_flat`` after loading, start-up included, and the warm BPE.
+A second table times, in fresh processes, the first encode and the first decode
+(256 chunks) of every scheme after ``advtok.load``, and ``advtok --help``.
 """
 
 from __future__ import annotations
@@ -32,9 +34,12 @@ from tokenizers import Tokenizer as HFTokenizer
 
 import advtok
 from advtok.lerobot import full_window_starts, open_dataset, read_actions
+from advtok import ragged
 from advtok.pifast import export_reference
 
-CASES = [("dobot-cr5-81", "action", 10), ("lingzu-humanoid-50", "actions", 30)]
+CASES = [("so101-record-test", "action", 16), ("dobot-cr5-81", "action", 10), ("lingzu-humanoid-50", "actions", 30),
+         ("so101-bimanual-cloth", "action", 10), ("reachy2-apple-storage", "action", 10),
+         ("gr1-sim-picknplace", "action", 16)]
 
 
 class NaiveFast:
@@ -88,43 +93,54 @@ def median_rate(fn, n, repeats):
     return n / statistics.median(times)
 
 
-# One fresh process: the first encode_flat of 256 chunks (start-up included), then the warm BPE of all chunks.
+# One fresh process: the first encode and the first decode of 256 chunks after advtok.load.
 FRESH = """
-import hashlib, json, statistics, sys, time
+import json, sys, time, warnings
 import numpy as np, advtok
-tok = advtok.load(sys.argv[1])
-chunks = np.load(sys.argv[2])
+warnings.simplefilter("ignore")
+vlm = advtok.load_vlm_tokenizer("qwen2.5") if sys.argv[3] == "1" else None
+tok = advtok.load(sys.argv[1], vlm_tokenizer=vlm)
+chunks = np.load(sys.argv[2])[:256]
 t = time.perf_counter()
-tok.encode_flat(chunks[:256])
-first = time.perf_counter() - t
-codes = tok.code._quantized(tok._normalized(chunks)[0])[0]
-flat, lengths = tok.code.bpe.encode_flat(codes)
-times = []
-for _ in range(int(sys.argv[3])):
-    t = time.perf_counter()
-    tok.code.bpe.encode_flat(codes)
-    times.append(time.perf_counter() - t)
-digest = hashlib.sha256(flat.tobytes() + lengths.tobytes()).hexdigest()
-print(json.dumps({"first": first, "warm": statistics.median(times), "ids": digest}))
+ids = tok.encode(chunks)
+enc = time.perf_counter() - t
+t = time.perf_counter()
+tok.decode(ids)
+print(json.dumps({"encode": enc, "decode": time.perf_counter() - t}))
 """
 
+SCHEMES = [("bins", None), ("fast", None), ("vla0", None), ("textual-fast", None), ("fast", "pi-fast"),
+           ("textual-fast", "pi-fast")]
 
-def fresh_runs(chunks, tmp: Path, repeats: int) -> dict:
-    """Fresh-process timings of the C path and of numba, alternating; medians per path."""
-    tok = advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=1024)
-    tok.save(tmp / "own")
+
+def fresh_runs(chunks, tmp: Path, repeats: int) -> list:
+    """Per scheme: medians of the first encode and the first decode, each in a fresh process."""
     np.save(tmp / "chunks.npy", chunks)
-    runs = {"1": [], "0": []}
-    for _ in range(repeats):
-        for native in runs:
-            proc = subprocess.run([sys.executable, "-c", FRESH, str(tmp / "own"), str(tmp / "chunks.npy"), "5"],
-                                  env=dict(os.environ, ADVTOK_NATIVE=native), capture_output=True, text=True,
-                                  check=True)
-            runs[native].append(json.loads(proc.stdout.splitlines()[-1]))
-    out = {native: (statistics.median(r["first"] for r in rs), statistics.median(r["warm"] for r in rs))
-           for native, rs in runs.items()}
-    out["identical"] = len({r["ids"] for rs in runs.values() for r in rs}) == 1
+    vlm = advtok.load_vlm_tokenizer("qwen2.5")
+    out = []
+    for scheme, compat in SCHEMES:
+        text = scheme in ("vla0", "textual-fast")
+        tok = advtok.fit(chunks, scheme=scheme, compat=compat, normalization="quantile",
+                         **({"vlm_tokenizer": vlm} if text else {}))
+        folder = tok.save(tmp / f"{scheme}-{compat}")
+        runs = []
+        for _ in range(repeats):
+            proc = subprocess.run([sys.executable, "-c", FRESH, str(folder), str(tmp / "chunks.npy"), str(int(text))],
+                                  capture_output=True, text=True, check=True)
+            runs.append(json.loads(proc.stdout.splitlines()[-1]))
+        out.append((scheme + (f" ({compat})" if compat else ""), statistics.median(r["encode"] for r in runs),
+                    statistics.median(r["decode"] for r in runs)))
     return out
+
+
+def help_time(repeats: int) -> float:
+    exe = Path(sys.executable).parent / "advtok"
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        subprocess.run([str(exe), "--help"], capture_output=True, check=True)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
 
 
 def main(argv=None) -> int:
@@ -148,31 +164,36 @@ def main(argv=None) -> int:
             ours_ids = tok.encode(chunks)
             base_ids = naive.encode(chunks)
             identical = all(a.tolist() == b for a, b in zip(ours_ids, base_ids))
-            same_decode = np.abs(tok.decode(base_ids) - naive.decode(base_ids)).max() < 1e-9
+            padded, lengths = ragged.pad(ours_ids, 0)
+            forms = {"encode output": lambda: tok.decode(ours_ids), "Python ints": lambda: tok.decode(base_ids),
+                     "padded": lambda: tok.decode(padded, lengths=lengths)}
+            want = naive.decode(base_ids)
+            same_decode = all(np.abs(f() - want).max() < 1e-9 for f in forms.values())
             enc_base = median_rate(lambda: naive.encode(chunks), n, args.repeats)
             enc_ours = median_rate(lambda: tok.encode(chunks), n, args.repeats)
             dec_base = median_rate(lambda: naive.decode(base_ids), n, args.repeats)
-            dec_ours = median_rate(lambda: tok.decode(base_ids), n, args.repeats)
-            fresh.append((f"{name} H{h} D{d}", n, fresh_runs(chunks, Path(tmp), args.repeats)))
+            dec_ours = {form: median_rate(f, n, args.repeats) for form, f in forms.items()}
+            if name == "dobot-cr5-81":
+                fresh = fresh_runs(chunks, Path(tmp), args.repeats)
         tpc = np.mean([len(s) for s in base_ids])
         rows.append((f"{name} H{h} D{d}", n, tpc, enc_base, enc_ours, dec_base, dec_ours, identical and same_decode))
-    print(f"FAST through a pi-FAST folder loaded with advtok.load; medians of {args.repeats} runs, chunks/s")
-    print("| data | chunks | tokens/chunk | encode naive | encode advtok | ratio | decode naive | decode advtok | ratio | identical |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        label, n, tpc, eb, eo, db, do, same = r
-        print(f"| {label} | {n} | {tpc:.1f} | {eb:,.0f} | {eo:,.0f} | {eo / eb:.1f}x | {db:,.0f} | {do:,.0f} | "
-              f"{do / db:.1f}x | {'yes' if same else 'NO'} |")
+    print(f"FAST through a pi-FAST folder loaded with advtok.load; medians of {args.repeats} runs, chunks/s "
+          f"(load average {os.getloadavg()[0]:.1f})")
+    print("| data | chunks | tokens/chunk | encode naive | advtok | ratio | decode naive | advtok: encode output "
+          "| ratio | Python ints | ratio | padded | ratio | identical |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, n, tpc, eb, eo, db, do, same in rows:
+        dec = " | ".join(f"{do[f]:,.0f} | {do[f] / db:.1f}x" for f in ("encode output", "Python ints", "padded"))
+        print(f"| {label} | {n} | {tpc:.1f} | {eb:,.0f} | {eo:,.0f} | {eo / eb:.1f}x | {db:,.0f} | {dec} | "
+              f"{'yes' if same else 'NO'} |")
     print()
-    print(f"advtok's own BPE (compat=None) in fresh processes, C path vs ADVTOK_NATIVE=0 (numba); medians of "
-          f"{args.repeats} processes each")
-    print("| data | chunks | first encode_flat C | numba | ratio | warm BPE C | numba | ratio | identical |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for label, n, f in fresh:
-        (fc, wc), (fn, wn) = f["1"], f["0"]
-        print(f"| {label} | {n} | {fc * 1e3:.1f} ms | {fn * 1e3:.0f} ms | {fn / fc:.0f}x | {wc:.3f} s | {wn:.3f} s | "
-              f"{wn / wc:.2f}x | {'yes' if f['identical'] else 'NO'} |")
-    return 0 if all(r[-1] for r in rows) and all(f["identical"] for _, _, f in fresh) else 1
+    print(f"Fresh processes (dobot-cr5-81, 256 chunks), medians of {args.repeats}: the first call after advtok.load")
+    print("| scheme | first encode | first decode |")
+    print("|---|---|---|")
+    for label, enc, dec in fresh:
+        print(f"| {label} | {enc * 1e3:.1f} ms | {dec * 1e3:.1f} ms |")
+    print(f"\n`advtok --help`: {help_time(args.repeats):.2f} s (median of {args.repeats})")
+    return 0 if all(r[-1] for r in rows) else 1
 
 
 if __name__ == "__main__":
