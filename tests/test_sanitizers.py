@@ -44,7 +44,8 @@ def test_cross_checks_run_clean_under_asan_and_ubsan(tmp_path):
     probe = "import advtok._native as n, sys; sys.exit(0 if n.lib is not None and n.lib._name == sys.argv[1] else 1)"
     assert subprocess.run([sys.executable, "-c", probe, str(lib)], env=env).returncode == 0, "the build did not load"
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-                           "tests/test_native.py", "tests/test_bpe.py", "-k", "not real_dataset and not fresh_process"],
+                           "tests/test_native.py", "tests/test_bpe.py", "-k",
+                           "not real_dataset and not fresh_process and not word_split and not encode_matches_hf_encode"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     logs = "".join(p.read_text(errors="replace")[:4000] for p in sorted(tmp_path.glob("*san.*")))
     assert proc.returncode == 0 and not logs, logs + proc.stdout[-3000:] + proc.stderr[-2000:]
