@@ -235,11 +235,14 @@ class Tokenizer:
         return ragged.pad_flat(flat, lengths, pad, length, side)
 
     # -- decode --------------------------------------------------------------------------
-    def decode(self, ids, *, horizon: int | None = None, action_dim: int | None = None,
-               on_error: str = "raise", lengths=None):
+    def decode(self, ids, lengths=None, *, horizon: int | None = None, action_dim: int | None = None,
+               on_error: str = "raise", side: str = "right"):
         """Id sequences -> float64 (N, H, D) raw actions.
 
-        ``ids`` is a list of sequences, or a padded (N, L) array with ``lengths``.
+        ``ids`` is what an encode returned: a list of sequences (``encode``), a flat
+        array with ``lengths`` (``encode_flat``), or a padded (N, L) array with
+        ``lengths`` (``encode_padded``, padded on ``side``); ``decode(*tok.encode_flat(x))``
+        works too.
         An invalid code raises ``DecodeError`` naming the chunk and the reason;
         ``on_error="mask"`` returns ``(actions, valid)`` with NaN rows instead.
         """
@@ -252,7 +255,9 @@ class Tokenizer:
         h, d = chunk_shape(h, d)
         if self.normalizer is not None and d != self.normalizer.action_dim:
             raise ShapeError(f"action_dim={d} does not match the fitted normalization's D={self.normalizer.action_dim}")
-        flat, lens = _as_ragged(ids, lengths)
+        if side not in ("left", "right"):
+            raise AdvtokError(f"side must be 'left' or 'right' (where encode_padded put the padding); got {side!r}")
+        flat, lens = _as_ragged(ids, lengths, side)
         with np.errstate(over="ignore", invalid="ignore"):  # an overflow makes its row invalid, just below
             x, valid, reasons = self.code.decode(flat, lens, h, d)
             x = self.denormalize(x)
@@ -394,18 +399,28 @@ def _fast_of(code) -> FastCode | None:
     return None
 
 
-def _as_ragged(ids, lengths=None) -> tuple[np.ndarray, np.ndarray]:
-    """Sequences (or a padded array with lengths) -> (flat int64, lengths)."""
+def _as_ragged(ids, lengths=None, side: str = "right") -> tuple[np.ndarray, np.ndarray]:
+    """Sequences, a flat array with lengths, or a padded array with lengths -> (flat int64, lengths)."""
     if lengths is not None:
         arr, lens = np.asarray(ids), np.asarray(lengths).reshape(-1)
         if lens.dtype.kind not in "iu" or (arr.size and arr.dtype.kind not in "iu"):
-            raise ShapeError(f"padded ids and their lengths must be integer arrays; got dtypes {arr.dtype} and "
+            raise ShapeError(f"ids and their lengths must be integer arrays; got dtypes {arr.dtype} and "
                              f"{lens.dtype}")
         lens = lens.astype(np.int64)
-        if arr.ndim != 2 or arr.shape[0] != lens.size or (lens < 0).any() or (lens > arr.shape[1]).any():
-            raise ShapeError(f"padded ids must be (N, L) with N lengths in 0..L; got ids {arr.shape} and "
-                             f"{lens.size} lengths")
-        mask = np.arange(arr.shape[1]) < lens[:, None]
+        if (lens < 0).any():
+            raise ShapeError(f"lengths must be 0 or more; got {int(lens.min())} at chunk {int(np.argmax(lens < 0))}")
+        if arr.ndim == 1:  # encode_flat's (flat, lengths)
+            if int(lens.sum()) != arr.size:
+                raise ShapeError(f"flat ids with lengths must hold sum(lengths) ids; got {arr.size} ids and "
+                                 f"{lens.size} lengths summing to {int(lens.sum())}. Pass the flat array and the "
+                                 "lengths from the same encode_flat call")
+            return arr.astype(np.int64), lens
+        if arr.ndim != 2 or arr.shape[0] != lens.size or (lens > arr.shape[1]).any():
+            raise ShapeError(f"ids with lengths must be flat (encode_flat) or padded (N, L) with N lengths in 0..L "
+                             f"(encode_padded); got ids {arr.shape} and {lens.size} lengths"
+                             + (f" up to {int(lens.max())}" if lens.size else ""))
+        cols = np.arange(arr.shape[1])
+        mask = cols < lens[:, None] if side == "right" else cols >= (arr.shape[1] - lens)[:, None]
         return arr[mask].astype(np.int64), lens
     if isinstance(ids, np.ndarray) and ids.ndim == 1 and np.issubdtype(ids.dtype, np.integer):
         ids = [ids]

@@ -174,3 +174,37 @@ def test_save_load_gives_identical_tokens(tmp_path, qwen):
                 a, b = tok.encode(raw[:50]), back.encode(raw[:50])
             assert [s.tolist() for s in a] == [s.tolist() for s in b]
             np.testing.assert_array_equal(tok.decode(a), back.decode(b))
+
+
+@pytest.mark.parametrize("scheme", ["bins", "fast", "vla0", "textual-fast"])
+def test_decode_takes_what_every_encode_returns(scheme, fast_tok, qwen):
+    """encode's list, encode_flat's (flat, lengths) and encode_padded's (ids, lengths) on either side all decode
+    to the same actions; a mismatched pair is refused, never decoded as something else."""
+    if scheme == "fast":
+        tok = fast_tok
+    elif scheme == "textual-fast":
+        tok = fast_tok.as_scheme("textual-fast", vlm_tokenizer=qwen)
+    else:
+        tok = advtok.fit(TRAIN, scheme=scheme, normalization=None, vlm_tokenizer=qwen if scheme == "vla0" else None)
+
+    @SETTINGS
+    @given(x=chunks(), side=st.sampled_from(["left", "right"]), extra=st.integers(0, 3))
+    def check(x, side, extra):
+        expected = tok.decode(tok.encode(x))
+        flat, lengths = tok.encode_flat(x)
+        np.testing.assert_array_equal(tok.decode(flat, lengths=lengths), expected)
+        np.testing.assert_array_equal(tok.decode(*tok.encode_flat(x)), expected)
+        padded, plen = tok.encode_padded(x, length=int(lengths.max()) + extra, side=side)
+        np.testing.assert_array_equal(tok.decode(padded, plen, side=side), expected)
+        with pytest.raises(advtok.AdvtokError, match="sum\\(lengths\\)"):
+            tok.decode(flat[:-1], lengths=lengths)
+        with pytest.raises(advtok.AdvtokError, match="sum\\(lengths\\)"):
+            tok.decode(np.concatenate([flat, flat[:1]]), lengths=lengths)
+        with pytest.raises(advtok.AdvtokError, match="0 or more"):
+            tok.decode(flat, lengths=np.r_[lengths[:-1], -1])
+        with pytest.raises(advtok.AdvtokError, match="padded"):
+            tok.decode(padded, lengths=plen[:-1] if len(plen) > 1 else np.r_[plen, plen])
+        with pytest.raises(advtok.AdvtokError, match="side"):
+            tok.decode(padded, plen, side="middle")
+
+    check()
