@@ -29,7 +29,7 @@
 /* ---------------------------------------------------------------------------------------------- */
 /* quantize: out[i] = rint(coef[i] * scale) - offset, clipped to [0, high] (no upper clip if high < 0). */
 
-/* numba's float -> int64 is x86's cvtt: out-of-range values and NaN become INT64_MIN. C leaves the
+/* As numpy's float -> int64 on x86 (cvtt), out-of-range values and NaN become INT64_MIN. C leaves the
  * cast undefined there, so it is spelled out. */
 #define TO_INT64(r) ((r) >= -9223372036854775808.0 && (r) < 9223372036854775808.0 ? (int64_t)(r) : INT64_MIN)
 
