@@ -37,16 +37,18 @@ def _sanitized_build(tmp_path: Path) -> tuple[Path, str]:
 
 def test_cross_checks_run_clean_under_asan_and_ubsan(tmp_path):
     lib, asan = _sanitized_build(tmp_path)
+    logs_dir = tmp_path / "logs"
+    logs_dir.mkdir()
     env = dict(os.environ, ADVTOK_NATIVE="1", ADVTOK_NATIVE_LIB=str(lib), LD_PRELOAD=asan,
                # pytest captures fd 2, and an abort loses it: the sanitizers write their reports to files
-               ASAN_OPTIONS=f"detect_leaks=0:abort_on_error=1:log_path={tmp_path / 'asan'}",
-               UBSAN_OPTIONS=f"halt_on_error=1:print_stacktrace=1:log_path={tmp_path / 'ubsan'}")
+               ASAN_OPTIONS=f"detect_leaks=0:abort_on_error=1:log_path={logs_dir / 'asan'}",
+               UBSAN_OPTIONS=f"halt_on_error=1:print_stacktrace=1:log_path={logs_dir / 'ubsan'}")
     probe = "import advtok._native as n, sys; sys.exit(0 if n.lib is not None and n.lib._name == sys.argv[1] else 1)"
     assert subprocess.run([sys.executable, "-c", probe, str(lib)], env=env).returncode == 0, "the build did not load"
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
                            "tests/test_native.py", "tests/test_bpe.py", "-k",
                            "not real_dataset and not fresh_process and not word_split and not encode_matches_hf_encode"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
-    logs = "".join(p.read_text(errors="replace")[:4000] for p in sorted(tmp_path.glob("*san.*")))
+    logs = "".join(p.read_text(errors="replace")[:4000] for p in sorted(logs_dir.iterdir()))
     assert proc.returncode == 0 and not logs, logs + proc.stdout[-3000:] + proc.stderr[-2000:]
     assert " passed" in proc.stdout
