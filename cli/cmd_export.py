@@ -1,9 +1,10 @@
 """``advtok export``: write a fitted tokenizer in another project's layout.
 
-``--format pi-fast`` writes the reference FAST processor's flat layout
+``--format pi-fast`` writes the reference FAST processor's layout
 (``processor_config.json`` with action_dim, min_token, scale, time_horizon and
-vocab_size, next to ``tokenizer.json``), which openpi/lerobot-style loaders
-read. ``advtok.load`` reads it back.
+vocab_size, next to ``tokenizer.json``) plus advtok's processor module and
+``auto_map``, so transformers' ``AutoProcessor`` and lerobot's action step load
+it as it is (see advtok/export.py). ``advtok.load`` reads it back.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def _check_exportable(tok, tokdir: Path) -> None:
 
 def export(
     fmt: str = typer.Option(..., "--format", "-f", help="Target layout. pi-fast: the reference FAST processor's "
-                            "processor_config.json + tokenizer.json."),
+                            "processor_config.json + tokenizer.json, loadable by AutoProcessor."),
     tokdir: Path = typer.Argument(..., metavar="TOKDIR", help="Fitted advtok tokenizer folder (a compat-mode FAST tokenizer for pi-fast)."),
     out: Path = typer.Argument(..., metavar="OUT", help="Folder to write; must not exist unless --overwrite."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
