@@ -42,7 +42,7 @@ class Unchanged(str, Enum):
     symlink = "symlink"
 
 
-STAGES = {"read": "reading actions", "fit": "fitting the code", "evaluate": "round trip",
+STAGES = {"read": "reading actions", "statistics": "statistics pass", "fit": "fitting the code", "evaluate": "round trip",
           "tokenize": "tokenizing files", "write": "writing files", "encode": "encoding files", "copy": "copying other files"}
 
 

@@ -19,7 +19,8 @@ from advtok.atomic import check_disjoint, prepare
 from advtok.errors import DatasetError
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
 from advtok.lerobot.reader import open_dataset, read_actions
-from advtok.lerobot.stats import NORMALIZATIONS, clip_policy, frame_normalizer, scheme_default_normalization
+from advtok.lerobot.stats import (NORMALIZATIONS, clip_policy, dataset_statistics, file_summary,
+                                  scheme_default_normalization, statistics_normalizer)
 
 # Written next to the tokenizer's own files; encode reads the action key from it.
 FIT_INFO = "advtok_dataset_fit.json"
@@ -121,10 +122,12 @@ def fit_dataset(
     if max_chunks is not None and available > max_chunks:
         keep = np.sort(np.random.default_rng(seed).choice(available, size=max_chunks, replace=False))
 
-    frames_parts, chunk_parts, offset = [], [], 0
+    # Pass 1 reads each file once: its mergeable summary, and the sampled windows (at most max_chunks of them).
+    # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded.
+    summaries, chunk_parts, offset = [], [], 0
     for number, (data_file, starts) in enumerate(zip(src.files, starts_per_file)):
         actions = read_actions(src, data_file)
-        frames_parts.append(actions.astype(np.float32) if _exact_in_f32(actions) else actions)
+        summaries.append(file_summary(actions))
         if keep is not None:
             lo, hi = np.searchsorted(keep, [offset, offset + len(starts)])
             starts = starts[keep[lo:hi] - offset]
@@ -132,14 +135,18 @@ def fit_dataset(
         if len(starts):
             chunk_parts.append(actions[starts[:, None] + np.arange(H)[None, :]])
         progress("read", number + 1, len(src.files))
-    frames = np.concatenate(frames_parts).astype(np.float64)
     chunks = np.concatenate(chunk_parts)
-    del frames_parts, chunk_parts
+    del chunk_parts, actions
 
     names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
     names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
-    normalizer = frame_normalizer(frames, normalization, names)
-    del frames
+    def reread(i: int) -> np.ndarray:  # each further pass shows as the "statistics" bar filling again
+        actions = read_actions(src, src.files[i])
+        progress("statistics", i + 1, len(src.files))
+        return actions
+
+    stats = dataset_statistics(reread, len(src.files), normalization, summaries)
+    normalizer = statistics_normalizer(normalization, stats, names)
 
     progress("fit", 0, 1)
     tok = advtok.fit(chunks, scheme=scheme, normalization=normalizer, compat=compat, **code_params)
@@ -191,11 +198,6 @@ def fit_dataset(
         bound=bound,
         warnings=list(src.warnings),
     )
-
-
-def _exact_in_f32(x: np.ndarray) -> bool:
-    # Frames read from float32 columns are exact in float32: keep them small while collecting.
-    return bool(np.array_equal(x.astype(np.float32).astype(np.float64), x))
 
 
 def normalized_error(tok, decoded: np.ndarray, chunks: np.ndarray, kind: str | None) -> np.ndarray:

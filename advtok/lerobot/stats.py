@@ -1,18 +1,36 @@
-"""Normalization statistics computed from the frames themselves.
+"""Normalization statistics computed from the frames themselves, in bounded memory.
 
 lerobot's dataset-level ``q01``/``q99`` average the per-episode quantiles, which
 is not a quantile of the data (NOTES section 4). advtok fits its
 ``Normalizer`` on the action frames directly instead.
 
+The frames are never all in memory. Each statistic is a merge of per-file
+summaries, each a pure function of one file's actions (so a distributed engine
+can compute them anywhere): count, min and max in the first pass (``meanstd``
+folds the files' sums in order instead, to match numpy's rounding). Quantiles are found exactly
+by rank: the per-dim ranks that ``np.quantile`` interpolates between are
+narrowed down with merged histograms over the floats' order-preserving integer
+keys, and the few values left in the bin that holds a rank are gathered and
+sorted. The result equals ``np.quantile`` on all frames bit for bit.
+
 >>> import numpy as np
->>> norm = frame_normalizer(np.linspace(0, 1, 101)[:, None], "quantile")   # doctest: +SKIP
+>>> x = np.linspace(0, 1, 101)[:, None]
+>>> stats = dataset_statistics(lambda i: x, 1, "quantile", [file_summary(x)])
+>>> stats[0].tolist() == np.quantile(x, 0.01, axis=0).tolist()
+True
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
+QUANTILES = (0.01, 0.99)  # the ranks advtok's "quantile" normalization maps to -1 and +1
+BINS = 1 << 14  # histogram bins per rank and pass: 128 KiB each, so a key range of 2**64 needs at most 4 passes
+GATHER = 1 << 22  # values gathered in all, over all ranks, once each rank's bin is that small
+SIGN = np.uint64(1 << 63)
 
 
 def scheme_default_normalization(scheme: str) -> str:
@@ -20,16 +38,144 @@ def scheme_default_normalization(scheme: str) -> str:
     return "minmax" if scheme == "vla0" else "quantile"
 
 
-def frame_normalizer(frames: np.ndarray, mode: str | None, names=None):
-    """An ``advtok.Normalizer`` fitted on frames (F, D), or None for ``mode=None``."""
+def statistics_normalizer(mode: str | None, stats, names=None):
+    """The ``advtok.Normalizer`` for ``(low, high)`` from ``dataset_statistics``, or None for ``mode=None``."""
     if mode is None:
         return None
     import advtok
 
-    try:
-        return advtok.Normalizer.fit(frames, mode=mode, names=names)
-    except TypeError:  # a core without the names argument
-        return advtok.Normalizer.fit(frames, mode=mode)
+    return advtok.Normalizer(mode, stats[0], stats[1], tuple(names) if names is not None else None)
+
+
+def file_summary(actions: np.ndarray) -> dict:
+    """The mergeable first-pass summary of one file's actions (rows, D): count, min and max per dim."""
+    return {"count": len(actions), "min": actions.min(axis=0, initial=np.inf), "max": actions.max(axis=0, initial=-np.inf)}
+
+
+def merge_summaries(parts: list[dict]) -> dict:
+    """One summary for all files."""
+    out = dict(parts[0])
+    for p in parts[1:]:
+        out = {"count": out["count"] + p["count"], "min": np.minimum(out["min"], p["min"]), "max": np.maximum(out["max"], p["max"])}
+    return out
+
+
+def _fold_sum(acc: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+    """``acc`` plus the column sums of x, added row after row from ``acc``: numpy sums axis 0 of a C-ordered
+    array that way, so folding the files in order gives the very sum of all frames at once."""
+    return x.sum(axis=0) if acc is None else np.concatenate([acc[None], x]).sum(axis=0)
+
+
+def dataset_statistics(read: Callable[[int], np.ndarray], n_files: int, mode: str | None, summaries: list[dict]):
+    """(low, high) per dim over every frame of ``n_files`` files, as ``advtok.Normalizer.fit`` computes them.
+
+    ``read(i)`` gives file i's actions (float64, (rows, D)); ``summaries`` are the files' ``file_summary``.
+    Every further pass reads the files again, one at a time.
+    """
+    if mode is None:
+        return None
+    total = merge_summaries(summaries)
+    if mode == "minmax":
+        return total["min"], total["max"]
+    if mode == "meanstd":
+        from advtok.stages import MEANSTD_SIGMAS
+
+        # A sequential fold, not a merge: bit-identical to numpy's mean and std. (Sums merged from per-file
+        # summaries would differ from it in the last bits.)
+        with np.errstate(over="ignore", invalid="ignore"):  # statistics that overflow are refused by the Normalizer
+            acc = None
+            for i in range(n_files):
+                acc = _fold_sum(acc, read(i))
+            mean = acc / total["count"]
+            acc = None
+            for i in range(n_files):
+                d = read(i) - mean
+                acc = _fold_sum(acc, d * d)
+            std = np.sqrt(acc / total["count"])
+            return mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
+    return _quantiles(read, n_files, total)
+
+
+def _keys(x: np.ndarray) -> np.ndarray:
+    """Order-preserving uint64 keys of float64 values (-0.0 counts as 0.0, as it compares)."""
+    bits = (np.asarray(x, dtype=np.float64) + 0.0).view(np.uint64)
+    return np.where(bits & SIGN, ~bits, bits | SIGN)
+
+
+def _value(key: int) -> float:
+    key = np.uint64(key)
+    bits = key & ~SIGN if key & SIGN else ~key
+    return float(np.array(bits, dtype=np.uint64).view(np.float64))
+
+
+def _quantiles(read, n_files: int, total: dict):
+    n, dims = total["count"], len(total["min"])
+    # np.quantile's "linear" method: the value at virtual index (n-1)*q, between two order statistics.
+    virtual = (n - 1) * np.asarray(QUANTILES)
+    above = virtual >= n - 1  # numpy takes the last value there, and its gamma from index -1
+    prev = np.floor(virtual)
+    gamma = virtual - np.where(above, -1.0, prev)
+    prev_i = np.where(above, n - 1, prev).astype(np.int64)
+    next_i = np.where(above, n - 1, prev + 1).astype(np.int64)
+    ranks = sorted({int(r) for r in (*prev_i, *next_i)})
+    # One search per (dim, rank): the inclusive key range [lo, hi] holding that order statistic, and how many
+    # values lie below lo. Each pass narrows every unfinished range by a merged histogram, or gathers its values.
+    lo_keys, hi_keys = _keys(total["min"]), _keys(total["max"])
+    search = {(d, r): [int(lo_keys[d]), int(hi_keys[d]), 0, n] for d in range(dims) for r in ranks}
+    found: dict = {}
+    limit = max(BINS, GATHER // len(search))
+    while len(found) < len(search):
+        plan = {t: s[:2] + [_shift(s[0], s[1]) if s[3] > limit else None] for t, s in search.items() if t not in found}
+        merged: dict = {}
+        for i in range(n_files):
+            for t, part in rank_pass(read(i), plan).items():
+                merged[t] = merged[t] + part if t in merged else part  # histograms add, gathered lists join
+        for t, part in merged.items():
+            lo, hi, below, _ = search[t]
+            shift = plan[t][2]
+            if shift is None:  # gathered: the rank's value is among these keys
+                found[t] = _value(np.sort(np.concatenate(part) if part else np.empty(0, np.uint64))[t[1] - below])
+                continue
+            cum = np.cumsum(part)
+            b = int(np.searchsorted(cum, t[1] - below, side="right"))
+            new_lo = lo + (b << shift)
+            search[t] = [new_lo, min(hi, new_lo + (1 << shift) - 1), below + (int(cum[b - 1]) if b else 0), int(part[b])]
+            if search[t][0] == search[t][1]:  # one key left: that is the value
+                found[t] = _value(search[t][0])
+    a = np.array([[found[(d, int(r))] for d in range(dims)] for r in prev_i])
+    b = np.array([[found[(d, int(r))] for d in range(dims)] for r in next_i])
+    return _lerp(a, b, gamma.reshape(-1, 1))
+
+
+def _shift(lo: int, hi: int) -> int:
+    """The smallest right shift of (key - lo) that puts [lo, hi] into at most BINS bins."""
+    return max(0, (hi - lo).bit_length() - (BINS.bit_length() - 1))
+
+
+def rank_pass(actions: np.ndarray, plan: dict) -> dict:
+    """One file's part of a rank-search pass (a pure function of the file's actions and the plan).
+
+    ``plan`` maps (dim, rank) to [lo, hi, shift]: with a shift, the histogram of the dim's keys in [lo, hi]
+    over bins ``(key - lo) >> shift``; with None, those keys themselves.
+    """
+    out = {}
+    keys = {d: _keys(actions[:, d]) for d in {d for d, _ in plan}}
+    for t, (lo, hi, shift) in plan.items():
+        k = keys[t[0]]
+        k = k[(k >= np.uint64(lo)) & (k <= np.uint64(hi))]
+        if shift is None:
+            out[t] = [k]
+        else:
+            out[t] = np.bincount(((k - np.uint64(lo)) >> np.uint64(shift)).astype(np.int64), minlength=BINS)[:BINS]
+    return out
+
+
+def _lerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """numpy's quantile interpolation, operation for operation, so that the result is bit-identical."""
+    diff = np.subtract(b, a)
+    out = np.add(a, diff * t)
+    np.subtract(b, diff * (1 - t), out=out, where=np.broadcast_to(t >= 0.5, out.shape))
+    return out
 
 
 def clip_policy(tok, short: bool = False) -> str:
