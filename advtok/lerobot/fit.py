@@ -110,8 +110,11 @@ def fit_dataset(
     if max_chunks is not None and max_chunks < 1:
         raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
 
-    starts_per_file = [full_window_starts([(e.start, e.stop) for e in f.episodes], H, stride) for f in src.files]
-    available = int(sum(len(s) for s in starts_per_file))
+    def window_starts(f):  # made again when the file is read: every file's starts at once would cost 8 bytes a frame
+        return full_window_starts([(e.start, e.stop) for e in f.episodes], H, stride)
+
+    windows_per_file = [len(window_starts(f)) for f in src.files]
+    available = int(sum(windows_per_file))
     if available == 0:
         longest = max((e.length for f in src.files for e in f.episodes), default=0)
         raise DatasetError(
@@ -125,13 +128,14 @@ def fit_dataset(
     # Pass 1 reads each file once: its mergeable summary, and the sampled windows (at most max_chunks of them).
     # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded.
     summaries, chunk_parts, offset = [], [], 0
-    for number, (data_file, starts) in enumerate(zip(src.files, starts_per_file)):
+    for number, data_file in enumerate(src.files):
         actions = read_actions(src, data_file)
+        starts = window_starts(data_file)
         summaries.append(file_summary(actions))
         if keep is not None:
             lo, hi = np.searchsorted(keep, [offset, offset + len(starts)])
             starts = starts[keep[lo:hi] - offset]
-        offset += len(starts_per_file[number])
+        offset += windows_per_file[number]
         if len(starts):
             chunk_parts.append(actions[starts[:, None] + np.arange(H)[None, :]])
         progress("read", number + 1, len(src.files))
