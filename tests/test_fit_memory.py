@@ -83,3 +83,26 @@ def test_shared_fit_equals_in_memory_fit(scheme, tmp_path):
             assert (tmp_path / "new" / name).read_bytes() == (tmp_path / "old" / name).read_bytes(), name
     saved = json.loads((tmp_path / "new" / "manifest.json").read_text())["normalization"]
     assert (saved["low"], saved["high"]) == (norm.low.tolist(), norm.high.tolist())
+
+
+def test_fit_never_holds_all_frames(tmp_path):
+    # 32 files of 25k 6-dim frames: all frames as float64 are 38 MB (the old fit held them, and more), one file's
+    # 1.2 MB. numpy's allocations are traced, so the peak shows what the fit held at once: here one file's
+    # frames and keys, and the rank histograms (3 MB).
+    import sys
+    import tracemalloc
+
+    from _lerobot_common import REPO
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from bench_lerobot import generate
+
+    ds = generate(tmp_path / "ds", 800_000, frames_per_file=25_000)
+    fit_dataset(ds, tmp_path / "tok", scheme="bins", horizon=10, max_chunks=1000)  # imports done before tracing
+    tracemalloc.start()
+    try:
+        fit_dataset(ds, tmp_path / "tok", scheme="bins", horizon=10, max_chunks=1000, overwrite=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 800_000 * 6 * 8 / 3, f"peak {peak / 2**20:.1f} MB"

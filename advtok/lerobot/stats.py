@@ -6,12 +6,13 @@ is not a quantile of the data (NOTES section 4). advtok fits its
 
 The frames are never all in memory. Each statistic is a merge of per-file
 summaries, each a pure function of one file's actions (so a distributed engine
-can compute them anywhere): count, min and max in the first pass (``meanstd``
-folds the files' sums in order instead, to match numpy's rounding). Quantiles are found exactly
-by rank: the per-dim ranks that ``np.quantile`` interpolates between are
+can compute them anywhere): count, min and max in the first pass. Quantiles
+are found exactly by rank: the per-dim ranks that ``np.quantile`` interpolates between are
 narrowed down with merged histograms over the floats' order-preserving integer
 keys, and the few values left in the bin that holds a rank are gathered and
-sorted. The result equals ``np.quantile`` on all frames bit for bit.
+sorted. The result equals ``np.quantile`` on all frames bit for bit. ``meanstd``
+folds the files' sums in file order instead of merging them, to round exactly as
+numpy does.
 
 >>> import numpy as np
 >>> x = np.linspace(0, 1, 101)[:, None]
@@ -122,7 +123,7 @@ def _quantiles(read, n_files: int, total: dict):
     # values lie below lo. Each pass narrows every unfinished range by a merged histogram, or gathers its values.
     lo_keys, hi_keys = _keys(total["min"]), _keys(total["max"])
     search = {(d, r): [int(lo_keys[d]), int(hi_keys[d]), 0, n] for d in range(dims) for r in ranks}
-    found: dict = {}
+    found = {t: _value(s[0]) for t, s in search.items() if s[0] == s[1]}  # a constant dim needs no pass
     limit = max(BINS, GATHER // len(search))
     while len(found) < len(search):
         plan = {t: s[:2] + [_shift(s[0], s[1]) if s[3] > limit else None] for t, s in search.items() if t not in found}
@@ -134,7 +135,7 @@ def _quantiles(read, n_files: int, total: dict):
             lo, hi, below, _ = search[t]
             shift = plan[t][2]
             if shift is None:  # gathered: the rank's value is among these keys
-                found[t] = _value(np.sort(np.concatenate(part) if part else np.empty(0, np.uint64))[t[1] - below])
+                found[t] = _value(np.sort(np.concatenate(part))[t[1] - below])
                 continue
             cum = np.cumsum(part)
             b = int(np.searchsorted(cum, t[1] - below, side="right"))
