@@ -40,6 +40,10 @@ class ArtifactError(AdvtokError):
     """A tokenizer directory is missing, unreadable or from an unknown format version."""
 
 
+class FrozenError(AdvtokError, AttributeError):
+    """Something tried to change a fitted ``Tokenizer``, which is frozen."""
+
+
 class MissingExtraError(AdvtokError, ImportError):
     """An optional dependency is not installed; the message names the extra."""
 

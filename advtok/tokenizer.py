@@ -22,8 +22,8 @@ from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.codes import (ESCAPE_REACH_CAP, BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for,
                           escape_symbols)
-from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, MissingExtraError, ShapeError,
-                           integer, is_integer, positive_int, positive_number)
+from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, FrozenError, MissingExtraError,
+                           ShapeError, integer, is_integer, positive_int, positive_number)
 from advtok.stages import DCT, NORMALIZATIONS, Normalizer, Quantize, check_finite
 from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
 
@@ -58,14 +58,19 @@ class Tokenizer:
     def __init__(self, scheme: str, code, *, horizon: int | None, action_dim: int | None,
                  normalizer: Normalizer | None, params: dict, vlm: VLMTokenizer | None = None,
                  compat: str | None = None):
-        self.scheme = scheme
-        self.code = code
-        self.horizon = horizon
-        self.action_dim = action_dim
-        self.normalizer = normalizer
-        self.params = dict(params)
-        self.vlm = vlm
-        self.compat = compat
+        fields = {"scheme": scheme, "code": code, "horizon": horizon, "action_dim": action_dim,
+                  "normalizer": normalizer, "params": _Params(params), "vlm": vlm, "compat": compat}
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)
+
+    # Frozen: a tokenizer is its fitted config, shared by encode, decode, save and worker processes;
+    # a field changed after fitting would make ids that its saved artifact cannot reproduce.
+    def __setattr__(self, name, value):
+        raise FrozenError(f"a Tokenizer is frozen: cannot set {name!r}. Fit a new one, or use as_scheme() for "
+                          "the same code under another scheme")
+
+    def __delattr__(self, name):
+        raise FrozenError(f"a Tokenizer is frozen: cannot delete {name!r}")
 
     def __repr__(self) -> str:
         bits = [f"scheme={self.scheme!r}", f"horizon={self.horizon}", f"action_dim={self.action_dim}"]
@@ -137,8 +142,8 @@ class Tokenizer:
             x = x.astype(np.float64)
         return x
 
-    def _normalized(self, x: np.ndarray, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Normalized chunks and per-dim clip counts; without normalization the input as it is.
+    def normalize_counted(self, x: np.ndarray, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Raw (..., D) actions normalized, and per-dim clip counts; without normalization the input as it is.
 
         Finite input far outside the fitted range can overflow the affine map: ``check`` refuses
         that (one cheap pass); without it the caller masks such rows.
@@ -153,8 +158,23 @@ class Tokenizer:
 
     def clip_counts(self, chunks) -> dict:
         """How many values encoding these chunks would clip: per dim by normalization, and by the code range."""
-        z, by_norm = self._normalized(self._check_chunks(chunks))
+        z, by_norm = self.normalize_counted(self._check_chunks(chunks))
         return {"normalization": by_norm, "code_range": self.code.clipped(z)}
+
+    def encode_normalized(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Chunks already normalized (``normalize_counted``) -> (flat int32 ids, (N,) lengths, values clipped by
+        the code range).
+
+        The inner step of ``encode_flat``, for callers that normalize each action once and
+        gather the chunks themselves (the LeRobot writer). It neither warns nor masks; a chunk
+        the code cannot represent raises. H is the caller's: the Action Bins code gives every
+        value its own id, so all of a file's rows may be encoded as one chunk.
+        """
+        z = np.asarray(z)
+        if z.ndim != 3 or (self.action_dim is not None and z.shape[2] != self.action_dim):
+            raise ShapeError(f"normalized chunks must have shape (N, H, D={self.action_dim}); got shape {z.shape}")
+        flat, lengths, clipped = self.code.encode_flat(z)
+        return np.asarray(flat, dtype=np.int32), np.asarray(lengths), int(clipped)
 
     def encode(self, chunks, *, on_error: str = "raise"):
         """Raw chunks (N, H, D) or (H, D) -> a list of N 1-D int32 id arrays.
@@ -180,20 +200,20 @@ class Tokenizer:
         masked = _check_on_error(on_error) == "mask"
         x = self._check_chunks(chunks, finite=not masked)
         if not masked:
-            z, counts = self._normalized(x)
+            z, counts = self.normalize_counted(x)
             self._warn_normalization(counts, x.size)
-            flat, lengths, out = self.code.encode_flat(z)
+            flat, lengths, out = self.encode_normalized(z)
             self._warn_code_range(out)
             return flat, lengths
         valid = np.isfinite(x).all(axis=(1, 2)) if x.dtype.kind == "f" else np.ones(len(x), dtype=bool)
         rows = np.flatnonzero(valid)
-        z, counts = self._normalized(x[rows] if rows.size < len(x) else x, check=False)
+        z, counts = self.normalize_counted(x[rows] if rows.size < len(x) else x, check=False)
         finite = np.isfinite(z).all(axis=(1, 2))
         if not finite.all():
             valid[rows[~finite]] = False
             rows, z = rows[finite], z[finite]
         self._warn_normalization(counts, z.size)
-        pieces, lens, ok, out = _encode_rows(self.code, z)
+        pieces, lens, ok, out = _encode_rows(self.encode_normalized, z)
         self._warn_code_range(out)
         valid[rows] = ok
         lengths = np.zeros(len(x), dtype=np.int64)
@@ -340,14 +360,26 @@ class Tokenizer:
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
 
 
+class _Params(dict):
+    """A tokenizer's fit parameters: a dict (JSON, ``dict(params)`` copies) that refuses changes."""
+
+    def _refuse(self, *args, **kwargs):
+        raise FrozenError("a Tokenizer's params are frozen; copy them with dict(tok.params) to change a copy")
+
+    __setitem__ = __delitem__ = __ior__ = update = pop = popitem = setdefault = clear = _refuse
+
+    def __reduce__(self):  # pickle rebuilds from a plain dict, not item by item through __setitem__
+        return (_Params, (dict(self),))
+
+
 def _check_on_error(on_error: str) -> str:
     if on_error not in ("raise", "mask"):
         raise AdvtokError(f"on_error must be 'raise' or 'mask'; got {on_error!r}")
     return on_error
 
 
-def _encode_rows(code, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, int]:
-    """``code.encode_flat`` on normalized chunks, leaving out the chunks it refuses.
+def _encode_rows(encode, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, int]:
+    """``encode`` (``Tokenizer.encode_normalized``) on normalized chunks, leaving out the chunks it refuses.
 
     Returns (flat id pieces in row order, lengths, per-row ok, values clipped by
     the code range). Rows encode independently, so the batch is encoded whole
@@ -358,14 +390,14 @@ def _encode_rows(code, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, int
     if n == 0:
         return [], np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool), 0
     try:
-        flat, lengths, out = code.encode_flat(z)
+        flat, lengths, out = encode(z)
         return [flat], np.asarray(lengths, dtype=np.int64), np.ones(n, dtype=bool), int(out)
     except ShapeError:
         raise
     except AdvtokError:
         if n == 1:
             return [], np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0
-    a, b = _encode_rows(code, z[: n // 2]), _encode_rows(code, z[n // 2 :])
+    a, b = _encode_rows(encode, z[: n // 2]), _encode_rows(encode, z[n // 2 :])
     return a[0] + b[0], np.concatenate([a[1], b[1]]), np.concatenate([a[2], b[2]]), a[3] + b[3]
 
 

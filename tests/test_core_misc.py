@@ -118,3 +118,60 @@ def test_reference_backend_equals_the_c_library(scheme, compat, qwen, monkeypatc
     assert compiled[2]["code_range"] == plain[2]["code_range"]
     assert compiled[2]["normalization"].sum() + compiled[2]["code_range"] > 0 or compat
     np.testing.assert_array_equal(compiled[3], plain[3])
+
+
+def test_a_tokenizer_is_frozen_and_as_scheme_makes_a_new_one(tmp_path, qwen):
+    import copy
+    import pickle
+
+    x = np.random.default_rng(3).normal(size=(64, 6, 2)).cumsum(axis=1)
+    tok = advtok.fit(x, scheme="fast", vocab_size=300)
+    ids = tok.encode(x[:4])
+    for name, value in (("scale", 1.0), ("horizon", 7), ("normalizer", None), ("code", None), ("params", {}),
+                        ("scheme", "bins"), ("anything_new", 1)):
+        with pytest.raises(advtok.AdvtokError, match=f"frozen: cannot set '{name}'"):
+            setattr(tok, name, value)
+    with pytest.raises(AttributeError, match="frozen"):  # also an AttributeError, as for a frozen dataclass
+        del tok.horizon
+    for change in (lambda p: p.__setitem__("scale", 1.0), lambda p: p.update(scale=1.0), lambda p: p.pop("scale"),
+                   lambda p: p.clear(), lambda p: p.setdefault("new", 1), lambda p: p.__delitem__("scale")):
+        with pytest.raises(advtok.AdvtokError, match="params are frozen"):
+            change(tok.params)
+    mine = dict(tok.params)  # a plain, mutable copy
+    mine["scale"] = 1.0
+    assert tok.params["scale"] != 1.0 and tok.horizon == 6 and tok.normalizer is not None
+    for same in (pickle.loads(pickle.dumps(tok)), copy.deepcopy(tok), advtok.load(tok.save(tmp_path / "t"))):
+        assert same.params == tok.params and isinstance(same.params, dict)
+        with pytest.raises(advtok.AdvtokError, match="frozen"):
+            same.params["scale"] = 1.0
+        np.testing.assert_array_equal(np.concatenate(same.encode(x[:4])), np.concatenate(ids))
+    textual = tok.as_scheme("textual-fast", vlm_tokenizer=qwen)
+    assert textual is not tok and textual.scheme == "textual-fast" and tok.scheme == "fast"
+    assert "separator" in textual.params and "separator" not in tok.params
+    back = textual.as_scheme("fast")
+    assert back is not textual and "separator" not in back.params
+    np.testing.assert_array_equal(np.concatenate(back.encode(x[:4])), np.concatenate(ids))
+
+
+@pytest.mark.parametrize("scheme", ["bins", "fast", "vla0"])
+def test_encode_normalized_is_encode_flat_after_normalize_counted(scheme, qwen):
+    """The public inner step the LeRobot writer uses: the same ids, lengths and clip counts as encode_flat."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(80, 6, 3)).cumsum(axis=1)
+    tok = advtok.fit(x, scheme=scheme, vlm_tokenizer=qwen if scheme == "vla0" else None)
+    y = x * 1.5  # beyond the fitted range: normalization clips
+    z, by_norm = tok.normalize_counted(y)
+    counts = tok.clip_counts(y)
+    np.testing.assert_array_equal(by_norm, counts["normalization"])
+    assert by_norm.sum() > 0 or not tok.normalizer.clip  # FAST's default normalization does not clip
+    flat, lengths, clipped = tok.encode_normalized(z)
+    assert flat.dtype == np.int32 and clipped == counts["code_range"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the ClipWarnings this input is built to cause
+        ref_flat, ref_lengths = tok.encode_flat(y)
+    np.testing.assert_array_equal(flat, ref_flat)
+    np.testing.assert_array_equal(lengths, ref_lengths)
+    with pytest.raises(advtok.AdvtokError, match=r"shape \(N, H, D=3\)"):
+        tok.encode_normalized(z[..., :2])
+    with pytest.raises(advtok.AdvtokError, match=r"shape \(N, H, D=3\)"):
+        tok.encode_normalized(z[0])

@@ -206,14 +206,11 @@ def _normalized_rows(tok, actions: np.ndarray, job: FileJob) -> tuple[np.ndarray
     exactly the values ``Tokenizer.encode`` normalizes, at 1/H of the work.
     Clipping is counted over chunk values, as encoding the chunks counts it.
     """
-    norm = tok.normalizer
-    if norm is None:  # as Tokenizer.encode: the input as it is
-        return actions, np.zeros(job.action_dim, dtype=np.int64)
-    z, counts = norm.normalize_counted(actions)
+    z, counts = tok.normalize_counted(actions, check=False)  # without normalization: the input as it is
     if np.any(counts):
         weight = row_multiplicity(job.episodes, job.rows, job.horizon)
-        counts = _chunk_count(lambda r: np.asarray(norm.clip_counts(r), dtype=np.int64), actions, weight, job.horizon,
-                              of_rows=np.asarray(counts, dtype=np.int64))
+        counts = _chunk_count(lambda r: tok.normalize_counted(r, check=False)[1], actions, weight, job.horizon,
+                              of_rows=counts)
     return z, np.asarray(counts, dtype=np.int64)
 
 
@@ -245,8 +242,8 @@ def _cat(parts: list[np.ndarray], dtype=np.int32) -> np.ndarray:
 def _tokens(files: list[_Rows]) -> list[_Tokens]:
     """Encode the chunk of every frame of some files of one dataset.
 
-    The chunks go straight to the tokenizer's code (``tok.code.encode_flat``) after one
-    normalization per row (``tok.normalizer``): the same stages and values as
+    The chunks go straight to ``tok.encode_normalized`` after one normalization per
+    row (``tok.normalize_counted``): the same stages and values as
     ``Tokenizer.encode`` on each chunk (tests/test_lerobot_pipeline.py checks
     the ids are identical), without normalizing every action H times. Batches
     run across file boundaries: a dataset of many small files (one per episode
@@ -268,7 +265,7 @@ def _tokens(files: list[_Rows]) -> list[_Tokens]:
         for n, _, pad in parts:
             pads[n].append(pad)
         try:  # ids, lengths and the code-range clip count from one quantization
-            flat, lens, n_clipped = tok.code.encode_flat(z[_cat([i for _, i, _ in parts], np.int64)])
+            flat, lens, n_clipped = tok.encode_normalized(z[_cat([i for _, i, _ in parts], np.int64)])
         except AdvtokError:
             _raise_for_file(tok, z, parts, first, files)
             raise
@@ -276,7 +273,7 @@ def _tokens(files: list[_Rows]) -> list[_Tokens]:
         flat_parts.append(np.asarray(flat, dtype=np.int32))
         if n_clipped:  # rare (compat codes only): count again per file, so each summary is its own
             for n, i, _ in parts:
-                clipped[n] += int(n_clipped) if len(parts) == 1 else int(tok.code.clipped(z[i]))
+                clipped[n] += n_clipped if len(parts) == 1 else tok.encode_normalized(z[i])[2]
     flat, lengths = _cat(flat_parts), _cat(len_parts)
     ends = np.concatenate([[0], np.cumsum(lengths, dtype=np.int64)])[first]
     return [_Tokens(flat[ends[n] : ends[n + 1]], lengths[first[n] : first[n + 1]], _cat(pads[n]),
@@ -302,7 +299,7 @@ def _raise_for_file(tok, z: np.ndarray, parts: list, first: np.ndarray, files: l
     """Encode a failed batch file by file, to name the file (and its frames) that cannot be tokenized."""
     for n, idx, _ in parts:
         try:
-            tok.code.encode_flat(z[idx])
+            tok.encode_normalized(z[idx])
         except AdvtokError as exc:
             lo = int(idx[0, 0] - first[n])
             raise DatasetError(f"{files[n].job.src}: frames {lo}..{lo + len(idx) - 1} could not be tokenized: "
@@ -313,9 +310,14 @@ def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm
     """Tokens of a row-wise code: every row's D ids once, then each chunk's rows gathered (H x fewer encodes)."""
     rows, d = z.shape
     try:
-        step_ids = np.asarray(tok.code.encode_flat(z[None])[0], dtype=np.int32).reshape(rows, d) if rows else np.zeros((0, d), np.int32)
-        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
-        clipped_code = int(_chunk_count(lambda r: int(tok.code.clipped(r[None])), z, weight, job.horizon)) if rows else 0
+        step_ids, clipped_code = np.zeros((0, d), np.int32), 0
+        if rows:  # all rows as one chunk: each row's d ids, in row order
+            flat, _, clipped_rows = tok.encode_normalized(z[None])
+            step_ids = flat.reshape(rows, d)
+            if clipped_rows:  # counted over chunk values, from the rows' own count
+                weight = row_multiplicity(job.episodes, job.rows, job.horizon)
+                clipped_code = int(_chunk_count(lambda r: tok.encode_normalized(r[None])[2], z, weight, job.horizon,
+                                                of_rows=clipped_rows))
     except AdvtokError as exc:
         raise DatasetError(f"{job.src}: could not be tokenized: {exc}") from None
     idx, pad = chunk_index(start, stop, job.horizon)
