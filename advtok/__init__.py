@@ -12,6 +12,8 @@ Four codes behind one interface: Action Bins, FAST, VLA-0 and Textual FAST.
 
 __version__ = "0.1.0"
 
+import importlib
+
 from advtok.errors import AdvtokError, DecodeError
 
 __all__ = ["fit", "load", "Tokenizer", "Normalizer", "AdvtokError", "DecodeError", "load_vlm_tokenizer", "SCHEMES"]
@@ -24,8 +26,6 @@ _LAZY = {"fit": "advtok.tokenizer", "load": "advtok.tokenizer", "Tokenizer": "ad
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value
         return value

@@ -6,6 +6,7 @@ The CLI turns any ``AdvtokError`` into one red line and exit code 1.
 
 from __future__ import annotations
 
+import importlib
 import math
 
 MAX_ID = 2**31 - 1  # ids are int32; counts and sizes that become ids or array sizes stay below this
@@ -62,8 +63,6 @@ def require(module: str, extra: str, purpose: str):
     >>> require("numpy", "core", "arrays").__name__
     'numpy'
     """
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -102,7 +101,7 @@ def integer(v, name: str, low: int | None = None, high: int = MAX_ID) -> int:
         want = "an integer"
     if high != MAX_ID or (is_integer(v) and v > high):
         want += f" (at most {high})"
-    raise AdvtokError(f"{name} must be {want}; got {_shown(v)}")
+    raise AdvtokError(f"{name} must be {want}; got {shown(v)}")
 
 
 def positive_int(v, name: str, high: int = MAX_ID) -> int:
@@ -119,11 +118,25 @@ def positive_number(v, name: str) -> float:
         except (TypeError, ValueError, OverflowError):
             pass
     if not (f > 0 and math.isfinite(f)):
-        raise AdvtokError(f"{name} must be a positive number; got {_shown(v)}")
+        raise AdvtokError(f"{name} must be a positive number; got {shown(v)}")
     return f
 
 
-def _shown(v) -> str:
+MAX_CHUNK = 1 << 24  # scalars per chunk (H * D): far above any robot, low enough to refuse a typo before allocating
+
+
+def chunk_shape(horizon, action_dim, what: str = "") -> tuple[int, int]:
+    """(H, D) as positive ints whose product is at most ``MAX_CHUNK``, or an AdvtokError naming the argument."""
+    h = positive_int(horizon, f"{what}horizon")
+    d = positive_int(action_dim, f"{what}action_dim")
+    if h * d > MAX_CHUNK:
+        raise ShapeError(f"{what}horizon x {what}action_dim = {h} x {d} is more than {MAX_CHUNK} values per chunk; "
+                         "check the horizon and action_dim")
+    return h, d
+
+
+def shown(v) -> str:
+    """``repr(v)``, cut to 60 characters for an error message."""
     text = repr(v)
     return text if len(text) <= 60 else text[:57] + "..."
 

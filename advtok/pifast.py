@@ -13,9 +13,10 @@ import json
 from pathlib import Path
 
 from advtok.atomic import new_directory
-from advtok.codes import FastCode
-from advtok.errors import MAX_ID, AdvtokError, ArtifactError, integer, positive_int, positive_number
+from advtok.codes import FastCode, TextualFastCode
+from advtok.errors import MAX_ID, AdvtokError, ArtifactError, chunk_shape, integer, positive_int, positive_number
 from advtok.export import add_processor_files
+from advtok.manifest import Fields, read_bpe, read_json
 
 CONFIG = "processor_config.json"
 
@@ -27,18 +28,17 @@ def _tokenizer_file(path: Path) -> Path:
     raise ArtifactError(f"{path} has {CONFIG} but no tokenizer.json (looked in the folder and in bpe_tokenizer/)")
 
 
-def load_reference(path) -> "Tokenizer":
-    """A reference processor folder as a compat-mode ``fast`` Tokenizer without normalization.
+def read_reference(path) -> tuple[FastCode, int | None, int | None, dict]:
+    """A reference processor folder's compat FAST code, horizon H, action_dim D (each None when not
+    recorded) and params; ``advtok.load`` makes the Tokenizer of them.
 
     Every config value is checked (type and range) and the tokenizer file must be a BPE; a damaged
     folder is an ArtifactError naming the file and the field.
     """
-    from advtok.tokenizer import Tokenizer, _Fields, _read_json, chunk_shape, read_bpe
-
     path = Path(path)
     file = path / CONFIG
     try:
-        cfg = _Fields(_read_json(file), "")
+        cfg = Fields(read_json(file), "")
         # The reference's writer stores Python numbers; an integral float (16.0) is taken as the integer.
         h = cfg.get("time_horizon", _whole(positive_int), optional=True)
         d = cfg.get("action_dim", _whole(positive_int), optional=True)
@@ -56,7 +56,7 @@ def load_reference(path) -> "Tokenizer":
     code = FastCode(bpe, scale, min_token, vocab_size or bpe.vocab_size, True)
     params = {"scale": scale, "vocab_size": vocab_size, "min_token": min_token,
               "alphabet_size": code.alphabet_size, "tail_end": None}
-    return Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=None, params=params, compat="pi-fast")
+    return code, h, d, params
 
 
 def _whole(check):
@@ -79,8 +79,6 @@ def export_reference(tok, out, overwrite: bool = False, *, sources=()) -> Path:
     The reference processor has no normalization step: whoever loads the
     folder must feed it chunks normalized as this tokenizer normalizes them.
     """
-    from advtok.codes import TextualFastCode
-
     code = tok.code.fast if isinstance(tok.code, TextualFastCode) else tok.code
     if not isinstance(code, FastCode):
         raise AdvtokError(f"only FAST tokenizers export to the pi-fast layout; this one is {tok.scheme!r}. Fit one with "

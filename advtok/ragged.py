@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from advtok.errors import AdvtokError
+
 
 def gather(table_flat: np.ndarray, table_off: np.ndarray, table_len: np.ndarray, keys: np.ndarray):
     """Concatenate ``table[k]`` for every k in ``keys``; returns (flat, lengths).
@@ -67,8 +69,6 @@ def pad_flat(flat: np.ndarray, lengths: np.ndarray, pad_id: int, length: int | N
     """``pad`` for ragged (flat, lengths)."""
     L = int(lengths.max(initial=0)) if length is None else int(length)
     if len(lengths) and lengths.max() > L:
-        from advtok.errors import AdvtokError
-
         raise AdvtokError(f"a sequence has {int(lengths.max())} tokens, more than the requested length {L}; "
                           "raise the length or leave it unset to pad to the longest")
     out = np.full((len(lengths), L), pad_id, dtype=np.int32)

@@ -15,15 +15,16 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from tokenizers import Tokenizer as HFTokenizer
 
-from advtok import ragged
+from advtok import __version__, ragged
 from advtok.atomic import new_directory
 from advtok.bpe import ByteLevelBPE, SymbolBPE
 from advtok.codes import (ESCAPE_REACH_CAP, BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for,
                           escape_symbols)
 from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, FrozenError, MissingExtraError,
-                           ShapeError, integer, is_integer, positive_int, positive_number)
+                           ShapeError, chunk_shape, integer, is_integer, positive_int, positive_number, shown)
+from advtok.manifest import DAMAGED, Fields, read_bpe, read_json
+from advtok.pifast import CONFIG as PIFAST_CONFIG, read_reference
 from advtok.stages import DCT, NORMALIZATIONS, Normalizer, Quantize, check_finite
 from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
 
@@ -34,12 +35,6 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 BPE_FILE = "bpe.json"
 _DEFAULT = object()
-
-
-def _version() -> str:
-    from advtok import __version__
-
-    return __version__
 
 
 class Tokenizer:
@@ -347,7 +342,7 @@ class Tokenizer:
         manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
-            "advtok_version": _version(),
+            "advtok_version": __version__,
             "scheme": self.scheme,
             "compat": self.compat,
             "horizon": self.horizon,
@@ -402,17 +397,6 @@ def _encode_rows(encode, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, i
 
 
 MAX_VLA0 = 1_000_000  # VLA-0 uses 1000; the text table holds every integer up to it
-MAX_CHUNK = 1 << 24  # scalars per chunk (H * D): far above any robot, low enough to refuse a typo before allocating
-
-
-def chunk_shape(horizon, action_dim, what: str = "") -> tuple[int, int]:
-    """(H, D) as positive ints whose product is at most ``MAX_CHUNK``, or an AdvtokError naming the argument."""
-    h = positive_int(horizon, f"{what}horizon")
-    d = positive_int(action_dim, f"{what}action_dim")
-    if h * d > MAX_CHUNK:
-        raise ShapeError(f"{what}horizon x {what}action_dim = {h} x {d} is more than {MAX_CHUNK} values per chunk; "
-                         "check the horizon and action_dim")
-    return h, d
 
 
 def check_tail_end(tail_end, name: str, n_ids: int) -> int:
@@ -650,82 +634,41 @@ def load(path, vlm_tokenizer=None) -> Tokenizer:
                             "or a pi-FAST processor folder (with processor_config.json)")
     if (path / MANIFEST).is_file():
         return _load_artifact(path, vlm_tokenizer)
-    if (path / "processor_config.json").is_file():
-        from advtok.pifast import load_reference
-
-        return load_reference(path)
+    if (path / PIFAST_CONFIG).is_file():  # the reference has no normalization: its input is already in [-1, 1]
+        code, h, d, params = read_reference(path)
+        return Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=None, params=params, compat="pi-fast")
     raise ArtifactError(f"{path} holds neither {MANIFEST} (an advtok tokenizer) nor processor_config.json "
                         "(a pi-FAST processor); point at the folder that `save` or the reference wrote")
-
-
-def _read_json(p: Path):
-    try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
-        raise ArtifactError(f"{p} is not readable JSON ({exc}); the tokenizer folder is damaged") from exc
-
-
-_DAMAGED = ("the tokenizer folder is damaged or was edited by hand: save it again from the fitted tokenizer, "
-            "or refit")
 
 
 def _load_artifact(path: Path, vlm_tokenizer=None) -> Tokenizer:
     """Every manifest field is checked (type, range, consistency with the others and with bpe.json)
     before anything is built; a problem is an ArtifactError naming the file and the field."""
     file = path / MANIFEST
-    raw = _read_json(file)
+    raw = read_json(file)
     try:
-        return _from_manifest(path, _Fields(raw, ""), vlm_tokenizer)
+        return _from_manifest(path, Fields(raw, ""), vlm_tokenizer)
     except (ArtifactError, MissingExtraError):
         raise
     except AdvtokError as exc:
-        raise ArtifactError(f"{file}: {exc}; {_DAMAGED}") from exc
-
-
-class _Fields:
-    """One JSON object of a manifest, read field by field through the checks that also guard arguments.
-
-    ``get(key, check, *args)`` returns ``check(value, "parent.key", *args)``; ``optional`` lets the key
-    be absent or null (None then).
-    """
-
-    def __init__(self, obj, name: str):
-        if not isinstance(obj, dict):
-            raise AdvtokError(f"{name or 'the manifest'} must be a JSON object; got {_shown(obj)}")
-        self.obj, self.name = obj, name
-
-    def field(self, key: str) -> str:
-        return f"{self.name}.{key}" if self.name else key
-
-    def raw(self, key: str, optional: bool = False):
-        if key not in self.obj and not optional:
-            raise AdvtokError(f"{self.field(key)} is missing")
-        return self.obj.get(key)
-
-    def get(self, key: str, check, *args, optional: bool = False):
-        v = self.raw(key, optional)
-        return None if v is None and optional else check(v, self.field(key), *args)
-
-    def sub(self, key: str, optional: bool = False) -> "_Fields | None":
-        v = self.raw(key, optional)
-        return None if v is None and optional else _Fields(v, self.field(key))
+        raise ArtifactError(f"{file}: {exc}; {DAMAGED}") from exc
 
 
 def _one_of(v, name: str, options):
     if isinstance(v, str) and v in options:
         return v
-    raise AdvtokError(f"{name} must be one of {', '.join(map(repr, options))}; got {_shown(v)}")
+    raise AdvtokError(f"{name} must be one of {', '.join(map(repr, options))}; got {shown(v)}")
 
 
 def _boolean(v, name: str) -> bool:
     if not isinstance(v, bool):
-        raise AdvtokError(f"{name} must be true or false; got {_shown(v)}")
+        raise AdvtokError(f"{name} must be true or false; got {shown(v)}")
     return v
 
 
 def _text(v, name: str) -> str:
     if not isinstance(v, str):
-        raise AdvtokError(f"{name} must be a string; got {_shown(v)}")
+        raise AdvtokError(f"{name} must be a string; got {shown(v)}")
     return v
 
 
@@ -733,25 +676,20 @@ def _reals(v, name: str) -> list:
     """A list of JSON numbers (NaN and inf included: the Normalizer names those itself)."""
     ok = isinstance(v, list) and all(isinstance(t, float) or is_integer(t) and abs(t) < 2**1023 for t in v)
     if not ok:
-        raise AdvtokError(f"{name} must be a list of numbers; got {_shown(v)}")
+        raise AdvtokError(f"{name} must be a list of numbers; got {shown(v)}")
     return v
 
 
 def _sha256(v, name: str) -> str:
     if isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v):
         return v
-    raise AdvtokError(f"{name} must be a sha256 hex digest; got {_shown(v)}")
+    raise AdvtokError(f"{name} must be a sha256 hex digest; got {shown(v)}")
 
 
-def _shown(v) -> str:
-    text = repr(v)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _from_manifest(path: Path, m: _Fields, vlm_tokenizer=None) -> Tokenizer:
+def _from_manifest(path: Path, m: Fields, vlm_tokenizer=None) -> Tokenizer:
     file = path / MANIFEST
     if m.raw("format", optional=True) != FORMAT:
-        raise ArtifactError(f"{file} is not an advtok manifest (format={_shown(m.raw('format', optional=True))}, "
+        raise ArtifactError(f"{file} is not an advtok manifest (format={shown(m.raw('format', optional=True))}, "
                             f"expected {FORMAT!r})")
     version = m.raw("format_version")
     if is_integer(version) and version > FORMAT_VERSION:
@@ -827,7 +765,7 @@ def _check_symbol_alphabet(min_token: int, alphabet: int, digits: int, scale: fl
                           f"[-1, 1] chunks reach codes of +-{need:.6g}")
 
 
-def _verify_files(path: Path, files: "_Fields | None", required: tuple) -> None:
+def _verify_files(path: Path, files: "Fields | None", required: tuple) -> None:
     """Each listed file exists beside the manifest and matches its sha256; the scheme's own files are listed."""
     listed = files.obj if files is not None else {}
     for name in required:
@@ -836,7 +774,7 @@ def _verify_files(path: Path, files: "_Fields | None", required: tuple) -> None:
     for name in listed:
         digest = files.get(name, _sha256)
         if not name or name in (".", "..") or "/" in name or "\\" in name:
-            raise AdvtokError(f"files lists {_shown(name)}, which is not a file name inside the folder")
+            raise AdvtokError(f"files lists {shown(name)}, which is not a file name inside the folder")
         f = path / name
         if not f.is_file():
             raise ArtifactError(f"{path} lacks {name}, which its manifest lists; the folder is incomplete")
@@ -848,7 +786,7 @@ def _verify_files(path: Path, files: "_Fields | None", required: tuple) -> None:
             raise ArtifactError(f"{f} does not match the hash in its manifest; the file was changed or damaged")
 
 
-def _normalizer(f: "_Fields | None", action_dim: int | None) -> Normalizer | None:
+def _normalizer(f: "Fields | None", action_dim: int | None) -> Normalizer | None:
     if f is None:
         return None
     f.get("mode", _one_of, NORMALIZATIONS)
@@ -857,56 +795,14 @@ def _normalizer(f: "_Fields | None", action_dim: int | None) -> Normalizer | Non
     f.get("clip", _boolean, optional=True)
     names = f.raw("names", optional=True)
     if names is not None and not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
-        raise AdvtokError(f"normalization.names must be a list of strings; got {_shown(names)}")
+        raise AdvtokError(f"normalization.names must be a list of strings; got {shown(names)}")
     n = Normalizer.from_json(f.obj)  # checks the values themselves (finite, low <= high, one per dim)
     if action_dim is not None and n.action_dim != action_dim:
         raise AdvtokError(f"normalization has {n.action_dim} dims, but action_dim is {action_dim}")
     return n
 
 
-def read_bpe(file: Path, compat, alphabet_size: int, source: str = "alphabet_size") -> "ByteLevelBPE | SymbolBPE":
-    """A FAST code's BPE from its tokenizers JSON, refused with an ArtifactError if it cannot be that BPE.
-
-    advtok's own BPE must hold exactly the alphabet's symbols and tokens made of them (anything else
-    would decode to codes outside the alphabet); the reference's byte-level BPE any BPE model.
-    Neither may use dropout, which makes encoding random.
-    """
-    try:
-        hf = HFTokenizer.from_file(str(file))
-    except (KeyboardInterrupt, SystemExit):
-        raise
-    except BaseException as exc:  # tokenizers raises a bare Exception, or a Rust panic (a BaseException), for bad files
-        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        raise ArtifactError(f"{file} is not a readable tokenizers JSON file ({why}); {_DAMAGED}") from exc
-    cfg = json.loads(hf.to_str())
-    model = cfg.get("model") or {}
-
-    def refuse(why: str):
-        raise ArtifactError(f"{file} {why}, so it is not this tokenizer's BPE; {_DAMAGED}")
-
-    if model.get("type") != "BPE":
-        refuse(f"holds a {model.get('type')!r} model, not BPE")
-    if model.get("dropout"):
-        refuse(f"sets BPE dropout {model.get('dropout')!r}, which makes encoding random")
-    if compat:
-        return ByteLevelBPE(hf)
-    extras = [k for k in ("normalizer", "pre_tokenizer", "post_processor") if cfg.get(k) is not None]
-    if extras or cfg.get("added_tokens") or model.get("continuing_subword_prefix") or model.get("end_of_word_suffix"):
-        refuse(f"has text processing advtok's symbol BPE never uses ({', '.join(extras) or 'added tokens or affixes'})")
-    vocab = hf.get_vocab(with_added_tokens=True)
-    if sorted(vocab.values()) != list(range(len(vocab))):
-        refuse("has token ids that are not 0..N-1")
-    base, top = SymbolBPE.BASE, SymbolBPE.BASE + alphabet_size
-    stray = next((t for t in vocab if not t or not all(base <= ord(c) < top for c in t)), None)
-    if stray is not None:
-        refuse(f"has the token {stray[:20]!r}, which is not made of the {alphabet_size} symbols of {source}")
-    missing = sum(chr(base + i) not in vocab for i in range(alphabet_size))
-    if missing:
-        refuse(f"lacks {missing} of the {alphabet_size} symbols of {source}")
-    return SymbolBPE(hf, alphabet_size)
-
-
-def _resolve_vlm(spec: _Fields, override=None, file: Path | None = None) -> VLMTokenizer:
+def _resolve_vlm(spec: Fields, override=None, file: Path | None = None) -> VLMTokenizer:
     name = spec.get("name", _text)
     digest = spec.get("sha256", _sha256)
     try:
@@ -914,7 +810,7 @@ def _resolve_vlm(spec: _Fields, override=None, file: Path | None = None) -> VLMT
     except MissingExtraError:
         raise
     except AdvtokError as exc:
-        raise ArtifactError(f"{file} names the VLM tokenizer {_shown(name)}, which does not load ({exc}). Pass "
+        raise ArtifactError(f"{file} names the VLM tokenizer {shown(name)}, which does not load ({exc}). Pass "
                             "vlm_tokenizer= the tokenizer this one was fitted with") from exc
     if vlm.sha256 != digest:
         raise ArtifactError(

@@ -28,6 +28,7 @@ logits or a torch model are handed in.
 
 from __future__ import annotations
 
+import inspect
 import sys
 from dataclasses import KW_ONLY, dataclass, field
 from typing import Any, Callable, Mapping, Sequence, Union
@@ -731,8 +732,6 @@ def select(scores, k: int = 1, *, batch: VerifyBatch | None = None) -> int:
 
 
 def _call_with_cache(model, cache, **kwargs):
-    import inspect
-
     params = inspect.signature(model.forward).parameters
     name = "cache" if "cache" in params else "past_key_values"
     return model(**{name: cache}, **kwargs)
@@ -740,8 +739,6 @@ def _call_with_cache(model, cache, **kwargs):
 
 def _keep_kwargs(model, n: int) -> dict:
     """Ask for the last ``n`` positions' logits only, under whichever name this model knows."""
-    import inspect
-
     params = inspect.signature(model.forward).parameters
     for name in ("logits_to_keep", "num_logits_to_keep"):
         if name in params:

@@ -35,9 +35,9 @@ err_console = Console(stderr=True)
 
 def _register() -> None:
     # One module per area keeps each command next to the options it owns.
-    from advtok.cli import cmd_core, cmd_datasets, cmd_report, cmd_export
+    from advtok.cli import cmd_datasets, cmd_export, cmd_report
 
-    for module in (cmd_core, cmd_datasets, cmd_report, cmd_export):
+    for module in (cmd_datasets, cmd_report, cmd_export):
         module.register(app)
 
 

@@ -328,7 +328,7 @@ def test_real_dataset_same_bits_on_both_backends(root, monkeypatch):
 
     tok = advtok.load(fitted(root, "fast"))
     assert isinstance(tok.code.bpe, SymbolBPE)
-    z, _ = tok._normalized(_full_chunks(root, HORIZON))
+    z, _ = tok.normalize_counted(_full_chunks(root, HORIZON))
 
     def run():
         v, clipped = tok.code._quantized(z)

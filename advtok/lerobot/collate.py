@@ -18,9 +18,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+import advtok
 from advtok.errors import AdvtokError, require
 from advtok.lerobot.layouts import TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN
 from advtok.verify import Framing, IdMap, training_batch
+from advtok.vlm import load_vlm_tokenizer
 
 __all__ = ["CoTrainingCollate"]
 
@@ -130,8 +132,6 @@ def tokenizer_of(value):
     """An advtok ``Tokenizer`` as it is; a tokenizer folder, or an encoded dataset's root, loaded."""
     if hasattr(value, "encode_flat"):
         return value
-    import advtok
-
     path = Path(value)
     if (path / TOKENIZER_DIR).is_dir():
         path = path / TOKENIZER_DIR  # the encoded dataset's own copy
@@ -141,6 +141,4 @@ def tokenizer_of(value):
 def _vlm(value):
     if hasattr(value, "encode"):
         return value
-    from advtok.vlm import load_vlm_tokenizer
-
     return load_vlm_tokenizer(value)

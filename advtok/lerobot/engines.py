@@ -31,8 +31,10 @@ import concurrent.futures as cf
 import os
 import socket
 import sys
+import warnings
 from contextlib import contextmanager
 
+from advtok import _parallel
 from advtok.errors import AdvtokError, DatasetError, MissingExtraError
 
 ENGINES = ("local", "ray")
@@ -107,10 +109,6 @@ def _prepare_worker() -> None:
     global _PREPARED
     if _PREPARED:
         return
-    import warnings
-
-    from advtok import _parallel
-
     warnings.simplefilter("ignore")  # units report clipping in their summaries, not as warnings
     os.environ["TOKENIZERS_PARALLELISM"] = "false"
     _parallel.THREADS = 1  # each task holds one CPU of the cluster

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import struct
 
+import numpy as np
+
 MAGIC = b"PAR1"
 
 # Thrift compact types
@@ -426,7 +428,6 @@ def int32_columns(columns: list, row_groups: list[int], template: bytes) -> byte
     data page v1: repetition levels, definition levels (both RLE), then the values, PLAIN.
     Writing this directly costs a fifth of what pyarrow's nested-list writer does.
     """
-    import numpy as np
     import pyarrow as pa
 
     meta, _ = footer(template)

@@ -37,6 +37,7 @@ from lerobot.processor.converters import batch_to_transition as _lerobot_batch_t
 from lerobot.processor.core import EnvTransition, TransitionKey
 from lerobot.processor.pipeline import ProcessorStep, ProcessorStepRegistry
 
+import advtok
 from advtok.errors import AdvtokError, ArtifactError
 from advtok.lerobot.collate import tokenizer_of
 from advtok.lerobot.layouts import TOKEN_LEN_COLUMN, TOKENS_COLUMN
@@ -135,8 +136,6 @@ class AdvtokActionTokenizerStep(ProcessorStep):
         if not files:
             raise ArtifactError(f"the saved state of {REGISTRY_NAME} holds no tokenizer files (keys: "
                                 f"{', '.join(sorted(state)) or 'none'}); save the pipeline again with advtok's step")
-        import advtok
-
         with tempfile.TemporaryDirectory() as tmp:
             for name, data in files.items():
                 (Path(tmp) / Path(name).name).write_bytes(data.numpy().tobytes())

@@ -45,10 +45,12 @@ import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+import advtok
 from advtok import _parallel
 from advtok.atomic import new_directory, prepare
 from advtok.errors import AdvtokError, ClipWarning, DatasetError, require
@@ -142,8 +144,6 @@ _TOKENIZERS: dict[str, object] = {}
 def _tokenizer(path: str):
     tok = _TOKENIZERS.get(path)
     if tok is None:
-        import advtok
-
         tok = _TOKENIZERS[path] = advtok.load(path)
     return tok
 
@@ -614,9 +614,6 @@ def _resolve_tokenizer(tok_dir: Path, scheme: str | None, vlm_tokenizer: str | N
     Returns (tokenizer, changed); a changed tokenizer is saved into the output
     instead of a byte copy of ``tok_dir``.
     """
-    import advtok
-    from advtok.errors import AdvtokError
-
     try:
         tok = advtok.load(tok_dir, vlm_tokenizer=vlm_tokenizer) if vlm_tokenizer else advtok.load(tok_dir)
     except AdvtokError as exc:
@@ -820,12 +817,8 @@ def clip_report(clipped_norm: list[int], clipped_code: int, values: int, tok) ->
 
 def _version() -> str:
     try:
-        from importlib.metadata import version
-
-        return version("advtok")
+        return metadata.version("advtok")
     except Exception:  # running from a source tree
-        import advtok
-
         return getattr(advtok, "__version__", "unknown")
 
 

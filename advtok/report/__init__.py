@@ -12,8 +12,7 @@ The result is one JSON-serialisable dict; ``to_json`` writes it.
 
 from __future__ import annotations
 
-from advtok.report.compare import parse_schemes, report_chunks, to_json
-from advtok.report.dataset import report_dataset
+from advtok.report.compare import parse_schemes, report_chunks, report_dataset, to_json
 from advtok.report.html import render_html, write_html
 from advtok.report.metrics import evaluate, round_trip_bound
 from advtok.report.sweep import parse_sweep

@@ -17,12 +17,17 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from advtok.errors import DatasetError, DecodeError
+import advtok
+from advtok.errors import ClipWarning, DatasetError, DecodeError, require
+from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN,
+                            chunk_index)
+from advtok.lerobot.reader import actions_from_column, walk
 from advtok.report.dataset import DatasetChunks, action_names, episode_bounds
 from advtok.report.metrics import chunk_bound_excess, round_trip_bound
 
@@ -36,8 +41,6 @@ class StoredTokensError(DatasetError):
 
 def is_encoded(root: str | Path) -> bool:
     """True for a dataset folder written by ``advtok encode`` (it has ``meta/advtok.json``)."""
-    from advtok.lerobot import ADVTOK_META
-
     return (Path(root).expanduser() / ADVTOK_META).is_file()
 
 
@@ -56,19 +59,12 @@ class EncodedDataset:
 
     @property
     def tokenizer_dir(self) -> Path:
-        from advtok.lerobot import TOKENIZER_DIR
-
         return self.root / (self.meta.get("tokenizer") or TOKENIZER_DIR)
 
     @classmethod
     def open(cls, root: str | Path, action_key: str | None = None) -> "EncodedDataset":
-        from advtok.errors import require
-
         require("pyarrow", "lerobot", "Checking an encoded LeRobot dataset")
         import pyarrow.parquet as pq
-
-        from advtok.lerobot import ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
-        from advtok.lerobot.reader import actions_from_column, walk
 
         root = Path(root).expanduser().resolve()
         meta_path = root / ADVTOK_META
@@ -153,15 +149,11 @@ class EncodedDataset:
 
     def check(self, tokenizer=None, batch: int = 4096) -> dict[str, Any]:
         """Check every frame; returns counts and the failing frames with what is wrong."""
-        import advtok
-
         tok = tokenizer or advtok.load(self.tokenizer_dir)
         H, D = self.horizon, self.data.actions.shape[1]
         pad_id = int(self.meta.get("pad_id", tok.pad_id))
         n, width = self.tokens.shape
         bound = round_trip_bound(tok, H, D)
-        from advtok.lerobot import chunk_index
-
         idx, pad = chunk_index(self.data.starts, self.data.stops, H)
         failures: list[dict] = []
         n_failed = 0
@@ -231,10 +223,6 @@ class EncodedDataset:
 def _reencode_to(tok, chunks: np.ndarray, seqs: list, rows=None) -> dict:
     """For each of ``chunks``: does encoding it now give exactly its stored ``seqs`` entry (so the stored
     tokens are faithful)? Returns {position in the batch: bool}, keyed by ``rows`` (default 0..)."""
-    import warnings
-
-    from advtok.errors import ClipWarning
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ClipWarning)
         ids = tok.encode(chunks)

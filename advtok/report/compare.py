@@ -7,12 +7,18 @@ terminal table and the HTML page render.
 
 from __future__ import annotations
 
+import json
 import platform
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from advtok.errors import AdvtokError
+import advtok
+from advtok.atomic import write_file
+from advtok.errors import AdvtokError, ShapeError
+from advtok.report.check import EncodedDataset, is_encoded
+from advtok.report.dataset import DatasetChunks
 from advtok.report.metrics import data_scale, evaluate
 from advtok.report.sweep import SCHEMES, SweepSpec, cheapest_meeting, parse_sweep, run_sweep
 
@@ -41,8 +47,6 @@ def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
 
 
 def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]:
-    import advtok
-
     def fit(chunks, scheme, **kw):
         if scheme in TEXT_SCHEMES:
             kw.setdefault("vlm_tokenizer", vlm_tokenizer or "qwen2.5")
@@ -87,8 +91,6 @@ def _holdout_info(fraction: float, ids: dict | None, n_fit: int) -> dict | None:
 
 def _unique_names(results: list[dict]) -> None:
     """Two tokenizers with the same label (say, two fast scale-10 folders) get their folder name added."""
-    from pathlib import Path
-
     seen: dict[str, int] = {}
     for m in results:
         seen[m["name"]] = seen.get(m["name"], 0) + 1
@@ -133,8 +135,6 @@ def report_chunks(
     >>> [s["scheme"] for s in r["schemes"]], r["target"]["sweeps"][0]["value"]
     (['bins', 'fast'], 64)
     """
-    import advtok
-
     scheme_list = parse_schemes(schemes)
     specs = [s if isinstance(s, SweepSpec) else parse_sweep(s) for s in sweeps]
     toks = [advtok.load(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else t
@@ -162,8 +162,6 @@ def report_chunks(
             return cache[h]
         arr = np.asarray(chunks, dtype=np.float64)
         if arr.ndim != 3:
-            from advtok.errors import ShapeError
-
             raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {arr.shape}")
         if h is not None and arr.shape[1] != h:
             raise AdvtokError(
@@ -301,6 +299,58 @@ def report_chunks(
     }
 
 
+def report_dataset(
+    dataset: str | Path,
+    *,
+    tokenizers: Sequence[Any] = (),
+    schemes: Sequence[str] | str | None = None,
+    horizon: int | None = None,
+    vlm_tokenizer: str | None = None,
+    sweeps: Sequence[str] = (),
+    target_rmse: float | None = None,
+    action_key: str | None = None,
+    stride: int = 1,
+    holdout: float = 0.0,
+    check: bool | None = None,
+) -> dict[str, Any]:
+    """Compare tokenizers on a LeRobot dataset, and check stored tokens if it has them.
+
+    A dataset written by ``advtok encode`` is checked frame by frame (see
+    :func:`advtok.report.check_encoded`); with no ``tokenizers`` or ``schemes``
+    given, its stored tokenizer is also scored.
+
+    >>> r = report_dataset("fixtures/tiny-lerobot", schemes="bins,fast")   # doctest: +SKIP
+    >>> r["schemes"][1]["tokens"]["mean"]                                  # doctest: +SKIP
+    """
+    root = Path(dataset).expanduser()
+    scheme_list = parse_schemes(schemes)
+    check_result = None
+    if is_encoded(root):
+        enc = EncodedDataset.open(root, action_key)
+        if check is not False:
+            check_result = enc.check()
+        data = enc.data
+        horizon = horizon or enc.horizon
+        if not tokenizers and not scheme_list and not sweeps:
+            tokenizers = [str(enc.tokenizer_dir)]  # score the tokenizer the tokens were made with
+    else:
+        if check:
+            raise AdvtokError(
+                f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
+                "this one has no stored tokens. Run 'advtok encode' first."
+            )
+        data = DatasetChunks.read(root, action_key)
+    result = report_chunks(
+        lambda h: data.chunks(h, stride),
+        tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
+        sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(), holdout=holdout,
+    )
+    if stride > 1:
+        result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")
+    result["check"] = check_result
+    return result
+
+
 def jsonable(obj: Any) -> Any:
     """``obj`` with numpy scalars/arrays turned into Python types and NaN/inf into None."""
     if isinstance(obj, dict):
@@ -322,8 +372,6 @@ def to_json(result: dict[str, Any], path=None, *, indent: int = 1) -> str:
     >>> to_json({"a": float("nan"), "b": np.int64(3)}, indent=None)
     '{"a": null, "b": 3}'
     """
-    import json
-
     text = json.dumps(jsonable(result), indent=indent, allow_nan=False)
     if path is not None:
         write_report(path, text + "\n", result, kind="report-json", option="--json-out")
@@ -332,8 +380,6 @@ def to_json(result: dict[str, Any], path=None, *, indent: int = 1) -> str:
 
 def write_report(path, text: str, result: dict[str, Any], *, kind: str, option: str) -> None:
     """Write a report file atomically, never into the dataset or a tokenizer it read, nor over a file advtok did not write."""
-    from advtok.atomic import write_file
-
     sources = [(result.get("source") or {}).get("path")]
     sources += [s.get("source") for s in result.get("schemes") or [] if not s.get("fitted_here")]
     write_file(path, text, kind=kind, sources=[s for s in sources if isinstance(s, str)], option=option)

@@ -8,12 +8,14 @@ bad frames can be named.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from advtok.errors import AdvtokError, DatasetError
+from advtok.errors import DatasetError
+from advtok.lerobot import chunk_index, open_dataset, read_actions
 
 
 def action_names(info: dict, action_key: str, action_dim: int) -> list[str]:
@@ -34,8 +36,6 @@ def action_names(info: dict, action_key: str, action_dim: int) -> list[str]:
 
 def default_action_key(root: Path) -> str:
     """``action`` unless info.json declares only ``actions`` (as some exporters write)."""
-    import json
-
     try:
         feats = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8")).get("features") or {}
     except (OSError, ValueError, AttributeError):
@@ -67,8 +67,6 @@ class DatasetChunks:
     @classmethod
     def read(cls, root: str | Path, action_key: str | None = None) -> "DatasetChunks":
         """Read every action of a LeRobot dataset through :mod:`advtok.lerobot`."""
-        from advtok.lerobot import open_dataset, read_actions
-
         root = Path(root).expanduser()
         src = open_dataset(root, action_key=action_key or default_action_key(root.resolve()))
         acts, starts, stops, episode, frame = [], [], [], [], []
@@ -93,8 +91,6 @@ class DatasetChunks:
 
     def chunks(self, horizon: int, stride: int = 1) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Chunks (N, H, D) of every ``stride``-th frame, and their frame identities."""
-        from advtok.lerobot import chunk_index
-
         rows = np.arange(0, len(self.actions), max(1, int(stride)))
         idx, _ = chunk_index(self.starts, self.stops, horizon)  # starts/stops are global rows
         idx = idx[rows]
@@ -130,58 +126,3 @@ def episode_bounds(rows: int, runs: Sequence[tuple[int, int, int]], offset: int 
         e[start:stop] = stop + offset
         ep[start:stop] = index
     return s, e, ep
-
-
-def report_dataset(
-    dataset: str | Path,
-    *,
-    tokenizers: Sequence[Any] = (),
-    schemes: Sequence[str] | str | None = None,
-    horizon: int | None = None,
-    vlm_tokenizer: str | None = None,
-    sweeps: Sequence[str] = (),
-    target_rmse: float | None = None,
-    action_key: str | None = None,
-    stride: int = 1,
-    holdout: float = 0.0,
-    check: bool | None = None,
-) -> dict[str, Any]:
-    """Compare tokenizers on a LeRobot dataset, and check stored tokens if it has them.
-
-    A dataset written by ``advtok encode`` is checked frame by frame (see
-    :func:`advtok.report.check_encoded`); with no ``tokenizers`` or ``schemes``
-    given, its stored tokenizer is also scored.
-
-    >>> r = report_dataset("fixtures/tiny-lerobot", schemes="bins,fast")   # doctest: +SKIP
-    >>> r["schemes"][1]["tokens"]["mean"]                                  # doctest: +SKIP
-    """
-    from advtok.report.check import EncodedDataset, is_encoded
-    from advtok.report.compare import parse_schemes, report_chunks
-
-    root = Path(dataset).expanduser()
-    scheme_list = parse_schemes(schemes)
-    check_result = None
-    if is_encoded(root):
-        enc = EncodedDataset.open(root, action_key)
-        if check is not False:
-            check_result = enc.check()
-        data = enc.data
-        horizon = horizon or enc.horizon
-        if not tokenizers and not scheme_list and not sweeps:
-            tokenizers = [str(enc.tokenizer_dir)]  # score the tokenizer the tokens were made with
-    else:
-        if check:
-            raise AdvtokError(
-                f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
-                "this one has no stored tokens. Run 'advtok encode' first."
-            )
-        data = DatasetChunks.read(root, action_key)
-    result = report_chunks(
-        lambda h: data.chunks(h, stride),
-        tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
-        sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(), holdout=holdout,
-    )
-    if stride > 1:
-        result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")
-    result["check"] = check_result
-    return result

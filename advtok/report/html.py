@@ -11,8 +11,11 @@ import json
 from html import escape
 from typing import Any
 
+import numpy as np
+
 from advtok.report import svg
-from advtok.report.rows import num
+from advtok.report.compare import write_report
+from advtok.report.rows import num, summary_rows
 
 CSS = """
 body{margin:0;background:#f6f6f4;color:#1d1d1d;font:14px/1.45 system-ui,-apple-system,"Segoe UI",Helvetica,Arial,sans-serif}
@@ -38,8 +41,6 @@ code{background:#eee;padding:0 3px;border-radius:3px}
 
 
 def _summary_table(r: dict) -> str:
-    from advtok.report.rows import summary_rows
-
     head = '<tr><th class="l"></th>' + "".join(
         f'<th><span class="swatch" style="background:{svg.color(i)}"></span>{escape(s["name"])}</th>'
         for i, s in enumerate(r["schemes"])) + "</tr>"
@@ -258,14 +259,10 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
 
 def write_html(result: dict[str, Any], path, *, title: str | None = None) -> None:
     """Write ``render_html(result)`` to ``path`` atomically (see ``advtok.atomic.write_file``)."""
-    from advtok.report.compare import write_report
-
     write_report(path, render_html(result, title=title), result, kind="report-html", option="--html")
 
 
 def _json_default(o):
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -30,7 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from advtok.errors import ClipWarning
+from advtok.errors import ClipWarning, ShapeError
 from advtok.lerobot.stats import clip_policy
 
 # Tolerance added to the quantization bounds: decode runs through float64 DCTs
@@ -293,8 +293,6 @@ def evaluate(
     """
     chunks = np.asarray(chunks, dtype=np.float64)
     if chunks.ndim != 3:
-        from advtok.errors import ShapeError
-
         raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {chunks.shape}")
     n, h, d = chunks.shape
     names = list(dim_names) if dim_names is not None else [f"dim_{j}" for j in range(d)]

@@ -8,13 +8,11 @@ from rich.console import Console, Group
 from rich.table import Table
 from rich.text import Text
 
-from advtok.report.rows import num
+from advtok.report.rows import num, summary_rows
 
 
 def summary_table(r: dict) -> Table:
     """Metrics down the side, one column per tokenizer."""
-    from advtok.report.rows import summary_rows
-
     t = Table(title="Tokens and round-trip error per tokenizer", title_justify="left")
     t.add_column("", no_wrap=True)
     for s in r["schemes"]:
