@@ -31,6 +31,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 err_console = Console(stderr=True)
+INTERRUPTED = 130  # the shell convention for SIGINT, and what typer returns for a KeyboardInterrupt
 
 
 def _register() -> None:
@@ -110,12 +111,13 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Abort:
         err_console.print("aborted")
         return 1
-    except KeyboardInterrupt:
-        err_console.print("[bold red]interrupted[/]: no output was left behind")
-        return 130
+    except KeyboardInterrupt:  # one that arrives outside the command, while typer sets up
+        rc = INTERRUPTED
     except OSError as exc:
         _red_line(os_error_line(exc))
         return 1
+    if rc == INTERRUPTED:  # typer turns Ctrl-C inside a command into Exit(130) and returns its code
+        _red_line("interrupted; no output was left behind (the partial output was removed)")
     return rc if isinstance(rc, int) else 0
 
 

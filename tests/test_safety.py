@@ -413,6 +413,19 @@ def test_two_encodes_to_the_same_out_one_wins_whole(tmp_path, tok):
     assert tree(out) == winner and _complete_dataset(out, 40) and leftovers(tmp_path) == []
 
 
+def test_ctrl_c_mid_run_says_so_and_leaves_no_output(tmp_path, tok):
+    """SIGINT while encode writes: exit 130, one line saying so, no traceback, no output, no partial."""
+    ds = _many_files(tmp_path)
+    out = tmp_path / "enc"
+    proc = _stopped_before_commit(["encode", ds, "--tokenizer", tok, "--out", out, "--workers", "1"], out, tmp_path)
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGCONT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    assert not os.path.lexists(out) and leftovers(tmp_path) == []
+
+
 # -- symlinks and unreadable data inside a dataset ---------------------------------------------
 
 def test_symlinked_folders_and_files_are_followed_and_copied_as_real_files(tmp_path, tok):
