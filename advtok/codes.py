@@ -353,7 +353,6 @@ class Vla0Code(_Encodes):
         x = np.zeros((n, k))
         valid = np.zeros(n, dtype=bool)
         reasons: list[str | None] = [None] * n
-        bounds = np.concatenate([[0], np.cumsum(lengths)])
         parsed = self.text.decode_flat(flat, lengths)
         for i, vals in enumerate(parsed):
             if isinstance(vals, str):
@@ -385,8 +384,6 @@ class TextualFastCode(_Encodes):
         return (*self.text.encode_flat(flat, lengths), clipped)
 
     def decode(self, flat, lengths, h: int, d: int):
-        n = len(lengths)
-        bounds = np.concatenate([[0], np.cumsum(lengths)])
         parsed = self.text.decode_flat(flat, lengths)
         ok = np.array([not isinstance(p, str) for p in parsed], dtype=bool)
         fast_seqs = [p if isinstance(p, np.ndarray) else np.zeros(0, dtype=np.int64) for p in parsed]

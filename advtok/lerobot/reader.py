@@ -220,7 +220,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     ``meta/info.json``, an unknown version, a corrupt data file or an unknown
     action key.
     """
-    pa = _pa()
+    _pa()  # the lerobot extra (pyarrow), or an error that names it
     root = Path(root).expanduser().resolve()
     info = _load_info(root)
     layout = layout_for(info.get("codebase_version"), where=str(root / INFO_PATH))
@@ -434,7 +434,7 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
     Raises ``DatasetError`` for ragged rows, nulls or non-finite values, naming
     the file, the first bad row and what to do.
     """
-    pa = _pa()
+    _pa()  # the lerobot extra (pyarrow), or an error that names it
     if table is None:
         try:
             table = _parquet_file(data_file.path).read(columns=[src.action_key], **READ)

@@ -57,7 +57,6 @@ from advtok.errors import AdvtokError, ClipWarning, DatasetError, require
 from advtok.lerobot import engines, unchanged as unchanged_files
 from advtok.lerobot.chunks import chunk_index, delta_timestamps, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import (
-    ADDED_COLUMNS,
     ADVTOK_META,
     INFO_PATH,
     PAD_STEPS_COLUMN,
