@@ -153,9 +153,9 @@ def test_workers_give_identical_files(tmp_path, tiny_tok, monkeypatch):
         h.pop("meta/advtok.json")  # it records nothing per run but is free to
     assert h1 == h2 == ha and sum(k.startswith("data/") for k in h1) == 4
     # Token arrays held in memory between the stages, or spilled to token files: the same files.
-    from advtok.lerobot import writer
+    from advtok.lerobot import encode
 
-    monkeypatch.setattr(writer, "TOKENS_IN_MEMORY", 0)
+    monkeypatch.setattr(encode, "TOKENS_IN_MEMORY", 0)
     assert main(["encode", str(ds), "--tokenizer", str(tiny_tok), "--out", str(tmp_path / "w0"), "--workers", "1"]) == 0
     h0 = tree_hash(tmp_path / "w0")
     h0.pop("meta/advtok.json")

@@ -133,7 +133,7 @@ def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_pat
     # The writer appends the token columns after the source's column chunks and writes a new footer;
     # the source's bytes up to its footer are the output's first bytes. Where that cannot be done it
     # decodes and rewrites the file: both ways give the same table.
-    from advtok.lerobot import writer
+    from advtok.lerobot import encode, filework
     from advtok.lerobot.parquet_append import Unsupported, footer
 
     with warnings.catch_warnings():
@@ -148,10 +148,10 @@ def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_pat
     def refuse(*args):
         raise Unsupported("test")
 
-    monkeypatch.setattr(writer, "append_columns", refuse)
+    monkeypatch.setattr(filework, "append_columns", refuse)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetWarning)
-        writer.encode_dataset(root, fitted(root, "fast"), tmp_path / "rewritten")
+        encode.encode_dataset(root, fitted(root, "fast"), tmp_path / "rewritten")
     for f in src.files:
         spliced, rewritten = pq.ParquetFile(out / f.rel), pq.ParquetFile(tmp_path / "rewritten" / f.rel)
         assert spliced.schema_arrow.equals(rewritten.schema_arrow, check_metadata=True), f.rel
@@ -164,7 +164,7 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
     # Every file must still get exactly its own ids, lengths, padded steps and clip counts. A
     # compat code fitted on part of the data clips the rest below its smallest code, so the
     # per-file clip counts of a shared batch are exercised too.
-    from advtok.lerobot import writer
+    from advtok.lerobot import encode, filework
 
     rng = np.random.default_rng(3)
     horizon, dim, sizes = 4, 3, [23, 5, 0, 40, 17, 1, 31]  # an empty file too
@@ -175,25 +175,25 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
         # Smooth paths that sink to -1 in later files: a DC code below any the fit saw, clipped.
         z = np.clip(np.cumsum(rng.normal(0, 0.05, (rows, dim)), axis=0) - 0.3 * n, -1, 1)
         half = rows // 2
-        job = writer.FileJob(src=f"file-{n}", rel=f"file-{n}", action_key="a", action_dim=dim,
+        job = filework.FileJob(src=f"file-{n}", rel=f"file-{n}", action_key="a", action_dim=dim,
                              episodes=((0, half), (half, rows)) if half else ((0, rows),) if rows else (), rows=rows,
                              horizon=horizon, tokenizer_dir=str(tmp_path / "tok"), scratch="")
-        start, stop = writer.frame_bounds(job.episodes, rows)
-        files.append(writer._Rows(job, z, np.zeros(dim, dtype=np.int64), start, stop))
+        start, stop = filework.frame_bounds(job.episodes, rows)
+        files.append(filework._Rows(job, z, np.zeros(dim, dtype=np.int64), start, stop))
         jobs.append(job)
-    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 60 * horizon * dim)
-    groups = writer._groups(jobs)
+    monkeypatch.setattr(filework, "FLOATS_PER_BATCH", 60 * horizon * dim)
+    groups = encode._groups(jobs)
     assert [len(g) for g in groups] == [4, 3]  # consecutive files, about one batch each (117 rows, batches of 60)
-    assert [len(g) for g in writer._groups(jobs, parts=4)] == [3, 1, 2, 1]  # 4 even shares for 2 workers
-    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 256 * horizon * dim)
-    together = writer._tokens(files)  # one batch of all 117 rows
-    monkeypatch.setattr(writer, "MIN_BATCH_ROWS", 1)
-    monkeypatch.setattr(writer, "FLOATS_PER_BATCH", 10 * horizon * dim)
-    small = writer._tokens(files)  # 10-row batches: several per file, one across the empty file, one around a single row
+    assert [len(g) for g in encode._groups(jobs, parts=4)] == [3, 1, 2, 1]  # 4 even shares for 2 workers
+    monkeypatch.setattr(filework, "FLOATS_PER_BATCH", 256 * horizon * dim)
+    together = filework._tokens(files)  # one batch of all 117 rows
+    monkeypatch.setattr(filework, "MIN_BATCH_ROWS", 1)
+    monkeypatch.setattr(filework, "FLOATS_PER_BATCH", 10 * horizon * dim)
+    small = filework._tokens(files)  # 10-row batches: several per file, one across the empty file, one around a single row
     assert sum(t.clipped_code_range for t in together) > 0
     for n, f in enumerate(files):
-        alone = writer._tokens([f])[0]
-        direct = tok.code.encode_flat(f.z[writer.chunk_index(f.start, f.stop, horizon)[0]])
+        alone = filework._tokens([f])[0]
+        direct = tok.code.encode_flat(f.z[filework.chunk_index(f.start, f.stop, horizon)[0]])
         for got in (together[n], small[n]):
             assert np.array_equal(got.flat, alone.flat) and np.array_equal(got.flat, direct[0]), n
             assert np.array_equal(got.lengths, direct[1]) and np.array_equal(got.pad_steps, alone.pad_steps), n
@@ -205,11 +205,11 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
        seed=st.integers(0, 2**32 - 1))
 def test_token_columns_written_directly_read_back_exactly(width, sizes, page, seed):
     # The writer lays out the int32 token columns itself (data page v1, RLE levels, PLAIN values,
-    # zstd) instead of pyarrow's nested-list writer. pyarrow must read back exactly what went in,
+    # zstd) instead of pyarrow's nested-list filework. pyarrow must read back exactly what went in,
     # over several row groups and pages that each hold whole rows.
     import io
 
-    from advtok.lerobot import parquet_append, writer
+    from advtok.lerobot import filework, parquet_append
 
     rng = np.random.default_rng(seed)
     n = sum(sizes)
@@ -219,7 +219,7 @@ def test_token_columns_written_directly_read_back_exactly(width, sizes, page, se
                         pa.field(PAD_STEPS_COLUMN, pa.int32())])
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(parquet_append, "PAGE_VALUES", page)
-        data = parquet_append.int32_columns([tokens, lengths, pads], sizes, writer._empty_file(schema))
+        data = parquet_append.int32_columns([tokens, lengths, pads], sizes, filework._empty_file(schema))
     f = pq.ParquetFile(io.BytesIO(data))
     assert [f.metadata.row_group(g).num_rows for g in range(f.metadata.num_row_groups)] == sizes
     paths = [f"{TOKENS_COLUMN}.list.element", TOKEN_LEN_COLUMN, PAD_STEPS_COLUMN]  # pyarrow's names for them
@@ -236,22 +236,22 @@ def test_token_columns_written_directly_read_back_exactly(width, sizes, page, se
 
 
 def test_token_columns_refuse_what_they_cannot_lay_out():
-    from advtok.lerobot import parquet_append, writer
+    from advtok.lerobot import filework, parquet_append
 
     ints = pa.schema([pa.field("a", pa.int32())])
     with pytest.raises(parquet_append.Unsupported):  # an empty row group: pyarrow writes those
-        parquet_append.int32_columns([np.zeros(0, np.int32)], [0], writer._empty_file(ints))
+        parquet_append.int32_columns([np.zeros(0, np.int32)], [0], filework._empty_file(ints))
     with pytest.raises(parquet_append.Unsupported):  # not int32
-        parquet_append.int32_columns([np.zeros(3, np.int32)], [3], writer._empty_file(pa.schema([pa.field("a", pa.int64())])))
+        parquet_append.int32_columns([np.zeros(3, np.int32)], [3], filework._empty_file(pa.schema([pa.field("a", pa.int64())])))
     with pytest.raises(parquet_append.Unsupported):  # a list column given as plain values
         parquet_append.int32_columns([np.zeros(3, np.int32)], [3],
-                                     writer._empty_file(pa.schema([pa.field("a", pa.list_(pa.int32(), 2))])))
+                                     filework._empty_file(pa.schema([pa.field("a", pa.list_(pa.int32(), 2))])))
 
 
 def test_a_file_with_an_empty_row_group_is_still_spliced(tmp_path):
     # int32_columns refuses empty row groups; pyarrow then writes the token columns, and the
     # source's column chunks are still copied as bytes rather than the whole file rewritten.
-    from advtok.lerobot import writer
+    from advtok.lerobot import filework
     from advtok.lerobot.parquet_append import footer
     from advtok.lerobot.reader import parquet_file
 
@@ -262,7 +262,7 @@ def test_a_file_with_an_empty_row_group_is_still_spliced(tmp_path):
             w.write_table(part)
     lengths, pads = np.array([2, 1, 3, 1, 2, 3], np.int32), np.zeros(6, np.int32)
     flat = np.arange(int(lengths.sum()), dtype=np.int32)
-    assert writer._write_rows(parquet_file(src), str(src), str(tmp_path / "out.parquet"), flat, lengths, pads, 3, -1) == 6
+    assert filework._write_rows(parquet_file(src), str(src), str(tmp_path / "out.parquet"), flat, lengths, pads, 3, -1) == 6
     data = src.read_bytes()
     assert (tmp_path / "out.parquet").read_bytes()[: footer(data)[1]] == data[: footer(data)[1]]
     out = pq.ParquetFile(tmp_path / "out.parquet")

@@ -40,6 +40,7 @@ __all__ = [
 ]
 
 from advtok.lerobot.fit import FitResult, fit_dataset  # noqa: E402
-from advtok.lerobot.writer import EncodeResult, encode_dataset, tokenize_file, tokenize_files, write_file  # noqa: E402
+from advtok.lerobot.encode import EncodeResult, encode_dataset  # noqa: E402
+from advtok.lerobot.filework import tokenize_file, tokenize_files, write_file  # noqa: E402
 
 __all__ += ["EncodeResult", "FitResult", "encode_dataset", "fit_dataset", "tokenize_file", "tokenize_files", "write_file"]

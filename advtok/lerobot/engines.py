@@ -1,6 +1,6 @@
 """Where the per-file work units run: ``--engine local`` (this process or its worker processes) or ``ray``.
 
-``writer.py`` only asks for a pool and submits work units to it; a pool has
+``encode.py`` only asks for a pool and submits work units to it; a pool has
 ``submit(fn, item) -> concurrent.futures.Future``, so the same ``_run`` loop
 (results in order, progress on the driver as each unit finishes) drives a
 process pool and Ray alike. A Ray pool runs every unit as a Ray task:
