@@ -27,6 +27,58 @@ NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
 
 
+# Every finite float64 is an integer (its 53-bit mantissa) times 2**(shift - 1074), shift in 0..2046:
+# exact sums are integers in units of 2**-1074.
+_ULP_SHIFT = 1074
+_SPAN = 2047
+_BLOCK = 1 << 26  # rows per bincount: each key's float64 sums of 26- and 27-bit halves stay exact integers
+
+
+def exact_sums(x: np.ndarray) -> list:
+    """The exact column sums of float64 ``x`` (F, D), as integers in units of ``2**-1074``.
+
+    Sums of parts add up to the sum of the whole, in any order: the meanstd statistics merged
+    from per-file sums (of any grouping, on any engine) equal those of all frames at once.
+    A column holding inf or nan gives None.
+
+    >>> x = np.array([[0.1], [0.2], [0.3]])
+    >>> float(exact_mean(exact_sums(x), 3)[0]), float(x.mean())  # rounded once, against three times
+    (0.2, 0.20000000000000004)
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    rows, dims = x.shape
+    finite = np.isfinite(x).all(axis=0)
+    bits = np.where(finite, x, 0.0).view(np.int64)
+    biased = (bits >> 52) & 0x7FF
+    mant = bits & ((1 << 52) - 1)
+    mant |= np.where(biased > 0, 1 << 52, 0)  # the implicit leading bit of a normal number
+    mant = np.where(bits < 0, -mant, mant)
+    key = np.maximum(biased, 1) - 1 + np.arange(dims, dtype=np.int64) * _SPAN
+    hi = np.zeros(dims * _SPAN, dtype=np.int64)
+    lo = np.zeros(dims * _SPAN, dtype=np.int64)
+    for a in range(0, rows, _BLOCK):
+        k = key[a:a + _BLOCK].ravel()
+        part = mant[a:a + _BLOCK].ravel()
+        hi += np.bincount(k, weights=(part >> 26).astype(np.float64), minlength=len(hi)).astype(np.int64)
+        lo += np.bincount(k, weights=(part & ((1 << 26) - 1)).astype(np.float64), minlength=len(lo)).astype(np.int64)
+    out: list = [0] * dims
+    for k in np.flatnonzero(hi | lo).tolist():
+        d, shift = divmod(k, _SPAN)
+        out[d] += ((int(hi[k]) << 26) + int(lo[k])) << shift
+    return [total if ok else None for total, ok in zip(out, finite.tolist())]
+
+
+def exact_mean(sums: list, count: int) -> np.ndarray:
+    """``exact_sums`` divided by ``count``, each rounded once (inf where a sum is None or overflows)."""
+    out = []
+    for total in sums:
+        try:
+            out.append(np.inf if total is None else total / (count << _ULP_SHIFT))  # int / int rounds correctly
+        except OverflowError:
+            out.append(np.inf if total > 0 else -np.inf)
+    return np.array(out, dtype=np.float64)
+
+
 class Stage(Protocol):
     def forward(self, x: np.ndarray) -> np.ndarray: ...
 
@@ -140,7 +192,9 @@ class Normalizer:
             elif mode == "minmax":
                 low, high = x.min(axis=0), x.max(axis=0)
             else:
-                mean, std = x.mean(axis=0), x.std(axis=0)
+                # Exact sums, rounded once: the same bits as the mergeable per-file sums a dataset fit adds up.
+                mean = exact_mean(exact_sums(x), len(x))
+                std = np.sqrt(exact_mean(exact_sums((x - mean) ** 2), len(x)))
                 low, high = mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
         if names is not None and (isinstance(names, str) or not hasattr(names, "__iter__")):
             raise AdvtokError(f"names must be a list of {x.shape[-1]} strings, one per action dim; got {names!r:.60}")

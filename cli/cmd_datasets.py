@@ -97,6 +97,9 @@ def fit_bpe(
     stride: int = typer.Option(1, "--stride", help="Use every stride-th full window for fitting."),
     max_chunks: int = typer.Option(200_000, "--max-chunks", help="Fit on at most this many windows (an even random sample)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out folder."),
+    engine: Engine = typer.Option(Engine.local, "--engine", help="local: this process; ray: the passes over the files as Ray tasks (the advtok[ray] extra)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", show_default="start a local Ray instance of one CPU per core",
+                                              help="Join this Ray cluster (HOST:PORT)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout (no table)."),
 ) -> None:
     """Fit a tokenizer on a LeRobot dataset's actions and save it."""
@@ -108,6 +111,7 @@ def fit_bpe(
             normalization=normalization, scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max,
             vlm_tokenizer=vlm_tokenizer, compat=compat, action_key=action_key, stride=stride,
             max_chunks=max_chunks, overwrite=overwrite, progress=progress,
+            engine=engine.value, ray_address=ray_address,
         )
     if as_json:
         out_console.print_json(json.dumps(result.to_json()))

@@ -1,7 +1,9 @@
-"""Fitting in bounded memory: statistics merged from per-file passes equal numpy's on all frames, bit for bit."""
+"""Fitting in bounded memory: statistics merged from per-file passes equal ``Normalizer.fit`` on all frames (numpy's
+quantiles and min/max; exact sums for meanstd), bit for bit."""
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -23,7 +25,8 @@ def _bits(a) -> list:
 def _check(parts: list[np.ndarray]) -> None:
     frames = np.concatenate(parts)
     for mode in st.NORMALIZATIONS:
-        low, high = st.dataset_statistics(lambda i: parts[i], len(parts), mode, [st.file_summary(p) for p in parts])
+        low, high = st.dataset_statistics(lambda fn, arg, merge: functools.reduce(merge, [fn(p, arg) for p in parts]),
+                                          mode, [st.file_summary(p, mode) for p in parts])
         want = advtok.Normalizer.fit(frames, mode=mode)
         assert _bits(low) == _bits(want.low) and _bits(high) == _bits(want.high), mode
 

@@ -331,12 +331,14 @@ def test_two_node_cluster_through_the_console_script(name, scheme, two_nodes, tm
 
 
 @needs_shared()
-def test_two_node_cluster_failing_file_is_one_line_and_leaves_nothing(two_nodes, tmp_path):
+@pytest.mark.parametrize("command", ["encode", "fit-bpe"])
+def test_two_node_cluster_failing_file_is_one_line_and_leaves_nothing(command, two_nodes, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(LINGZU, ds)
     bad = _corrupt_actions(ds, "data/chunk-000/file-033.parquet", action_key(LINGZU))
     out = tmp_path / "out"
-    r = _run_cli("encode", ds, "-t", fitted(LINGZU, "fast"), "--out", out, "--engine", "ray", "--ray-address", two_nodes)
+    args = ["-t", fitted(LINGZU, "fast")] if command == "encode" else ["--action-key", action_key(LINGZU), "--scheme", "bins"]
+    r = _run_cli(command, ds, *args, "--out", out, "--engine", "ray", "--ray-address", two_nodes)
     assert r.returncode == 1
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: "), r.stderr
@@ -373,3 +375,78 @@ def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_pa
     r = _run_cli("encode", src, "-t", tok, "--out", out)
     assert r.returncode == 0, r.stderr
     assert not partial.exists() and (out / "meta" / "info.json").is_file()
+
+
+# fit-bpe --engine ray: the passes over the files run as tasks on the two-node cluster, and the saved
+# tokenizer is the local one byte for byte. (Both runs go through the console script.)
+FIT_CASES = [("dobot-cr5-81", "fast", "auto"), ("dobot-cr5-81", "bins", "meanstd"), ("lingzu-humanoid-50", "bins", "auto"),
+             ("gr1-sim-picknplace", "vla0", "auto"), ("so101-bimanual-cloth", "textual-fast", "auto")]
+
+
+def _fit_cli(root: Path, out: Path, scheme: str, normalization: str, *extra):
+    key = action_key(root) if root.parent == DATA else "action"
+    args = ["fit-bpe", root, "--out", out, "--scheme", scheme, "--horizon", "5", "--action-key", key,
+            "--normalization", normalization, "--max-chunks", "3000", "--json", *extra]
+    if scheme in ("fast", "textual-fast"):
+        args += ["--vocab-size", "256"]
+    r = _run_cli(*args)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    summary.pop("tokenizer_dir")
+    return summary
+
+
+def _fit_both(root: Path, scheme: str, normalization: str, address: str, tmp_path: Path) -> None:
+    local = _fit_cli(root, tmp_path / "local", scheme, normalization)
+    ray = _fit_cli(root, tmp_path / "ray", scheme, normalization, "--engine", "ray", "--ray-address", address)
+    assert tree_hash(tmp_path / "ray") == tree_hash(tmp_path / "local")
+    assert ray == local
+
+
+@needs_shared()
+@pytest.mark.parametrize("name,scheme,normalization", FIT_CASES, ids=["-".join(c) for c in FIT_CASES])
+def test_fit_bpe_ray_saves_the_bytes_local_saves(name, scheme, normalization, two_nodes, tmp_path):
+    _fit_both(DATA / name, scheme, normalization, two_nodes, tmp_path)
+
+
+def test_fit_bpe_ray_on_the_fixture(two_nodes, tmp_path):
+    _fit_both(REPO / "fixtures" / "tiny-lerobot", "fast", "auto", two_nodes, tmp_path)
+
+
+@needs_shared()
+def test_fit_groups_files_into_tasks_and_progress_reaches_the_driver(ray_local, tmp_path):
+    from advtok.lerobot import fit_dataset
+
+    calls, seen = [], {}
+    real = engines.RayPool.submit
+
+    def counting(self, fn, item):
+        calls.append(len(item.units))
+        return real(self, fn, item)
+
+    engines.RayPool.submit = counting
+    try:
+        fit_dataset(LINGZU, tmp_path / "tok", scheme="bins", horizon=5, action_key=action_key(LINGZU), engine="ray",
+                    progress=lambda stage, done, total: seen.setdefault(stage, []).append((done, total)))
+    finally:
+        engines.RayPool.submit = real
+    passes = len(calls) // len(seen["read"][1:])  # the first pass, then each statistics pass, over the same groups
+    assert sum(calls) == 50 * passes and passes >= 2 and len(calls) < 50 * passes, calls
+    assert seen["read"][0] == (0, 50) and seen["read"][-1] == (50, 50)
+    assert seen["statistics"][-1] == (50, 50)
+
+
+@pytest.mark.parametrize("command", ["fit-bpe"])
+def test_unreachable_ray_address_fit_and_report(command, tmp_path):
+    fixture = REPO / "fixtures" / "tiny-lerobot"
+    out = tmp_path / "out"
+    args = ["--out", out] if command == "fit-bpe" else ["--schemes", "bins", "--json-out", out]
+    t0 = time.monotonic()
+    r = _run_cli(command, fixture, *args, "--engine", "ray", "--ray-address", f"127.0.0.1:{_free_port()}")
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --ray-address 127.0.0.1:") and "no Ray cluster answers" in lines[0], r.stderr
+    assert time.monotonic() - t0 < 30
+    _nothing_at(out)
+    r = _run_cli(command, fixture, *args, "--ray-address", "127.0.0.1:1")  # without --engine ray
+    assert r.returncode == 1 and r.stderr.strip() == "error: --ray-address needs --engine ray; add it, or drop --ray-address.", r.stderr

@@ -1,9 +1,12 @@
 """Where the per-file work units run: ``--engine local`` (this process or its worker processes) or ``ray``.
 
-``encode.py`` only asks for a pool and submits work units to it; a pool has
-``submit(fn, item) -> concurrent.futures.Future``, so the same ``_run`` loop
-(results in order, progress on the driver as each unit finishes) drives a
-process pool and Ray alike. A Ray pool runs every unit as a Ray task:
+``encode``, ``fit-bpe`` and ``report`` only ask for a pool and submit work units to
+it; a pool has ``submit(fn, item) -> concurrent.futures.Future``, so the same
+``run`` loop (results in order, progress on the driver as each unit finishes)
+drives this process, a process pool and Ray alike. ``groups`` cuts the files
+into tasks that each carry enough work to pay for a task's overhead, and
+``share`` sends a large object (a tokenizer) to the workers once rather than
+with every task. A Ray pool runs every unit as a Ray task:
 
 - ``address=None`` starts a local Ray instance for the command (``num_cpus``,
   no dashboard, every server on 127.0.0.1) and stops it at the end; an address
@@ -28,11 +31,15 @@ every node.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import itertools
 import os
 import socket
 import sys
 import warnings
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
+
+import numpy as np
 
 from advtok import _parallel
 from advtok.errors import AdvtokError, DatasetError, MissingExtraError
@@ -45,10 +52,12 @@ CONNECT_TIMEOUT = 5.0  # seconds to reach --ray-address before calling it unreac
 _LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
-def check_engine(engine: str) -> str:
-    """``engine`` if it is one advtok has; a one-line error otherwise."""
+def check_engine(engine: str, ray_address: str | None = None) -> str:
+    """``engine`` if it is one advtok has (and ``ray_address`` goes with it); a one-line error otherwise."""
     if engine not in ENGINES:
         raise DatasetError(f"--engine {engine!r} is not known; expected one of {', '.join(ENGINES)}.")
+    if ray_address and engine != "ray":
+        raise DatasetError("--ray-address needs --engine ray; add it, or drop --ray-address.")
     return engine
 
 
@@ -125,20 +134,117 @@ def describe(item) -> str:
     return str(getattr(item, "src", item))
 
 
+def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], None],
+        size: Callable = lambda item: 1, merge: Callable | None = None):
+    """Map ``fn`` over ``items`` in ``pool`` (None = this process); progress counts ``size(item)``.
+
+    Returns the results in order; with ``merge``, their fold ``merge(merge(r0, r1), ...)`` instead,
+    taken as results arrive (``merge`` must be exact and commutative), so only a few are held at once.
+
+    >>> run(abs, [-1, 2], None, "demo", lambda *a: None)
+    [1, 2]
+    >>> run(abs, [-1, 2], None, "demo", lambda *a: None, merge=lambda a, b: a + b)
+    3
+    """
+    results: list = [None] * len(items)
+    acc, empty = None, True
+    sizes = [size(item) for item in items]
+    total, done = sum(sizes), 0
+    progress(stage, 0, total)
+
+    def take(i: int, value) -> None:
+        nonlocal acc, empty, done
+        if merge is None:
+            results[i] = value
+        else:
+            acc, empty = (value if empty else merge(acc, value)), False
+        done += sizes[i]
+        progress(stage, done, total)
+
+    if pool is None:
+        for i, item in enumerate(items):
+            take(i, fn(item))
+        return results if merge is None else acc
+    futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+    try:
+        for fut in cf.as_completed(list(futures)):
+            take(futures.pop(fut), fut.result())  # the future is dropped with its result
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        raise
+    return results if merge is None else acc
+
+
+def groups(items: Sequence, sizes: Sequence[float], parts: int = 1, batch: float = float("inf")) -> list[list]:
+    """Consecutive ``items`` in about equal groups: at least ``parts`` of them (workers then get even
+    shares) and enough that none holds much more than ``batch`` of size. An item joins the group its
+    middle falls in, so a group may pass ``batch`` a little.
+
+    >>> groups("abcd", [1, 1, 1, 1], parts=2)
+    [['a', 'b'], ['c', 'd']]
+    """
+    sizes = np.asarray(sizes, dtype=np.float64)
+    total = float(sizes.sum())
+    if total == 0:
+        return [list(items)] if len(items) else []
+    n = max(1, parts, int(np.ceil(total / batch)))
+    middle = np.cumsum(sizes) - sizes / 2
+    which = np.minimum(n - 1, (middle * n / total).astype(np.int64))
+    out: list[list] = [[] for _ in range(n)]
+    for item, g in zip(items, which.tolist()):
+        out[g].append(item)
+    return [g for g in out if g]
+
+
+_SHARED: dict = {}  # this process's copies of shared objects, by key
+_KEYS = itertools.count()
+
+
+class Shared:
+    """A handle to an object sent to the workers once (``share``); ``get()`` inside a work unit gives it."""
+
+    def __init__(self, key: str, value=None, ref=None):
+        self.key, self._value, self._ref = key, value, ref
+
+    def get(self):
+        if self._value is not None:
+            return self._value
+        if self.key not in _SHARED:  # first use in this worker: fetch it from the object store, once
+            import ray
+
+            _SHARED[self.key] = ray.get(self._ref)
+        return _SHARED[self.key]
+
+    def __getstate__(self):  # the handle travels; the object itself only through the store (or not at all)
+        return {"key": self.key, "_value": None if self._ref is not None else self._value, "_ref": self._ref}
+
+
+def share(pool, value) -> Shared:
+    """``value`` for the work units of ``pool``: in the object store once for a Ray pool, as is otherwise."""
+    key = f"{os.getpid()}-{next(_KEYS)}"
+    if isinstance(pool, RayPool):
+        return Shared(key, ref=pool.ray.put(value))
+    return Shared(key, value=value)
+
+
 class RayPool:
     """Work units as Ray tasks; ``submit`` gives a ``concurrent.futures.Future`` of the unit's result."""
 
     def __init__(self, ray, slots: int):
         self.ray, self.slots = ray, slots
         self._task = ray.remote(_unit).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=True)
-        self._refs: list = []
+        self._refs: dict = {}  # the tasks not finished yet (a finished one's result is not kept alive here)
+        self._numbers = itertools.count()
 
     def submit(self, fn, item) -> cf.Future:
         ref = self._task.remote(fn, item)
-        self._refs.append(ref)
+        number = next(self._numbers)
+        self._refs[number] = ref
         out: cf.Future = cf.Future()
 
         def done(fut: cf.Future) -> None:
+            self._refs.pop(number, None)
             try:
                 ok, value = fut.result()
             except Exception as exc:  # the task failed for good: its last try died or raised
@@ -160,7 +266,7 @@ class RayPool:
 
     def stop(self) -> None:
         """Cancel what has not finished and wait until no task of this pool is running."""
-        pending = self._refs
+        pending = list(self._refs.values())
         for ref in pending:
             try:
                 self.ray.cancel(ref, force=True)
@@ -168,7 +274,7 @@ class RayPool:
                 pass
         if pending:
             self.ray.wait(pending, num_returns=len(pending), timeout=60)
-        self._refs = []
+        self._refs = {}
 
 
 def _settle(setter, value) -> None:
@@ -186,12 +292,10 @@ def _first_line(exc: BaseException) -> str:
 @contextmanager
 def pool(engine: str, local, *, ray_address: str | None = None, cpus: int | None = None):
     """The pool for ``engine``: ``local()``'s (a process pool, or None for this process) or a ``RayPool``."""
-    if check_engine(engine) == "ray":
+    if check_engine(engine, ray_address) == "ray":
         with ray_pool(ray_address, cpus) as p:
             yield p
     else:
-        if ray_address:
-            raise DatasetError("--ray-address needs --engine ray; add it, or drop --ray-address.")
         with local() as p:
             yield p
 

@@ -7,22 +7,26 @@ True
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from advtok.atomic import check_disjoint, prepare
 from advtok.errors import DatasetError
+from advtok.lerobot import engines
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
-from advtok.lerobot.reader import open_dataset, read_actions
+from advtok.lerobot.reader import DataFile, open_dataset, read_actions
 from advtok.lerobot.stats import (NORMALIZATIONS, clip_policy, dataset_statistics, file_summary,
                                   scheme_default_normalization, statistics_normalizer)
 
 # Written next to the tokenizer's own files; encode reads the action key from it.
 FIT_INFO = "advtok_dataset_fit.json"
+VALUES_PER_TASK = 1 << 23  # action values (64 MB of float64) a task of --engine ray reads at most, about
 
 Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
@@ -58,6 +62,63 @@ def _noop(stage: str, done: int, total: int) -> None:
     pass
 
 
+@dataclass(frozen=True)
+class FitFile:
+    """One data file's part of a fit: what a work unit needs to read it, anywhere (it pickles small).
+
+    ``picks`` are the positions, among the file's full windows, of the windows sampled for the code.
+    """
+
+    file: DataFile
+    action_key: str
+    action_dim: int
+    horizon: int
+    stride: int
+    picks: np.ndarray | None = None
+
+    @property
+    def src(self) -> str:  # how an engine names the unit in an error
+        return str(self.file.path)
+
+    def window_starts(self) -> np.ndarray:  # made when needed: every file's starts at once would cost 8 bytes a frame
+        return full_window_starts([(e.start, e.stop) for e in self.file.episodes], self.horizon, self.stride)
+
+
+@dataclass(frozen=True)
+class _Task:
+    """A group of files and what to compute on each one's actions: ``fn(unit, actions, arg)``; with
+    ``merge``, the group's results come back merged into one."""
+
+    units: tuple
+    fn: Callable
+    arg: object
+    merge: Callable | None = None
+
+    @property
+    def src(self) -> str:
+        return engines.describe(list(self.units))
+
+
+def _run_task(task: _Task):
+    """A work unit: read each file of the group and apply the task's function, in file order."""
+    results = (task.fn(u, read_actions(u, u.file), task.arg) for u in task.units)
+    return list(results) if task.merge is None else functools.reduce(task.merge, results)
+
+
+def _sample(unit: FitFile, actions: np.ndarray, mode: str | None):
+    """The first pass over one file: its mergeable summary and its sampled windows (n, H, D)."""
+    starts = unit.window_starts()
+    if unit.picks is not None:
+        starts = starts[unit.picks]
+    return file_summary(actions, mode), actions[starts[:, None] + np.arange(unit.horizon)[None, :]]
+
+
+def _apply(unit: FitFile, actions: np.ndarray, arg):
+    """A further statistics pass over one file: ``fn(actions, fn_arg)`` of ``advtok.lerobot.stats``."""
+    fn, fn_arg = arg
+    return fn(actions, fn_arg)
+
+
 def fit_dataset(
     dataset: str | os.PathLike,
     out: str | os.PathLike,
@@ -78,6 +139,8 @@ def fit_dataset(
     seed: int = 0,
     overwrite: bool = False,
     progress: Progress | None = None,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> FitResult:
     """Fit normalization and code on a dataset's full action windows and save the artifact.
 
@@ -88,6 +151,12 @@ def fit_dataset(
     are measured on every fitted chunk, against the chunks before any clipping.
     Code parameters left at None take ``advtok.fit``'s defaults; one that the
     scheme does not use is refused before anything is read.
+
+    The passes over the files (the summaries with the sampled windows, then the
+    statistics passes) run in this process, or with ``engine="ray"`` as Ray tasks
+    over groups of files (``engines``), on the cluster at ``ray_address`` or on a
+    local instance of one CPU per core. The fit itself runs here. Both engines
+    save the same bytes: every merge is exact or in file order.
     """
     import advtok
     from advtok.tokenizer import check_fit_params
@@ -95,6 +164,7 @@ def fit_dataset(
     progress = progress or _noop
     code_params = dict(scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max, vlm_tokenizer=vlm_tokenizer)
     check_fit_params(scheme, compat, spell=lambda name: "--" + name.replace("_", "-"), **code_params)
+    engines.check_engine(engine, ray_address)
     # Checked before any work: not the dataset, not inside it, not containing it; replaced only if advtok's own.
     out = prepare(out, kind="tokenizer", overwrite=overwrite, sources=[dataset], option="--out")
     src = open_dataset(dataset, action_key=action_key)
@@ -109,10 +179,8 @@ def fit_dataset(
     if max_chunks is not None and max_chunks < 1:
         raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
 
-    def window_starts(f):  # made again when the file is read: every file's starts at once would cost 8 bytes a frame
-        return full_window_starts([(e.start, e.stop) for e in f.episodes], H, stride)
-
-    windows_per_file = [len(window_starts(f)) for f in src.files]
+    units = [FitFile(f, src.action_key, src.action_dim, H, stride) for f in src.files]
+    windows_per_file = [len(u.window_starts()) for u in units]
     available = int(sum(windows_per_file))
     if available == 0:
         longest = max((e.length for f in src.files for e in f.episodes), default=0)
@@ -120,35 +188,39 @@ def fit_dataset(
             f"{src.root}: no episode has {H} frames (the longest has {longest}); fitting needs full windows. "
             "Pass a smaller --horizon."
         )
-    keep = None
     if max_chunks is not None and available > max_chunks:
         keep = np.sort(np.random.default_rng(seed).choice(available, size=max_chunks, replace=False))
+        cuts = np.searchsorted(keep, np.cumsum([0] + windows_per_file))
+        offsets = np.cumsum([0] + windows_per_file[:-1])
+        units = [replace(u, picks=keep[a:b] - o) for u, a, b, o in zip(units, cuts[:-1], cuts[1:], offsets)]
 
-    # Pass 1 reads each file once: its mergeable summary, and the sampled windows (at most max_chunks of them).
+    # The first pass reads each file once: its mergeable summary, and the sampled windows (at most max_chunks).
     # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded.
-    summaries, chunk_parts, offset = [], [], 0
-    for number, data_file in enumerate(src.files):
-        actions = read_actions(src, data_file)
-        starts = window_starts(data_file)
-        summaries.append(file_summary(actions))
-        if keep is not None:
-            lo, hi = np.searchsorted(keep, [offset, offset + len(starts)])
-            starts = starts[keep[lo:hi] - offset]
-        offset += windows_per_file[number]
-        if len(starts):
-            chunk_parts.append(actions[starts[:, None] + np.arange(H)[None, :]])
-        progress("read", number + 1, len(src.files))
-    chunks = np.concatenate(chunk_parts)
-    del chunk_parts, actions
+    with engines.pool(engine, lambda: nullcontext(None), ray_address=ray_address) as pool:
+        if pool is None:  # a unit per file: the bars move file by file
+            grouped = [[u] for u in units]
+        else:  # a task per group of files, which pays for a task's overhead
+            grouped = engines.groups(units, [u.file.rows * u.action_dim for u in units], parts=2 * pool.slots,
+                                     batch=VALUES_PER_TASK)
+
+        def tasks(fn, arg, merge=None) -> list:
+            return [_Task(tuple(g), fn, arg, merge) for g in grouped]
+
+        first = [r for part in engines.run(_run_task, tasks(_sample, normalization), pool, "read", progress,
+                                           size=lambda t: len(t.units)) for r in part]
+        summaries = [summary for summary, _ in first]
+        chunks = np.concatenate([c for _, c in first if len(c)])
+        del first
+        # The sampled windows' positions are not needed again: they need not travel with every further pass.
+        grouped = [[replace(u, picks=None) for u in g] for g in grouped]
+        def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
+            return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
+                               size=lambda t: len(t.units), merge=merge)
+
+        stats = dataset_statistics(map_files, normalization, summaries)
 
     names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
     names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
-    def reread(i: int) -> np.ndarray:  # each further pass shows as the "statistics" bar filling again
-        actions = read_actions(src, src.files[i])
-        progress("statistics", i + 1, len(src.files))
-        return actions
-
-    stats = dataset_statistics(reread, len(src.files), normalization, summaries)
     normalizer = statistics_normalizer(normalization, stats, names)
 
     progress("fit", 0, 1)

@@ -6,17 +6,25 @@ is not a quantile of the data (NOTES section 4). advtok fits its
 
 The frames are never all in memory. Each statistic is a merge of per-file
 summaries, each a pure function of one file's actions (so a distributed engine
-can compute them anywhere): count, min and max in the first pass. Quantiles
-are found exactly by rank: the per-dim ranks that ``np.quantile`` interpolates between are
-narrowed down with merged histograms over the floats' order-preserving integer
-keys, and the few values left in the bin that holds a rank are gathered and
-sorted. The result equals ``np.quantile`` on all frames bit for bit. ``meanstd``
-folds the files' sums in file order instead of merging them, to round exactly as
-numpy does.
+can compute them anywhere, in any grouping): count, min and max in the first
+pass. Quantiles are found exactly by rank: the per-dim ranks that ``np.quantile``
+interpolates between are narrowed down with merged histograms over the floats'
+order-preserving integer keys, and the few values left in the bin that holds a
+rank are gathered and sorted. The result equals ``np.quantile`` on all frames bit
+for bit. ``meanstd`` merges exact integer sums (``advtok.stages.exact_sums``), which
+add up the same in any order, and rounds once: it equals ``Normalizer.fit`` on all
+frames bit for bit.
+
+Further passes go through ``map_files(fn, arg, merge)``, which merges ``fn(actions, arg)``
+over every file: in this process, or as tasks of an engine. Every merge is exact
+and commutative (integer sums and histograms, sorted gathers), so neither the
+grouping nor the order the tasks finish in changes a bit.
 
 >>> import numpy as np
+>>> from functools import reduce
 >>> x = np.linspace(0, 1, 101)[:, None]
->>> stats = dataset_statistics(lambda i: x, 1, "quantile", [file_summary(x)])
+>>> one_file = lambda fn, arg, merge: reduce(merge, [fn(x, arg)])
+>>> stats = dataset_statistics(one_file, "quantile", [file_summary(x)])
 >>> stats[0].tolist() == np.quantile(x, 0.01, axis=0).tolist()
 True
 """
@@ -26,6 +34,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
+from advtok.stages import exact_mean, exact_sums
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 QUANTILES = (0.01, 0.99)  # the ranks advtok's "quantile" normalization maps to -1 and +1
@@ -48,30 +58,51 @@ def statistics_normalizer(mode: str | None, stats, names=None):
     return advtok.Normalizer(mode, stats[0], stats[1], tuple(names) if names is not None else None)
 
 
-def file_summary(actions: np.ndarray) -> dict:
-    """The mergeable first-pass summary of one file's actions (rows, D): count, min and max per dim."""
-    return {"count": len(actions), "min": actions.min(axis=0, initial=np.inf), "max": actions.max(axis=0, initial=-np.inf)}
+def file_summary(actions: np.ndarray, mode: str | None = None) -> dict:
+    """The mergeable first-pass summary of one file's actions (rows, D): count, min and max per dim, and
+    for ``mode="meanstd"`` the exact column sums."""
+    out = {"count": len(actions), "min": actions.min(axis=0, initial=np.inf), "max": actions.max(axis=0, initial=-np.inf)}
+    if mode == "meanstd":
+        out["sum"] = exact_sums(actions)
+    return out
 
 
 def merge_summaries(parts: list[dict]) -> dict:
     """One summary for all files."""
     out = dict(parts[0])
     for p in parts[1:]:
-        out = {"count": out["count"] + p["count"], "min": np.minimum(out["min"], p["min"]), "max": np.maximum(out["max"], p["max"])}
+        merged = {"count": out["count"] + p["count"], "min": np.minimum(out["min"], p["min"]), "max": np.maximum(out["max"], p["max"])}
+        if "sum" in out:
+            merged["sum"] = _add_sums(out["sum"], p["sum"])
+        out = merged
     return out
 
 
-def _fold_sum(acc: np.ndarray | None, x: np.ndarray) -> np.ndarray:
-    """``acc`` plus the column sums of x, added row after row from ``acc``: numpy sums axis 0 of a C-ordered
-    array that way, so folding the files in order gives the very sum of all frames at once."""
-    return x.sum(axis=0) if acc is None else np.concatenate([acc[None], x]).sum(axis=0)
+def _add_sums(a: list, b: list) -> list:
+    return [None if x is None or y is None else x + y for x, y in zip(a, b)]
 
 
-def dataset_statistics(read: Callable[[int], np.ndarray], n_files: int, mode: str | None, summaries: list[dict]):
-    """(low, high) per dim over every frame of ``n_files`` files, as ``advtok.Normalizer.fit`` computes them.
+def squared_deviation_sums(actions: np.ndarray, mean: np.ndarray) -> list:
+    """One file's part of meanstd's second pass: the exact column sums of (actions - mean)**2."""
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow becomes inf, which the Normalizer refuses
+        return exact_sums((actions - mean) ** 2)
 
-    ``read(i)`` gives file i's actions (float64, (rows, D)); ``summaries`` are the files' ``file_summary``.
-    Every further pass reads the files again, one at a time.
+
+# (fn, arg, merge) -> merge over every file of fn(actions, arg); merge is exact and commutative, so the
+# files (or groups of them) may be merged in any order.
+MapFiles = Callable[[Callable, object, Callable], object]
+
+
+def merge_rank_parts(a: dict, b: dict) -> dict:
+    """Two files' (or groups') ``rank_pass`` results as one: histograms add, gathered keys join."""
+    return {t: a[t] + b[t] for t in a}
+
+
+def dataset_statistics(map_files: MapFiles, mode: str | None, summaries: list[dict]):
+    """(low, high) per dim over every frame of the files, as ``advtok.Normalizer.fit`` computes them.
+
+    ``summaries`` are the files' ``file_summary(actions, mode)``; every further pass is one
+    ``map_files`` call, which reads the files again.
     """
     if mode is None:
         return None
@@ -81,20 +112,13 @@ def dataset_statistics(read: Callable[[int], np.ndarray], n_files: int, mode: st
     if mode == "meanstd":
         from advtok.stages import MEANSTD_SIGMAS
 
-        # A sequential fold, not a merge: bit-identical to numpy's mean and std. (Sums merged from per-file
-        # summaries would differ from it in the last bits.)
+        n = total["count"]
+        mean = exact_mean(total["sum"], n)
+        deviations = map_files(squared_deviation_sums, mean, _add_sums)
+        std = np.sqrt(exact_mean(deviations, n))
         with np.errstate(over="ignore", invalid="ignore"):  # statistics that overflow are refused by the Normalizer
-            acc = None
-            for i in range(n_files):
-                acc = _fold_sum(acc, read(i))
-            mean = acc / total["count"]
-            acc = None
-            for i in range(n_files):
-                d = read(i) - mean
-                acc = _fold_sum(acc, d * d)
-            std = np.sqrt(acc / total["count"])
             return mean - MEANSTD_SIGMAS * std, mean + MEANSTD_SIGMAS * std
-    return _quantiles(read, n_files, total)
+    return _quantiles(map_files, total)
 
 
 def _keys(x: np.ndarray) -> np.ndarray:
@@ -109,7 +133,7 @@ def _value(key: int) -> float:
     return float(np.array(bits, dtype=np.uint64).view(np.float64))
 
 
-def _quantiles(read, n_files: int, total: dict):
+def _quantiles(map_files: MapFiles, total: dict):
     n, dims = total["count"], len(total["min"])
     # np.quantile's "linear" method: the value at virtual index (n-1)*q, between two order statistics.
     virtual = (n - 1) * np.asarray(QUANTILES)
@@ -127,10 +151,7 @@ def _quantiles(read, n_files: int, total: dict):
     limit = max(BINS, GATHER // len(search))
     while len(found) < len(search):
         plan = {t: s[:2] + [_shift(s[0], s[1]) if s[3] > limit else None] for t, s in search.items() if t not in found}
-        merged: dict = {}
-        for i in range(n_files):
-            for t, part in rank_pass(read(i), plan).items():
-                merged[t] = merged[t] + part if t in merged else part  # histograms add, gathered lists join
+        merged = map_files(rank_pass, plan, merge_rank_parts)
         for t, part in merged.items():
             lo, hi, below, _ = search[t]
             shift = plan[t][2]
