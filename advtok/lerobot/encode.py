@@ -89,23 +89,10 @@ def _noop(stage: str, done: int, total: int) -> None:
 
 
 def _groups(jobs: list[FileJob], parts: int = 1) -> list[list[FileJob]]:
-    """Consecutive files in groups of about one encode batch of chunk values, so small files share a call.
-
-    There are at least ``parts`` groups (worker processes then get even shares), and the groups
-    are about equal: a file joins the group its middle falls in. A group may pass the batch size
-    a little; ``filework._tokens`` still encodes it in batches.
-    """
-    sizes = np.array([job.rows * job.horizon * job.action_dim for job in jobs], dtype=np.float64)
-    total = float(sizes.sum())
-    if total == 0:
-        return [list(jobs)] if jobs else []
-    n = max(1, parts, int(np.ceil(total / filework.FLOATS_PER_BATCH)))
-    middle = np.cumsum(sizes) - sizes / 2
-    which = np.minimum(n - 1, (middle * n / total).astype(np.int64))
-    groups = [[] for _ in range(n)]
-    for job, g in zip(jobs, which.tolist()):
-        groups[g].append(job)
-    return [g for g in groups if g]
+    """Consecutive files in groups of about one encode batch of chunk values, so small files share a call
+    (at least ``parts`` groups, about equal; ``filework._tokens`` still encodes a group in batches)."""
+    return engines.groups(jobs, [job.rows * job.horizon * job.action_dim for job in jobs], parts=parts,
+                          batch=filework.FLOATS_PER_BATCH)
 
 
 # --------------------------------------------------------------------------- the whole dataset
@@ -221,24 +208,24 @@ def encode_dataset(
                 L = fixed
                 if pool is None:  # threads over files
                     with _threads(len(jobs)) as threads:
-                        summaries = _run(encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
+                        summaries = engines.run(encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
                                          "encode", progress)
                 else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
                     groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
                               for g in _groups(jobs, parts=2 * getattr(pool, "slots", workers))]
-                    summaries = [s for g in _run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
+                    summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
             else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                 store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
                 groups = _groups(jobs, parts=1 if pool is None else 2 * getattr(pool, "slots", workers))  # even shares
-                summaries = [s for group in _run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
+                summaries = [s for group in engines.run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
                                                  progress, size=len) for s in group]
                 L = max(1, max((s.max_len for s in summaries), default=1))
                 writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
                 if store:  # threads over files
                     with _threads(len(jobs)) as threads:
-                        _run(store.write, [w for g in writes for w in g], threads, "write", progress)
+                        engines.run(store.write, [w for g in writes for w in g], threads, "write", progress)
                 else:  # a task per group, as in the first stage
-                    _run(write_files, writes, pool, "write", progress, size=len)
+                    engines.run(write_files, writes, pool, "write", progress, size=len)
         shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress, unchanged)
         frames = src.total_frames
@@ -398,31 +385,6 @@ def _threads(jobs: int):
         return
     with cf.ThreadPoolExecutor(n) as pool:
         yield pool
-
-
-def _run(fn, items: list, pool, stage: str, progress: Progress, size: Callable = lambda item: 1) -> list:
-    """Map ``fn`` over ``items`` in order, in ``pool`` (None = this process); progress counts ``size(item)``."""
-    results: list = [None] * len(items)
-    sizes = [size(item) for item in items]
-    total, done = sum(sizes), 0
-    progress(stage, 0, total)
-    if pool is None:
-        for i, item in enumerate(items):
-            results[i] = fn(item)
-            done += sizes[i]
-            progress(stage, done, total)
-        return results
-    futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
-    try:
-        for fut in cf.as_completed(futures):
-            results[futures[fut]] = fut.result()
-            done += sizes[futures[fut]]
-            progress(stage, done, total)
-    except BaseException:
-        for fut in futures:
-            fut.cancel()
-        raise
-    return results
 
 
 def _copy_other_files(src: LeRobotSource, tmp: Path, progress: Progress, unchanged: str = "copy") -> None:
