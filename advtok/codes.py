@@ -1,29 +1,40 @@
-"""The four action codes, each between normalized chunks and id sequences.
+"""The four action codes, each between normalized chunks and id sequences, and the registry of them.
 
 A code sees chunks already normalized to [-1, 1], shape (N, H, D), and knows
 nothing of raw units; ``advtok.tokenizer.Tokenizer`` adds normalization.
-Every code has the same three calls:
+Every code has the same calls:
 
     encode_flat(x)                   -> (flat int32 ids, lengths (N,), values clipped by the code range)
     encode(x)                        -> list of N int32 id arrays
     decode(flat, lengths, H, D)      -> (x (N, H, D) float64, valid (N,), reasons)
     clipped(x)                       -> how many values the code range clipped
+
+and each class says everything else about its scheme (see ``Code``): no module outside
+this one branches on scheme names. ``CODES`` maps each scheme name to its class; a new
+code is one new class there.
 """
 
 from __future__ import annotations
 
+import hashlib
+import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from advtok import backend, ragged
 from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.errors import MAX_ID, AdvtokError, NonFiniteError
-from advtok.stages import DCT, FrequencyMajor, Integers, UniformBins, dct_matrix
-from advtok.vlm import IntegerText
+from advtok.errors import (MAX_ID, AdvtokError, NonFiniteError, integer, is_integer, positive_int,
+                           positive_number)
+from advtok.manifest import BPE_FILE, MANIFEST, read_bpe, string
+from advtok.stages import DCT, FrequencyMajor, Integers, Quantize, UniformBins, check_finite, dct_matrix
+from advtok.vlm import QWEN_NAME, IntegerText, load_vlm_tokenizer
 
 # Escape reach is kept below 2**30 so that quantized codes 0..2*reach fit the int32 the loops write.
 ESCAPE_REACH_CAP = (1 << 30) - 1
+MAX_VLA0 = 1_000_000  # VLA-0 uses 1000; the text table holds every integer up to it
 
 
 def _tail(ids: np.ndarray, tail_end: int | None) -> np.ndarray:
@@ -38,8 +49,75 @@ def _outside_unit(x: np.ndarray) -> int:
     return int(np.count_nonzero((x < -1.0) | (x > 1.0)))
 
 
-class _Encodes:
-    """``encode`` as the ragged split of ``encode_flat``."""
+def check_tail_end(tail_end, name: str, n_ids: int) -> int:
+    """``tail_end`` maps code id i to ``tail_end - 1 - i``: it must leave all ``n_ids`` ids at 0 or above, in int32."""
+    if not (is_integer(tail_end) and n_ids <= tail_end <= MAX_ID + 1):
+        raise AdvtokError(f"{name} must be an integer from {n_ids} (the code's {n_ids} ids map to tail_end - 1 - id, "
+                          f"which must stay >= 0) to {MAX_ID + 1}; got {tail_end!r:.60}")
+    return int(tail_end)
+
+
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+class Code:
+    """What a code class says about its scheme; the Tokenizer, the pipeline and the reports ask it.
+
+    Class attributes (known from the scheme name alone): ``scheme``; ``PARAMS``, the fit
+    parameters it takes with their defaults; ``SWEEPABLE``, those ``report --sweep`` may vary;
+    ``COMPATS``, the compat modes it has; ``NORMALIZATION``, its default for raw data; ``CLIPS``,
+    whether its grid is finite so that normalization clips at +-1; ``ROW_WISE``, whether a chunk's
+    ids are its steps' ids in time order, each from its own values (so rows encode once); ``TEXT``,
+    whether its ids are a VLM tokenizer's text ids; ``FILES``, the files beside the manifest it reads.
+
+    Each class has ``fit(z, compat, **PARAMS)`` and ``from_manifest(params: Fields, folder, compat,
+    horizon, vlm)``, both returning ``(code, params)``: the code and the params its manifest records,
+    and ``bound(H, D)``, the round-trip bound in normalized ([-1, 1]) units for input it represents
+    unclipped. ``over`` puts an already fitted FAST code under this scheme (None: it cannot).
+    """
+
+    scheme: ClassVar[str]
+    PARAMS: ClassVar[dict]
+    SWEEPABLE: ClassVar[tuple] = ()
+    COMPATS: ClassVar[tuple] = ()
+    NORMALIZATION: ClassVar[str] = "quantile"
+    CLIPS: ClassVar[bool] = False
+    ROW_WISE: ClassVar[bool] = False
+    TEXT: ClassVar[bool] = False
+    FILES: ClassVar[tuple] = ()
+
+    @classmethod
+    def over(cls, fast: "FastCode", params: dict, vlm_tokenizer=None, separator: str = " "):
+        return None
+
+    @classmethod
+    def label(cls, params: dict) -> str:
+        """A short human name of a fitted code from its params, such as ``bins (256)``."""
+        return cls.scheme
+
+    @property
+    def fast_code(self) -> "FastCode | None":
+        """The fitted FAST code underneath (what exports to the reference layout), if any."""
+        return None
+
+    @property
+    def vlm(self):
+        """The VLM tokenizer whose text ids the code writes, if any."""
+        return None
+
+    @property
+    def vlm_ids(self) -> bool:
+        """Whether the ids already live in a VLM vocabulary: text ids, or mapped onto its tail."""
+        return self.TEXT or getattr(self, "tail_end", None) is not None
+
+    def fixed_length(self, horizon: int, action_dim: int) -> int | None:
+        """Every chunk's id count when it does not depend on the values (None: it does)."""
+        return None
+
+    def write_files(self, folder: Path) -> dict:
+        """Write the code's own files into ``folder``; returns their sha256 by name for the manifest."""
+        return {}
 
     def encode(self, x: np.ndarray) -> list[np.ndarray]:
         flat, lengths, _ = self.encode_flat(x)
@@ -47,7 +125,7 @@ class _Encodes:
 
 
 @dataclass(frozen=True, eq=False)
-class FastCode(_Encodes):
+class FastCode(Code):
     """FAST: DCT along time, ``round(coef * scale)``, frequency-major flatten, BPE.
 
     ``compat`` reproduces the reference processor: values below ``min_token``
@@ -69,6 +147,67 @@ class FastCode(_Encodes):
     compat: bool
     tail_end: int | None = None
     escape_digits: int = 0
+
+    scheme: ClassVar[str] = "fast"
+    PARAMS: ClassVar[dict] = {"scale": 10.0, "vocab_size": 1024, "tail_end": None}
+    SWEEPABLE: ClassVar[tuple] = ("scale", "vocab_size")
+    COMPATS: ClassVar[tuple] = ("pi-fast",)
+    FILES: ClassVar[tuple] = (BPE_FILE,)
+
+    @classmethod
+    def fit(cls, z, compat, *, scale, vocab_size, tail_end=None):
+        scale = positive_number(scale, "scale")
+        vocab_size = positive_int(vocab_size, "vocab_size")
+        code = _fit_fast(z, scale, vocab_size, compat, tail_end)
+        params = dict(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
+                      alphabet_size=code.alphabet_size, tail_end=tail_end)
+        if code.escape_digits:
+            params["escape_digits"] = code.escape_digits
+        if tail_end is not None:
+            check_tail_end(tail_end, "tail_end", code.vocab_size)
+        return code, params
+
+    @classmethod
+    def from_manifest(cls, params, folder, compat, horizon, vlm):
+        scale = params.get("scale", positive_number)
+        min_token = params.get("min_token", integer, -MAX_ID)
+        alphabet = params.get("alphabet_size", positive_int, MAX_ID if compat else SymbolBPE.MAX_ALPHABET)
+        vocab_size = params.get("vocab_size", positive_int, optional=bool(compat))  # reference folders may lack it
+        digits = params.get("escape_digits", integer, 0, 32, optional=True) or 0  # absent: saved before escapes
+        if not compat:
+            _check_symbol_alphabet(min_token, alphabet, digits, scale, horizon)
+        bpe = read_bpe(folder / BPE_FILE, compat, alphabet, f"{folder / MANIFEST}'s params.alphabet_size")
+        if not compat and bpe.vocab_size > vocab_size:
+            raise AdvtokError(f"params.vocab_size is {vocab_size}, but {BPE_FILE} holds {bpe.vocab_size} tokens")
+        tail_end = params.get("tail_end", check_tail_end, bpe.vocab_size, optional=True)
+        kept = {k: v for k, v in params.obj.items() if k != "separator"}
+        kept.update(scale=scale, min_token=min_token, alphabet_size=alphabet, vocab_size=vocab_size, tail_end=tail_end)
+        return cls(bpe, scale, min_token, alphabet, bool(compat), tail_end, digits), kept
+
+    @classmethod
+    def over(cls, fast, params, vlm_tokenizer=None, separator=" "):
+        return fast, {k: v for k, v in params.items() if k != "separator"}
+
+    @classmethod
+    def label(cls, params):
+        if "scale" not in params:
+            return cls.scheme
+        compat = f", {params['compat']}" if params.get("compat") else ""
+        return f"{cls.scheme} (scale {_num(params['scale'])}{compat})"
+
+    @property
+    def fast_code(self) -> "FastCode":
+        return self
+
+    def bound(self, horizon, action_dim):
+        # Rounding moves each of the H*D orthonormal coefficients by at most 1/(2 scale): an L2 bound per chunk.
+        k = (horizon or 0) * (action_dim or 0)
+        return {"kind": "l2_per_chunk", "value": 0.5 * math.sqrt(k) / self.scale if k else None}
+
+    def write_files(self, folder):
+        data = self.bpe.to_str().encode("utf-8")
+        (folder / BPE_FILE).write_bytes(data)
+        return {BPE_FILE: hashlib.sha256(data).hexdigest()}
 
     @property
     def vocab_size(self) -> int:
@@ -280,12 +419,86 @@ def unescape_symbols(symbols: np.ndarray, counts: np.ndarray, r: int, digits: in
     return values[keep], nvals, bad
 
 
+def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, tail_end: int | None) -> FastCode:
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
+        coef = Quantize(scale).forward(DCT().forward(z) if compat else DCT().sums(z)).reshape(z.shape[0], -1)
+    check_finite(coef.reshape(z.shape), "the chunks' DCT coefficients times the scale",
+                 "Finite input this large overflows the transform: normalize the chunks to [-1, 1] or lower the scale.")
+    lo, hi = int(coef.min()), int(coef.max())
+    if compat:
+        # The reference trainer: alphabet = the fitted range, byte-level BPE over chr(v - min).
+        if hi - lo > vocab_size:
+            raise AdvtokError(f"the DCT codes span {hi - lo + 1} values ({lo}..{hi}), more than vocab_size "
+                              f"{vocab_size}; normalize the chunks to [-1, 1], lower the scale or raise vocab_size")
+        bpe = ByteLevelBPE.train((coef - lo).astype(np.int64), vocab_size, hi - lo + 1)
+        return FastCode(bpe, scale, lo, hi - lo + 1, True, tail_end)
+    # advtok: in [-1, 1] no orthonormal DCT coefficient exceeds sqrt(H) (|c| <= ||x||_2 <= sqrt(H) max|x|),
+    # so the core alphabet -r..r holds every code of input within the fitted range. Values beyond it
+    # (quantile normalization leaves the tails beyond +-1) are written with escapes.
+    r = int(math.ceil(math.sqrt(z.shape[1]) * scale))
+    # The escapes reach every chunk whose values lie within twice the fitting data's largest |value|
+    # (at least 2): any window of those frames, end-of-episode padding included, and frames of the
+    # same robot the fit did not see (other episodes, windows left out by stride or max_chunks) up to
+    # twice as far out as the farthest it saw. A wider reach costs one digit per escaped value only.
+    extreme = max(1.0, float(np.abs(z).max()))
+    digits = escape_digits_for(r, int(math.ceil(2.0 * extreme * math.sqrt(z.shape[1]) * scale)))
+    code = FastCode(None, scale, -r, 2 * r + 3, False, tail_end, digits)
+    values = np.clip(coef, -code.reach, code.reach).astype(np.int64)
+    bpe = SymbolBPE.train(escape_symbols(values, r, digits), vocab_size, code.alphabet_size)
+    return FastCode(bpe, scale, -r, code.alphabet_size, False, tail_end, digits)
+
+
+def _check_symbol_alphabet(min_token: int, alphabet: int, digits: int, scale: float, horizon: int | None) -> None:
+    """advtok's own FAST alphabet is the core ``-r..r`` (r = -min_token), plus two escape symbols when
+    ``escape_digits`` > 0, and its core holds every coefficient of [-1, 1] chunks: r >= ceil(sqrt(H) * scale)."""
+    r = -min_token
+    if r < 1 or alphabet != 2 * r + 1 + 2 * (digits > 0):
+        raise AdvtokError(f"params.alphabet_size {alphabet} does not fit params.min_token {min_token}: advtok's own "
+                          f"FAST code has the symbols -r..r{' and two escapes' if digits else ''}, so min_token = -r "
+                          f"<= -1 and alphabet_size = {2 * max(r, 1) + 1 + 2 * (digits > 0)}")
+    if digits and r + (2 * r + 1) ** digits > ESCAPE_REACH_CAP:
+        raise AdvtokError(f"params.escape_digits {digits} reach past the 32-bit codes for min_token {min_token}")
+    need = math.sqrt(horizon) * scale if horizon is not None else 0.0
+    if need > MAX_ID or r < math.ceil(need):
+        raise AdvtokError(f"params.min_token {min_token} is too small for params.scale {scale} over horizon {horizon}: "
+                          f"[-1, 1] chunks reach codes of +-{need:.6g}")
+
+
 @dataclass(frozen=True, eq=False)
-class BinsCode(_Encodes):
+class BinsCode(Code):
     """Action Bins: one id per scalar, timestep-major, decoded to bin centers."""
 
     bins: int
     tail_end: int | None = None
+
+    scheme: ClassVar[str] = "bins"
+    PARAMS: ClassVar[dict] = {"bins": 256, "tail_end": None}
+    SWEEPABLE: ClassVar[tuple] = ("bins",)
+    CLIPS: ClassVar[bool] = True
+    ROW_WISE: ClassVar[bool] = True
+
+    @classmethod
+    def fit(cls, z, compat, *, bins, tail_end=None):
+        code = cls(positive_int(bins, "bins"), tail_end)
+        if tail_end is not None:
+            check_tail_end(tail_end, "tail_end", code.vocab_size)
+        return code, {"bins": code.bins, "tail_end": tail_end}
+
+    @classmethod
+    def from_manifest(cls, params, folder, compat, horizon, vlm):
+        bins = params.get("bins", positive_int)
+        tail_end = params.get("tail_end", check_tail_end, bins, optional=True)
+        return cls(bins, tail_end), {**params.obj, "bins": bins, "tail_end": tail_end}
+
+    @classmethod
+    def label(cls, params):
+        return f"bins ({params['bins']})" if "bins" in params else cls.scheme
+
+    def bound(self, horizon, action_dim):
+        return {"kind": "max_abs", "value": 1.0 / self.bins}  # half a bin of width 2/bins
+
+    def fixed_length(self, horizon, action_dim):
+        return horizon * action_dim
 
     @property
     def vocab_size(self) -> int:
@@ -325,10 +538,41 @@ class BinsCode(_Encodes):
 
 
 @dataclass(frozen=True, eq=False)
-class Vla0Code(_Encodes):
+class Vla0Code(Code):
     """VLA-0: integers 0..B as text, timestep-major, one separator between values."""
 
     text: IntegerText
+
+    scheme: ClassVar[str] = "vla0"
+    PARAMS: ClassVar[dict] = {"vla0_max": 1000, "vlm_tokenizer": None, "separator": " "}
+    SWEEPABLE: ClassVar[tuple] = ("vla0_max",)
+    NORMALIZATION: ClassVar[str] = "minmax"  # VLA-0 is defined on min/max
+    CLIPS: ClassVar[bool] = True
+    TEXT: ClassVar[bool] = True
+
+    @classmethod
+    def fit(cls, z, compat, *, vla0_max, vlm_tokenizer=None, separator=" "):
+        b = positive_int(vla0_max, "vla0_max", MAX_VLA0)
+        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
+        return cls(IntegerText(vlm, separator, b)), {"vla0_max": b, "separator": separator}
+
+    @classmethod
+    def from_manifest(cls, params, folder, compat, horizon, vlm):
+        b = params.get("vla0_max", positive_int, MAX_VLA0)
+        separator = params.get("separator", string, optional=True)
+        separator = " " if separator is None else separator
+        return cls(IntegerText(vlm, separator, b)), {**params.obj, "vla0_max": b, "separator": separator}
+
+    @classmethod
+    def label(cls, params):
+        return f"vla0 (B={params['vla0_max']})" if "vla0_max" in params else cls.scheme
+
+    @property
+    def vlm(self):
+        return self.text.vlm
+
+    def bound(self, horizon, action_dim):
+        return {"kind": "max_abs", "value": 1.0 / self.b}  # half a step of the grid 0..B over width 2
 
     @property
     def b(self) -> int:
@@ -366,11 +610,52 @@ class Vla0Code(_Encodes):
 
 
 @dataclass(frozen=True, eq=False)
-class TextualFastCode(_Encodes):
+class TextualFastCode(Code):
     """Textual FAST: FAST ids written as decimal text, read by the VLM's own tokenizer."""
 
     fast: FastCode
     text: IntegerText
+
+    scheme: ClassVar[str] = "textual-fast"
+    PARAMS: ClassVar[dict] = {"scale": 10.0, "vocab_size": 1024, "vlm_tokenizer": None, "separator": " "}
+    SWEEPABLE: ClassVar[tuple] = ("scale", "vocab_size")
+    COMPATS: ClassVar[tuple] = FastCode.COMPATS
+    TEXT: ClassVar[bool] = True
+    FILES: ClassVar[tuple] = FastCode.FILES
+    label = classmethod(FastCode.label.__func__)
+
+    @classmethod
+    def fit(cls, z, compat, *, scale, vocab_size, vlm_tokenizer=None, separator=" "):
+        return cls.over(*FastCode.fit(z, compat, scale=scale, vocab_size=vocab_size), vlm_tokenizer, separator)
+
+    @classmethod
+    def from_manifest(cls, params, folder, compat, horizon, vlm):
+        fast, kept = FastCode.from_manifest(params, folder, compat, horizon, vlm)
+        separator = params.get("separator", string, optional=True)
+        if fast.tail_end is not None:
+            raise AdvtokError("params.tail_end must be null for textual-fast, which writes ids as text")
+        return cls.over(fast, kept, vlm, " " if separator is None else separator)
+
+    @classmethod
+    def over(cls, fast, params, vlm_tokenizer=None, separator=" "):
+        if fast.tail_end is not None:
+            raise AdvtokError("textual-fast writes FAST ids as text; a tokenizer with tail_end cannot be used for it")
+        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
+        return cls(fast, IntegerText(vlm, separator, fast.vocab_size - 1)), {**params, "separator": separator}
+
+    @property
+    def fast_code(self) -> FastCode:
+        return self.fast
+
+    @property
+    def vlm(self):
+        return self.text.vlm
+
+    def bound(self, horizon, action_dim):
+        return self.fast.bound(horizon, action_dim)
+
+    def write_files(self, folder):
+        return self.fast.write_files(folder)
 
     @property
     def vocab_size(self) -> int:
@@ -393,3 +678,15 @@ class TextualFastCode(_Encodes):
             if isinstance(p, str):
                 reasons[i] = p
         return x, valid & ok, reasons
+
+
+# The registry: scheme name -> code class, in the order the schemes are listed to users.
+CODES: dict[str, type[Code]] = {c.scheme: c for c in (BinsCode, FastCode, Vla0Code, TextualFastCode)}
+SCHEMES = tuple(CODES)
+
+
+def code_class(scheme) -> type[Code]:
+    """The code class of a scheme name, or an AdvtokError listing the known ones."""
+    if isinstance(scheme, str) and scheme in CODES:
+        return CODES[scheme]
+    raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")

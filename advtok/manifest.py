@@ -22,8 +22,17 @@ def read_json(p: Path):
         raise ArtifactError(f"{p} is not readable JSON ({exc}); the tokenizer folder is damaged") from exc
 
 
+MANIFEST = "manifest.json"
+BPE_FILE = "bpe.json"
+
 DAMAGED = ("the tokenizer folder is damaged or was edited by hand: save it again from the fitted tokenizer, "
            "or refit")
+
+
+def string(v, name: str) -> str:
+    if not isinstance(v, str):
+        raise AdvtokError(f"{name} must be a string; got {shown(v)}")
+    return v
 
 
 class Fields:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -18,22 +17,17 @@ import numpy as np
 
 from advtok import __version__, ragged
 from advtok.atomic import new_directory
-from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.codes import (ESCAPE_REACH_CAP, BinsCode, FastCode, TextualFastCode, Vla0Code, escape_digits_for,
-                          escape_symbols)
+from advtok.codes import CODES, SCHEMES, Code, code_class
 from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, FrozenError, MissingExtraError,
-                           ShapeError, chunk_shape, integer, is_integer, positive_int, positive_number, shown)
-from advtok.manifest import DAMAGED, Fields, read_bpe, read_json
+                           ShapeError, chunk_shape, integer, is_integer, positive_int, shown)
+from advtok.manifest import DAMAGED, MANIFEST, Fields, read_json, string
 from advtok.pifast import CONFIG as PIFAST_CONFIG, read_reference
-from advtok.stages import DCT, NORMALIZATIONS, Normalizer, Quantize, check_finite
-from advtok.vlm import QWEN_NAME, IntegerText, VLMTokenizer, load_vlm_tokenizer
+from advtok.stages import NORMALIZATIONS, Normalizer, check_finite
+from advtok.vlm import VLMTokenizer, load_vlm_tokenizer
 
-SCHEMES = ("bins", "fast", "vla0", "textual-fast")
 COMPATS = (None, "pi-fast")
 FORMAT = "advtok-tokenizer"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-BPE_FILE = "bpe.json"
 _DEFAULT = object()
 
 
@@ -50,11 +44,10 @@ class Tokenizer:
     True
     """
 
-    def __init__(self, scheme: str, code, *, horizon: int | None, action_dim: int | None,
-                 normalizer: Normalizer | None, params: dict, vlm: VLMTokenizer | None = None,
-                 compat: str | None = None):
-        fields = {"scheme": scheme, "code": code, "horizon": horizon, "action_dim": action_dim,
-                  "normalizer": normalizer, "params": _Params(params), "vlm": vlm, "compat": compat}
+    def __init__(self, code: Code, *, horizon: int | None, action_dim: int | None, normalizer: Normalizer | None,
+                 params: dict, compat: str | None = None):
+        fields = {"code": code, "horizon": horizon, "action_dim": action_dim, "normalizer": normalizer,
+                  "params": _Params(params), "compat": compat}
         for name, value in fields.items():
             object.__setattr__(self, name, value)
 
@@ -78,6 +71,15 @@ class Tokenizer:
 
     # -- properties ---------------------------------------------------------------------
     @property
+    def scheme(self) -> str:
+        return self.code.scheme
+
+    @property
+    def vlm(self) -> VLMTokenizer | None:
+        """The VLM tokenizer of text schemes (vla0, textual-fast), else None."""
+        return self.code.vlm
+
+    @property
     def vocab_size(self) -> int:
         """Size of the id space the ids live in (the VLM's for text schemes)."""
         tail = self.params.get("tail_end")
@@ -95,12 +97,18 @@ class Tokenizer:
     @property
     def bound(self) -> dict:
         """The round-trip bound of this code in normalized ([-1, 1]) units, for unclipped input."""
-        if self.scheme in ("fast", "textual-fast"):
-            k = (self.horizon or 0) * (self.action_dim or 0)
-            return {"kind": "l2_per_chunk", "value": 0.5 * math.sqrt(k) / self.params["scale"] if k else None}
-        if self.scheme == "bins":
-            return {"kind": "max_abs", "value": 1.0 / self.params["bins"]}
-        return {"kind": "max_abs", "value": 1.0 / self.params["vla0_max"]}
+        return self.code.bound(self.horizon, self.action_dim)
+
+    def fixed_length(self, horizon: int | None = None, action_dim: int | None = None) -> int | None:
+        """Every chunk's id count when the code fixes it (Action Bins: H x D), else None; H and D default to
+        the tokenizer's own."""
+        h, d = horizon or self.horizon, action_dim or self.action_dim
+        return self.code.fixed_length(h, d) if h and d else None
+
+    @property
+    def row_wise(self) -> bool:
+        """A chunk's ids are its steps' ids in time order, each from its own values: rows may be encoded once."""
+        return self.code.ROW_WISE
 
     # -- normalization -----------------------------------------------------------------
     def normalize(self, x: np.ndarray) -> np.ndarray:
@@ -300,23 +308,13 @@ class Tokenizer:
         """The same fitted FAST code under another scheme: ``fast`` <-> ``textual-fast``."""
         if scheme == self.scheme:
             return self
-        fast = self.code.fast if isinstance(self.code, TextualFastCode) else self.code
-        if not isinstance(fast, FastCode) or scheme not in ("fast", "textual-fast"):
+        fast, target = self.code.fast_code, CODES.get(scheme)
+        shared = target.over(fast, dict(self.params), vlm_tokenizer, separator) if fast and target else None
+        if shared is None:
             raise AdvtokError(f"a {self.scheme} tokenizer cannot serve as {scheme}; only fast and textual-fast share "
                               "a fitted code. Fit a new tokenizer for that scheme")
-        params = dict(self.params)
-        if scheme == "fast":
-            params.pop("separator", None)
-            return Tokenizer("fast", fast, horizon=self.horizon, action_dim=self.action_dim,
-                             normalizer=self.normalizer, params=params, compat=self.compat)
-        if fast.tail_end is not None:
-            raise AdvtokError("textual-fast writes FAST ids as text; a tokenizer with tail_end cannot be used for it")
-        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
-        params["separator"] = separator
-        text = IntegerText(vlm, separator, fast.vocab_size - 1)
-        return Tokenizer("textual-fast", TextualFastCode(fast, text), horizon=self.horizon,
-                         action_dim=self.action_dim, normalizer=self.normalizer, params=params, vlm=vlm,
-                         compat=self.compat)
+        return Tokenizer(shared[0], horizon=self.horizon, action_dim=self.action_dim, normalizer=self.normalizer,
+                         params=shared[1], compat=self.compat)
 
     def save(self, path, overwrite: bool = False, *, sources=(), extra: dict | None = None) -> Path:
         """Write a directory with ``manifest.json`` (and ``bpe.json`` for FAST codes), atomically.
@@ -333,12 +331,7 @@ class Tokenizer:
 
     def write_into(self, tmp: Path) -> None:
         """Write the artifact's files into the existing, empty folder ``tmp`` (``save`` makes it atomic)."""
-        files = {}
-        fast = _fast_of(self.code)
-        if fast is not None:
-            data = fast.bpe.to_str().encode("utf-8")
-            (tmp / BPE_FILE).write_bytes(data)
-            files[BPE_FILE] = hashlib.sha256(data).hexdigest()
+        files = self.code.write_files(tmp)
         manifest = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -394,25 +387,6 @@ def _encode_rows(encode, z: np.ndarray) -> tuple[list, np.ndarray, np.ndarray, i
             return [], np.zeros(1, dtype=np.int64), np.zeros(1, dtype=bool), 0
     a, b = _encode_rows(encode, z[: n // 2]), _encode_rows(encode, z[n // 2 :])
     return a[0] + b[0], np.concatenate([a[1], b[1]]), np.concatenate([a[2], b[2]]), a[3] + b[3]
-
-
-MAX_VLA0 = 1_000_000  # VLA-0 uses 1000; the text table holds every integer up to it
-
-
-def check_tail_end(tail_end, name: str, n_ids: int) -> int:
-    """``tail_end`` maps code id i to ``tail_end - 1 - i``: it must leave all ``n_ids`` ids at 0 or above, in int32."""
-    if not (is_integer(tail_end) and n_ids <= tail_end <= MAX_ID + 1):
-        raise AdvtokError(f"{name} must be an integer from {n_ids} (the code's {n_ids} ids map to tail_end - 1 - id, "
-                          f"which must stay >= 0) to {MAX_ID + 1}; got {tail_end!r:.60}")
-    return int(tail_end)
-
-
-def _fast_of(code) -> FastCode | None:
-    if isinstance(code, FastCode):
-        return code
-    if isinstance(code, TextualFastCode):
-        return code.fast
-    return None
 
 
 def _as_ragged(ids, lengths=None, side: str = "right") -> tuple[np.ndarray, np.ndarray]:
@@ -476,16 +450,9 @@ def _as_ragged(ids, lengths=None, side: str = "right") -> tuple[np.ndarray, np.n
 
 
 # -- fit ------------------------------------------------------------------------------------
-# The fit parameters each scheme takes, and their defaults; a value given for a scheme that does not
-# take it is refused rather than ignored.
-SCHEME_PARAMS = {
-    "fast": ("scale", "vocab_size", "tail_end"),
-    "textual-fast": ("scale", "vocab_size", "vlm_tokenizer", "separator"),
-    "bins": ("bins", "tail_end"),
-    "vla0": ("vla0_max", "vlm_tokenizer", "separator"),
-}
-FIT_DEFAULTS = {"scale": 10.0, "vocab_size": 1024, "bins": 256, "vla0_max": 1000, "separator": " ",
-                "tail_end": None, "vlm_tokenizer": None}
+# Every fit parameter and its default (each code class lists those it takes); a value given for a
+# scheme that does not take it is refused rather than ignored.
+FIT_DEFAULTS = {name: default for cls in CODES.values() for name, default in cls.PARAMS.items()}
 
 
 def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given) -> dict:
@@ -500,16 +467,16 @@ def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given)
     Traceback (most recent call last):
     advtok.errors.AdvtokError: vocab_size=77 does not apply to the bins scheme, which takes bins; leave it out or choose a scheme that uses it
     """
-    if scheme not in SCHEMES:
-        raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")
+    cls = code_class(scheme)
     if compat not in COMPATS:
         raise AdvtokError(f"unknown compat {compat!r}: expected None (advtok's own BPE) or 'pi-fast'")
-    if compat and scheme not in ("fast", "textual-fast"):
-        raise AdvtokError(f"{spell('compat')}={compat!r} applies to the fast and textual-fast schemes, not {scheme!r}")
+    if compat and compat not in cls.COMPATS:
+        having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)
+        raise AdvtokError(f"{spell('compat')}={compat!r} applies to the {having} schemes, not {scheme!r}")
     unknown = sorted(set(given) - set(FIT_DEFAULTS))
     if unknown:
         raise AdvtokError(f"unknown fit parameter(s) {', '.join(unknown)}; expected some of {', '.join(FIT_DEFAULTS)}")
-    takes = [n for n in SCHEME_PARAMS[scheme] if n in given]  # of the parameters this caller has
+    takes = [n for n in cls.PARAMS if n in given]  # of the parameters this caller has
     for name, value in given.items():
         if value is not None and name not in takes:
             raise AdvtokError(
@@ -539,7 +506,7 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | 
     """
     p = check_fit_params(scheme, compat, scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max,
                          vlm_tokenizer=vlm_tokenizer, separator=separator, tail_end=tail_end)
-    scale, vocab_size, bins, vla0_max, separator = (p[k] for k in ("scale", "vocab_size", "bins", "vla0_max", "separator"))
+    cls = code_class(scheme)
     x = np.asarray(chunks)
     if x.ndim != 3 or x.shape[0] == 0 or 0 in x.shape:
         raise ShapeError(f"fit needs raw action chunks of shape (N, H, D) with N >= 1; got shape {x.shape}")
@@ -548,7 +515,7 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | 
     check_finite(x)
     n, h, d = x.shape
     if normalization is _DEFAULT:
-        normalization = None if compat else ("minmax" if scheme == "vla0" else "quantile")
+        normalization = None if compat else cls.NORMALIZATION
     if isinstance(normalization, Normalizer):
         normalizer = normalization
         if normalizer.action_dim != d:
@@ -560,64 +527,12 @@ def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | 
     if normalizer is not None:
         # Whether values beyond the fitted range clip is the code's to say, not the statistics': the
         # finite grids of bins and vla0 need [-1, 1]; FAST encodes values beyond it, as openpi does.
-        normalizer = normalizer.with_clip(scheme in ("bins", "vla0"))
+        normalizer = normalizer.with_clip(cls.CLIPS)
     if normalizer is None and not np.issubdtype(x.dtype, np.floating):
         x = x.astype(np.float64)
     z = normalizer.normalize(x) if normalizer is not None else x
-    params: dict = {}
-    vlm = None
-    if scheme in ("fast", "textual-fast"):
-        scale = positive_number(scale, "scale")
-        vocab_size = positive_int(vocab_size, "vocab_size")
-        code = _fit_fast(z, scale, vocab_size, compat, tail_end)
-        params.update(scale=scale, vocab_size=vocab_size, min_token=code.min_token,
-                      alphabet_size=code.alphabet_size, tail_end=tail_end)
-        if code.escape_digits:
-            params["escape_digits"] = code.escape_digits
-    elif scheme == "bins":
-        code = BinsCode(positive_int(bins, "bins"), tail_end)
-        params.update(bins=code.bins, tail_end=tail_end)
-    else:
-        b = positive_int(vla0_max, "vla0_max", MAX_VLA0)
-        vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
-        code = Vla0Code(IntegerText(vlm, separator, b))
-        params.update(vla0_max=b, separator=separator)
-    if tail_end is not None:
-        check_tail_end(tail_end, "tail_end", code.vocab_size)
-    tok = Tokenizer("fast" if scheme == "textual-fast" else scheme, code, horizon=h, action_dim=d,
-                    normalizer=normalizer, params=params, vlm=vlm, compat=compat)
-    if scheme == "textual-fast":
-        tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm_tokenizer, separator=separator)
-    return tok
-
-
-def _fit_fast(z: np.ndarray, scale: float, vocab_size: int, compat: str | None, tail_end: int | None) -> FastCode:
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused just below
-        coef = Quantize(scale).forward(DCT().forward(z) if compat else DCT().sums(z)).reshape(z.shape[0], -1)
-    check_finite(coef.reshape(z.shape), "the chunks' DCT coefficients times the scale",
-                 "Finite input this large overflows the transform: normalize the chunks to [-1, 1] or lower the scale.")
-    lo, hi = int(coef.min()), int(coef.max())
-    if compat:
-        # The reference trainer: alphabet = the fitted range, byte-level BPE over chr(v - min).
-        if hi - lo > vocab_size:
-            raise AdvtokError(f"the DCT codes span {hi - lo + 1} values ({lo}..{hi}), more than vocab_size "
-                              f"{vocab_size}; normalize the chunks to [-1, 1], lower the scale or raise vocab_size")
-        bpe = ByteLevelBPE.train((coef - lo).astype(np.int64), vocab_size, hi - lo + 1)
-        return FastCode(bpe, scale, lo, hi - lo + 1, True, tail_end)
-    # advtok: in [-1, 1] no orthonormal DCT coefficient exceeds sqrt(H) (|c| <= ||x||_2 <= sqrt(H) max|x|),
-    # so the core alphabet -r..r holds every code of input within the fitted range. Values beyond it
-    # (quantile normalization leaves the tails beyond +-1) are written with escapes.
-    r = int(math.ceil(math.sqrt(z.shape[1]) * scale))
-    # The escapes reach every chunk whose values lie within twice the fitting data's largest |value|
-    # (at least 2): any window of those frames, end-of-episode padding included, and frames of the
-    # same robot the fit did not see (other episodes, windows left out by stride or max_chunks) up to
-    # twice as far out as the farthest it saw. A wider reach costs one digit per escaped value only.
-    extreme = max(1.0, float(np.abs(z).max()))
-    digits = escape_digits_for(r, int(math.ceil(2.0 * extreme * math.sqrt(z.shape[1]) * scale)))
-    code = FastCode(None, scale, -r, 2 * r + 3, False, tail_end, digits)
-    values = np.clip(coef, -code.reach, code.reach).astype(np.int64)
-    bpe = SymbolBPE.train(escape_symbols(values, r, digits), vocab_size, code.alphabet_size)
-    return FastCode(bpe, scale, -r, code.alphabet_size, False, tail_end, digits)
+    code, params = cls.fit(z, compat, **{name: p[name] for name in cls.PARAMS})
+    return Tokenizer(code, horizon=h, action_dim=d, normalizer=normalizer, params=params, compat=compat)
 
 
 # -- load -----------------------------------------------------------------------------------
@@ -636,7 +551,7 @@ def load(path, vlm_tokenizer=None) -> Tokenizer:
         return _load_artifact(path, vlm_tokenizer)
     if (path / PIFAST_CONFIG).is_file():  # the reference has no normalization: its input is already in [-1, 1]
         code, h, d, params = read_reference(path)
-        return Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=None, params=params, compat="pi-fast")
+        return Tokenizer(code, horizon=h, action_dim=d, normalizer=None, params=params, compat="pi-fast")
     raise ArtifactError(f"{path} holds neither {MANIFEST} (an advtok tokenizer) nor processor_config.json "
                         "(a pi-FAST processor); point at the folder that `save` or the reference wrote")
 
@@ -666,12 +581,6 @@ def _boolean(v, name: str) -> bool:
     return v
 
 
-def _text(v, name: str) -> str:
-    if not isinstance(v, str):
-        raise AdvtokError(f"{name} must be a string; got {shown(v)}")
-    return v
-
-
 def _reals(v, name: str) -> list:
     """A list of JSON numbers (NaN and inf included: the Normalizer names those itself)."""
     ok = isinstance(v, list) and all(isinstance(t, float) or is_integer(t) and abs(t) < 2**1023 for t in v)
@@ -696,73 +605,26 @@ def _from_manifest(path: Path, m: Fields, vlm_tokenizer=None) -> Tokenizer:
         raise ArtifactError(f"{path} uses manifest format {version!r}; this advtok reads up to {FORMAT_VERSION}. "
                             "Upgrade advtok to load it")
     m.get("format_version", positive_int)
-    m.get("advtok_version", _text, optional=True)
-    scheme = m.get("scheme", _one_of, SCHEMES)
-    fast_like = scheme in ("fast", "textual-fast")
+    m.get("advtok_version", string, optional=True)
+    cls = CODES[m.get("scheme", _one_of, SCHEMES)]
     compat = m.get("compat", _one_of, COMPATS[1:], optional=True)
-    if compat and not fast_like:
-        raise AdvtokError(f"compat is {compat!r}, which only the fast and textual-fast schemes have; scheme is {scheme!r}")
+    if compat and compat not in cls.COMPATS:
+        having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)
+        raise AdvtokError(f"compat is {compat!r}, which only the {having} schemes have; scheme is {cls.scheme!r}")
     h = m.get("horizon", positive_int, optional=True)
     d = m.get("action_dim", positive_int, optional=True)
     if h is not None and d is not None:
         chunk_shape(h, d)
-    _verify_files(path, m.sub("files", optional=True), required=(BPE_FILE,) if fast_like else ())
+    _verify_files(path, m.sub("files", optional=True), required=cls.FILES)
     normalizer = _normalizer(m.sub("normalization", optional=True), d)
     params = m.sub("params")
     spec = m.sub("vlm", optional=True)
-    if (spec is not None) != (scheme in ("vla0", "textual-fast")):
+    if (spec is not None) != cls.TEXT:
         raise AdvtokError(f"vlm must be {'an object naming the VLM tokenizer' if spec is None else 'null'} for the "
-                          f"{scheme} scheme")
+                          f"{cls.scheme} scheme")
     vlm = _resolve_vlm(spec, vlm_tokenizer, file) if spec is not None else None
-    if fast_like:
-        scale = params.get("scale", positive_number)
-        min_token = params.get("min_token", integer, -MAX_ID)
-        alphabet = params.get("alphabet_size", positive_int, MAX_ID if compat else SymbolBPE.MAX_ALPHABET)
-        vocab_size = params.get("vocab_size", positive_int, optional=bool(compat))  # reference folders may lack it
-        digits = params.get("escape_digits", integer, 0, 32, optional=True) or 0  # absent: saved before escapes
-        if not compat:
-            _check_symbol_alphabet(min_token, alphabet, digits, scale, h)
-        bpe = read_bpe(path / BPE_FILE, compat, alphabet, f"{file}'s params.alphabet_size")
-        if not compat and bpe.vocab_size > vocab_size:
-            raise AdvtokError(f"params.vocab_size is {vocab_size}, but {BPE_FILE} holds {bpe.vocab_size} tokens")
-        tail_end = params.get("tail_end", check_tail_end, bpe.vocab_size, optional=True)
-        separator = params.get("separator", _text, optional=True)
-        if scheme == "textual-fast" and tail_end is not None:
-            raise AdvtokError("params.tail_end must be null for textual-fast, which writes ids as text")
-        code = FastCode(bpe, scale, min_token, alphabet, bool(compat), tail_end, digits)
-        kept = {k: v for k, v in params.obj.items() if k != "separator"}
-        kept.update(scale=scale, min_token=min_token, alphabet_size=alphabet, vocab_size=vocab_size, tail_end=tail_end)
-        tok = Tokenizer("fast", code, horizon=h, action_dim=d, normalizer=normalizer, params=kept, compat=compat)
-        if scheme == "textual-fast":
-            tok = tok.as_scheme("textual-fast", vlm_tokenizer=vlm, separator=" " if separator is None else separator)
-        return tok
-    if scheme == "bins":
-        bins = params.get("bins", positive_int)
-        tail_end = params.get("tail_end", check_tail_end, bins, optional=True)
-        return Tokenizer("bins", BinsCode(bins, tail_end), horizon=h, action_dim=d, normalizer=normalizer,
-                         params={**params.obj, "bins": bins, "tail_end": tail_end})
-    b = params.get("vla0_max", positive_int, MAX_VLA0)
-    separator = params.get("separator", _text, optional=True)
-    separator = " " if separator is None else separator
-    code = Vla0Code(IntegerText(vlm, separator, b))
-    return Tokenizer("vla0", code, horizon=h, action_dim=d, normalizer=normalizer,
-                     params={**params.obj, "vla0_max": b, "separator": separator}, vlm=vlm)
-
-
-def _check_symbol_alphabet(min_token: int, alphabet: int, digits: int, scale: float, horizon: int | None) -> None:
-    """advtok's own FAST alphabet is the core ``-r..r`` (r = -min_token), plus two escape symbols when
-    ``escape_digits`` > 0, and its core holds every coefficient of [-1, 1] chunks: r >= ceil(sqrt(H) * scale)."""
-    r = -min_token
-    if r < 1 or alphabet != 2 * r + 1 + 2 * (digits > 0):
-        raise AdvtokError(f"params.alphabet_size {alphabet} does not fit params.min_token {min_token}: advtok's own "
-                          f"FAST code has the symbols -r..r{' and two escapes' if digits else ''}, so min_token = -r "
-                          f"<= -1 and alphabet_size = {2 * max(r, 1) + 1 + 2 * (digits > 0)}")
-    if digits and r + (2 * r + 1) ** digits > ESCAPE_REACH_CAP:
-        raise AdvtokError(f"params.escape_digits {digits} reach past the 32-bit codes for min_token {min_token}")
-    need = math.sqrt(horizon) * scale if horizon is not None else 0.0
-    if need > MAX_ID or r < math.ceil(need):
-        raise AdvtokError(f"params.min_token {min_token} is too small for params.scale {scale} over horizon {horizon}: "
-                          f"[-1, 1] chunks reach codes of +-{need:.6g}")
+    code, kept = cls.from_manifest(params, path, compat, h, vlm)
+    return Tokenizer(code, horizon=h, action_dim=d, normalizer=normalizer, params=kept, compat=compat)
 
 
 def _verify_files(path: Path, files: "Fields | None", required: tuple) -> None:
@@ -803,7 +665,7 @@ def _normalizer(f: "Fields | None", action_dim: int | None) -> Normalizer | None
 
 
 def _resolve_vlm(spec: Fields, override=None, file: Path | None = None) -> VLMTokenizer:
-    name = spec.get("name", _text)
+    name = spec.get("name", string)
     digest = spec.get("sha256", _sha256)
     try:
         vlm = load_vlm_tokenizer(override if override is not None else name)

@@ -199,7 +199,7 @@ def encode_dataset(
             shutil.copytree(tok_dir, tok_copy)
         jobs = file_jobs(src, H, tok_copy, scratch)
         keep_tokenizer(str(tok_copy), tok)  # this process has it loaded already (and forked workers inherit it)
-        fixed = _fixed_length(tok, H, src.action_dim)
+        fixed = tok.fixed_length(H, src.action_dim)
         if workers is None:
             workers = (os.cpu_count() or 1) if tok.vlm is None else 1
         local = lambda: _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None)  # noqa: E731
@@ -315,11 +315,6 @@ def _version() -> str:
         return metadata.version("advtok")
     except Exception:  # running from a source tree
         return getattr(advtok, "__version__", "unknown")
-
-
-def _fixed_length(tok, horizon: int, action_dim: int) -> int | None:
-    """L when every chunk's sequence has the same length whatever the actions (Action Bins: H x D ids)."""
-    return horizon * action_dim if tok.scheme == "bins" else None
 
 
 def file_jobs(src: LeRobotSource, horizon: int, tokenizer_dir: Path, scratch: Path) -> list[FileJob]:

@@ -120,11 +120,6 @@ class _Tokens:
         )
 
 
-# Codes whose ids for a chunk are its steps' ids in time order, each step's from its own values alone
-# (Action Bins: one id per scalar, timestep-major). Their steps are encoded once per row and gathered.
-ROW_WISE_SCHEMES = ("bins",)
-
-
 def _chunk_count(count, rows: np.ndarray, weight: np.ndarray, horizon: int, of_rows=None):
     """An elementwise ``count`` summed over every chunk's values, computed from the rows.
 
@@ -194,7 +189,7 @@ def _tokens(files: list[_Rows]) -> list[_Tokens]:
     over rows, instead of one small call per file.
     """
     tok = tokenizer_at(files[0].job.tokenizer_dir)
-    if tok.scheme in ROW_WISE_SCHEMES:
+    if tok.row_wise:  # a chunk's ids are its steps' ids: each row is encoded once and gathered
         return [_row_wise_tokens(f.job, tok, f.z, f.start, f.stop, f.clipped_normalization) for f in files]
     horizon, dim = files[0].job.horizon, files[0].job.action_dim
     z = _cat([f.z for f in files], np.float64)
