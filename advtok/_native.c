@@ -11,6 +11,7 @@
  *   tokens_to_values              decode: ids -> code values -> (value + offset) / scale
  *   gather_bytes                  decode: ids -> the bytes of their tokens
  *   text_ids                      integers -> VLM ids through a per-integer table (vla0, textual-fast)
+ *   parse_digits                  decode: VLM digit ids -> integers (vla0, textual-fast)
  *   layout_rows                   advtok/verify.py's row layout (ids, masks, positions)
  *
  * Arrays come in C-contiguous with the dtypes the loader checks; callers own every output array.
@@ -686,6 +687,50 @@ EXPORT int64_t text_ids(const int64_t *vals, const int64_t *counts, int64_t n_ro
         lengths[i] = o - start;
     }
     return total;
+}
+
+/* VLM ids -> integers, the inverse of text_ids when every digit and the separator is one token.
+ * codes[id]: 0..9 a digit, 10 the separator, -1 anything else (ids outside 0..n_codes - 1 too). state[i]:
+ * 0 the row is numbers of 1..width digits without a leading zero, one separator between two (or the row
+ * is empty); its counts[i] values go to vals. 2 such a row holding a value above max_value (its values are
+ * written too, for the message). 1 anything else: no values; the caller reads that row as text. vals
+ * holds at most one value per id. Returns the values written. */
+EXPORT int64_t parse_digits(const int64_t *flat, const int64_t *lengths, int64_t n, const int8_t *codes,
+                            int64_t n_codes, int64_t width, int64_t max_value, int64_t *vals, int64_t *counts,
+                            int8_t *state) {
+    int64_t o = 0, p = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t *ids = flat + p;
+        int64_t len = lengths[i], start = o, digits = 0, v = 0;
+        int8_t st = 0;
+        p += len;
+        for (int64_t t = 0; t < len && !st; t++) {
+            int c = ids[t] >= 0 && ids[t] < n_codes ? codes[ids[t]] : -1;
+            if (c < 0 || (c == 10 && digits == 0) || (c < 10 && digits == 1 && v == 0) || (c < 10 && digits == width))
+                st = 1; /* not a digit; a separator first or after one; a leading zero; too many digits */
+            else if (c == 10) {
+                vals[o++] = v;
+                digits = v = 0;
+            } else {
+                v = v * 10 + c;
+                digits++;
+            }
+        }
+        if (!st && len) {
+            if (digits == 0)
+                st = 1; /* the row ends with a separator */
+            else
+                vals[o++] = v;
+        }
+        for (int64_t j = start; j < o && !st; j++)
+            if (vals[j] > max_value)
+                st = 2;
+        if (st == 1)
+            o = start;
+        counts[i] = o - start;
+        state[i] = st;
+    }
+    return o;
 }
 
 /* ---------------------------------------------------------------------------------------------- */

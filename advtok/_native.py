@@ -54,6 +54,8 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.tokens_to_values.restype = lib.gather_bytes.restype = None
     lib.text_ids.argtypes = [p, p, i64, p, p, p, i64, p, i64, p, p]
     lib.text_ids.restype = i64
+    lib.parse_digits.argtypes = [p, p, i64, p, i64, i64, i64, p, p, p]
+    lib.parse_digits.restype = i64
     lib.layout_rows.argtypes = [p, i64, p, p, i64, p, i64, ctypes.c_int, i64, i64, i64, p, p, p, p, p, p, p]
     lib.layout_rows.restype = None
     return lib, None
@@ -218,6 +220,18 @@ def text_ids(vals, counts, t_flat, t_off, t_len, sep):
     lengths = np.zeros(counts.size, dtype=np.int64)
     lib.text_ids(*args, out.ctypes.data, lengths.ctypes.data)
     return out, lengths, True
+
+
+def parse_digits(flat, lengths, codes, width, max_value):
+    """VLM ids -> (values flat int64, values per row, int8 state per row), each digit and the separator one
+    token (``codes``: id -> 0..9, 10 for the separator, -1 otherwise); see ``advtok._reference.parse_digits``."""
+    flat, lengths, codes = _c(flat, np.int64), _c(lengths, np.int64), _c(codes, np.int8)
+    n = lengths.size
+    vals = np.empty(max(flat.size, 1), dtype=np.int64)
+    counts, state = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int8)
+    o = lib.parse_digits(flat.ctypes.data, lengths.ctypes.data, n, codes.ctypes.data, codes.size, int(width),
+                         int(max_value), vals.ctypes.data, counts.ctypes.data, state.ctypes.data)
+    return vals[:o], counts, state
 
 
 def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, width):

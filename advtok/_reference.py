@@ -122,6 +122,54 @@ def text_ids(vals, counts, t_flat, t_off, t_len, sep):
     return ids.astype(np.int32), np.bincount(per_key_row, weights=klen, minlength=len(counts)).astype(np.int64), True
 
 
+def parse_digits(flat, lengths, codes, width, max_value):
+    """VLM ids -> (values flat int64, values per row, int8 state per row), where every digit and the
+    separator is one token: ``codes[id]`` is 0..9 for a digit, 10 for the separator, -1 otherwise.
+
+    State 0: the row is numbers of 1..width digits, no leading zero, one separator between two (or
+    the row is empty). State 2: such a row holding a value above ``max_value`` (its values are kept,
+    for the message). State 1: anything else; it has no values, and the caller reads it as text.
+
+    >>> codes = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, -1])
+    >>> vals, counts, state = parse_digits(np.array([1, 2, 10, 7, 0, 5, 10]), np.array([4, 3]), codes, 3, 999)
+    >>> vals.tolist(), counts.tolist(), state.tolist()
+    ([12, 7], [2, 0], [0, 1])
+    """
+    flat, lengths = np.asarray(flat, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
+    codes = np.asarray(codes)
+    n = lengths.size
+    if flat.size == 0:
+        return np.zeros(0, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int8)
+    in_vocab = (flat >= 0) & (flat < codes.size)
+    c = np.where(in_vocab, codes[np.where(in_vocab, flat, 0)], -1).astype(np.int64)
+    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    row = np.repeat(np.arange(n), lengths)
+    is_sep = c == 10
+    first = np.zeros(flat.size, dtype=bool)
+    first[bounds[:-1][lengths > 0]] = True
+    last = np.zeros(flat.size, dtype=bool)
+    last[bounds[1:][lengths > 0] - 1] = True
+    next_sep = np.concatenate([is_sep[1:], [True]])
+    num_start = ~is_sep & (first | np.concatenate([[False], is_sep[:-1]]))
+    # Bad: unknown ids, a separator at either end or twice in a row, a leading zero, too many digits.
+    bad = (c < 0) | (is_sep & (first | last)) | (is_sep & next_sep & ~last) | (num_start & (c == 0) & ~last & ~next_sep)
+    num_id = np.cumsum(num_start) - 1  # every digit belongs to the number started at or before it
+    digits = np.bincount(num_id[~is_sep], minlength=int(num_start.sum()))
+    num_row = row[num_start]
+    bad_row = (np.bincount(row, weights=bad, minlength=n) > 0) | (np.bincount(num_row, weights=digits > width,
+                                                                              minlength=n) > 0)
+    # Each digit times its power of ten, summed per number (exact in float64 for width <= 15).
+    dig = ~is_sep & ~bad_row[row]
+    nid = num_id[dig]
+    power = digits[nid] - 1 - (np.flatnonzero(dig) - np.flatnonzero(num_start)[nid])
+    vals = np.rint(np.bincount(nid, weights=c[dig] * 10.0 ** power, minlength=digits.size)).astype(np.int64)
+    kept = ~bad_row[num_row]
+    vals, num_row = vals[kept], num_row[kept]
+    counts = np.bincount(num_row, minlength=n).astype(np.int64)
+    state = np.where(bad_row, 1, np.where(np.bincount(num_row, weights=vals > max_value, minlength=n) > 0, 2, 0))
+    return vals, counts, state.astype(np.int8)
+
+
 def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, width):
     """Rows ``head + actions[m] + suffix`` padded to ``width`` (left or right), with their masks.
 

@@ -20,6 +20,7 @@ dct_quantize = _impl.dct_quantize
 tokens_to_values = _impl.tokens_to_values
 gather_bytes = _impl.gather_bytes
 text_ids = _impl.text_ids
+parse_digits = _impl.parse_digits
 layout_rows = _impl.layout_rows
 encode_symbol_rows = _native.encode_symbol_rows if NATIVE else None
 encode_byte_rows = _native.encode_byte_rows if NATIVE else None

@@ -594,18 +594,16 @@ class Vla0Code(Code):
     def decode(self, flat, lengths, h: int, d: int):
         k = h * d
         n = len(lengths)
+        vals, counts, ok, reasons = self.text.parse_flat(flat, lengths)
+        valid = ok & (counts == k)
+        for i in np.flatnonzero(ok & ~valid).tolist():
+            reasons[i] = f"has {int(counts[i])} integers, expected {k} (H={h} x D={d})"
+        if valid.all():
+            return Integers(self.b).inverse(vals).reshape(n, h, d), valid, reasons
         x = np.zeros((n, k))
-        valid = np.zeros(n, dtype=bool)
-        reasons: list[str | None] = [None] * n
-        parsed = self.text.decode_flat(flat, lengths)
-        for i, vals in enumerate(parsed):
-            if isinstance(vals, str):
-                reasons[i] = vals
-            elif vals.size != k:
-                reasons[i] = f"has {vals.size} integers, expected {k} (H={h} x D={d})"
-            else:
-                x[i] = Integers(self.b).inverse(vals)
-                valid[i] = True
+        rows = np.flatnonzero(valid)
+        if rows.size:
+            x[rows] = Integers(self.b).inverse(vals[(np.cumsum(counts) - counts)[rows][:, None] + np.arange(k)])
         return x.reshape(n, h, d), valid, reasons
 
 
@@ -669,14 +667,10 @@ class TextualFastCode(Code):
         return (*self.text.encode_flat(flat, lengths), clipped)
 
     def decode(self, flat, lengths, h: int, d: int):
-        parsed = self.text.decode_flat(flat, lengths)
-        ok = np.array([not isinstance(p, str) for p in parsed], dtype=bool)
-        fast_seqs = [p if isinstance(p, np.ndarray) else np.zeros(0, dtype=np.int64) for p in parsed]
-        f_flat, f_len = ragged.concat(fast_seqs)
-        x, valid, reasons = self.fast.decode(f_flat, f_len, h, d)
-        for i, p in enumerate(parsed):
-            if isinstance(p, str):
-                reasons[i] = p
+        vals, counts, ok, text_reasons = self.text.parse_flat(flat, lengths)
+        x, valid, reasons = self.fast.decode(vals, counts, h, d)  # a row that is not text has no ids here
+        for i in np.flatnonzero(~ok).tolist():
+            reasons[i] = text_reasons[i]
         return x, valid & ok, reasons
 
 

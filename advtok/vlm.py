@@ -277,57 +277,45 @@ class IntegerText:
         codes[int(sep[0])] = 10
         return codes
 
-    def decode_flat(self, flat: np.ndarray, lengths: np.ndarray) -> list["np.ndarray | str"]:
-        """Like ``decode`` on ragged ids; rows that are plain digits and separators parse as arrays."""
-        codes = self._codes
-        bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    def parse_flat(self, flat: np.ndarray, lengths: np.ndarray):
+        """Ragged VLM ids -> (integers flat int64, integers per row, ok per row, reasons).
+
+        Rows of digit and separator ids parse in one compiled pass (``advtok.backend.parse_digits``);
+        the rest go through the VLM's text and ``parse``. A row that is not a strict rendering has no
+        integers, ok False and a reason; other rows' reasons are None.
+        """
+        flat, lengths = np.asarray(flat, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
         n = len(lengths)
-        if codes is None or flat.size == 0:
-            return self.decode([flat[bounds[i]:bounds[i + 1]] for i in range(n)])
-        row = np.repeat(np.arange(n), lengths)
-        in_vocab = (flat >= 0) & (flat < codes.size)
-        c = np.where(in_vocab, codes[np.where(in_vocab, flat, 0)], -1).astype(np.int64)
-        is_sep = c == 10
-        starts = bounds[:-1]
-        first = np.zeros(flat.size, dtype=bool)
-        first[starts[lengths > 0]] = True
-        last = np.zeros(flat.size, dtype=bool)
-        last[bounds[1:][lengths > 0] - 1] = True
-        num_start = ~is_sep & (first | np.concatenate([[False], is_sep[:-1]]))
-        # Bad: unknown ids, a separator at either end or twice in a row, a leading zero, too many digits.
-        bad_tok = (c < 0) | (is_sep & (first | last)) | (is_sep & np.concatenate([is_sep[1:], [False]]) & ~last)
-        bad_tok |= num_start & (c == 0) & ~last & ~np.concatenate([is_sep[1:], [True]])
-        num_id = np.cumsum(num_start) - 1
-        digits = np.bincount(num_id[~is_sep], minlength=int(num_start.sum())) if num_start.any() else np.zeros(0, int)
-        width = len(str(self.max_value))
-        bad_row = np.bincount(row, weights=bad_tok, minlength=n) > 0
-        if digits.size:
-            bad_row |= np.bincount(row[num_start], weights=digits > width, minlength=n) > 0
-        out: list[np.ndarray | str] = [None] * n  # type: ignore[list-item]
-        good = ~bad_row
-        if good.any() and num_start.any():
-            dig = ~is_sep & good[row]
-            nid = num_id[dig]
-            # position from the number's end: digits - 1 - index within the number
-            start_of = np.flatnonzero(num_start)
-            within = np.flatnonzero(dig) - start_of[nid]
-            power = np.clip(digits[nid] - 1 - within, 0, width)
-            vals = np.bincount(nid, weights=c[dig] * 10.0 ** power, minlength=digits.size)
-            vals = np.rint(vals).astype(np.int64)
-            per_row = np.bincount(row[num_start], minlength=n)
-            row_num_start = np.concatenate([[0], np.cumsum(per_row)])
-            for i in np.flatnonzero(good).tolist():
-                v = vals[row_num_start[i]:row_num_start[i + 1]]
-                out[i] = v if not v.size or v.max() <= self.max_value else (
-                    f"value {int(v.max())} is above the largest code {self.max_value}")
-        for i in np.flatnonzero(good).tolist():
-            if out[i] is None:
-                out[i] = np.zeros(0, dtype=np.int64)
-        rest = np.flatnonzero(bad_row).tolist()
-        if rest:
-            for i, r in zip(rest, self.decode([flat[bounds[i]:bounds[i + 1]] for i in rest])):
-                out[i] = r
-        return out
+        if self._codes is None:
+            vals, counts, state = np.zeros(0, np.int64), np.zeros(n, np.int64), np.ones(n, np.int8)
+        else:
+            vals, counts, state = backend.parse_digits(flat, lengths, self._codes, len(str(self.max_value)),
+                                                       self.max_value)
+        reasons: list[str | None] = [None] * n
+        odd = np.flatnonzero(state != 0)
+        if not odd.size:
+            return vals, counts, np.ones(n, dtype=bool), reasons
+        starts, bounds = np.cumsum(counts) - counts, np.concatenate([[0], np.cumsum(lengths)])
+        as_text = odd[state[odd] == 1].tolist()
+        parsed = dict(zip(as_text, self.decode([flat[bounds[i]:bounds[i + 1]] for i in as_text])))
+        rows = []
+        for i in odd.tolist():
+            p = parsed.get(i)
+            if p is None:
+                p = f"value {int(vals[starts[i]:starts[i] + counts[i]].max())} is above the largest code {self.max_value}"
+            reasons[i] = p if isinstance(p, str) else None
+            rows.append(np.zeros(0, np.int64) if isinstance(p, str) else p)
+        redone = state != 0
+        vals, counts = ragged.merge_rows(redone, (vals[np.repeat(~redone, counts)], counts[~redone]),
+                                         ragged.concat(rows))
+        ok = np.ones(n, dtype=bool)
+        ok[[i for i in odd.tolist() if reasons[i] is not None]] = False
+        return vals, counts, ok, reasons
+
+    def decode_flat(self, flat: np.ndarray, lengths: np.ndarray) -> list["np.ndarray | str"]:
+        """Like ``decode`` on ragged ids: per row, its integers or the reason it is not a strict rendering."""
+        vals, counts, _, reasons = self.parse_flat(flat, lengths)
+        return [v if r is None else r for v, r in zip(ragged.split(vals, counts), reasons)]
 
     def decode(self, seqs) -> list["np.ndarray | str"]:
         """VLM ids -> integer arrays, or a reason string where the text is not a strict rendering."""

@@ -36,7 +36,8 @@ def use_reference(monkeypatch, tok=None):
     without the C library would; ``tok``'s BPE drops its C merge table too."""
     from advtok import _reference, backend
 
-    for name in ("quantize", "dct", "dct_quantize", "tokens_to_values", "gather_bytes", "text_ids", "layout_rows"):
+    for name in ("quantize", "dct", "dct_quantize", "tokens_to_values", "gather_bytes", "text_ids", "parse_digits",
+                 "layout_rows"):
         monkeypatch.setattr(backend, name, getattr(_reference, name))
     for name in ("encode_symbol_rows", "encode_byte_rows", "build_table"):
         monkeypatch.setattr(backend, name, None)

@@ -243,6 +243,18 @@ def test_text_ids_match_the_reference(rows, sep):
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[0].dtype == want[0].dtype
 
 
+@settings(max_examples=300, deadline=None)
+@given(rows=st.lists(st.lists(st.one_of(st.integers(0, 10), st.sampled_from([-1, 0, 10, 11, 12])), max_size=12),
+                     max_size=6), width=st.integers(1, 4), max_value=st.integers(0, 9999))
+def test_parse_digits_match_the_reference(rows, width, max_value):
+    """Digits (ids 0..9), separators (10), other ids (11) and ids outside the table (-1, 12): leading
+    zeros, separators at either end or twice, numbers too long or above the largest value."""
+    codes = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, -1], dtype=np.int8)
+    flat, lengths = ragged.concat(rows)
+    got, want = (m.parse_digits(flat, lengths, codes, width, max_value) for m in (_native, _reference))
+    assert all(a.dtype == b.dtype and np.array_equal(a, b) for a, b in zip(got, want))
+
+
 @settings(max_examples=200, deadline=None)
 @given(act=st.lists(st.integers(0, 5), min_size=0, max_size=5), head=st.integers(1, 3), suf=st.integers(0, 2),
        left=st.booleans(), lo_in=st.integers(1, 3), hi_extra=st.integers(0, 2), extra=st.integers(0, 3))
