@@ -43,7 +43,8 @@ class Unchanged(str, Enum):
 
 
 STAGES = {"read": "reading actions", "statistics": "statistics pass", "fit": "fitting the code", "evaluate": "round trip",
-          "tokenize": "tokenizing files", "write": "writing files", "encode": "encoding files", "copy": "copying other files"}
+          "tokenize": "tokenizing files", "write": "writing files", "encode": "encoding files", "copy": "copying other files",
+          "round trip": "round trips", "check": "checking stored tokens"}
 
 
 @contextmanager

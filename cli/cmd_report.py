@@ -8,6 +8,7 @@ from typing import List, Optional
 import typer
 from rich.console import Console
 
+from advtok.cli.cmd_datasets import Engine, _progress
 from advtok.errors import AdvtokError
 
 
@@ -26,6 +27,9 @@ def report(
     action_key: Optional[str] = typer.Option(None, "--action-key", show_default="action, or actions where only that exists", help="Action column."),
     stride: int = typer.Option(1, "--stride", min=1, help="Score every N-th frame's chunk (for large datasets)."),
     holdout: float = typer.Option(0.0, "--holdout", min=0.0, max=0.95, help="Fit --schemes/--sweep on the other episodes and score every tokenizer on this fraction of them (0: fit and score on all)."),
+    engine: Engine = typer.Option(Engine.local, "--engine", help="local: this process; ray: the round trips and the stored-token check as Ray tasks (the advtok[ray] extra)."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", show_default="start a local Ray instance of one CPU per core",
+                                              help="Join this Ray cluster (HOST:PORT)."),
 ) -> None:
     """Show what each tokenizer costs in tokens and round-trip error on DATASET.
 
@@ -39,19 +43,21 @@ def report(
 
     toks = [str(t) for t in tokenizer or []]
     sweeps = list(sweep or [])
-    if str(dataset).endswith(".npy"):
-        import numpy as np
+    run = dict(engine=engine.value, ray_address=ray_address)
+    with _progress(not as_json) as progress:  # bars on stderr, for people: the table or JSON follows
+        if str(dataset).endswith(".npy"):
+            import numpy as np
 
-        if not dataset.is_file():
-            raise AdvtokError(f"{dataset}: no such file; expected a .npy array of action chunks (N, H, D).")
-        result = rep.report_chunks(np.load(dataset), tokenizers=toks, schemes=schemes, horizon=horizon,
-                                   vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                   source={"kind": "npy", "path": str(dataset), "name": dataset.name},
-                                   holdout=holdout)
-    else:
-        result = rep.report_dataset(dataset, tokenizers=toks, schemes=schemes, horizon=horizon,
-                                    vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                    action_key=action_key, stride=stride, holdout=holdout)
+            if not dataset.is_file():
+                raise AdvtokError(f"{dataset}: no such file; expected a .npy array of action chunks (N, H, D).")
+            result = rep.report_chunks(np.load(dataset), tokenizers=toks, schemes=schemes, horizon=horizon,
+                                       vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
+                                       source={"kind": "npy", "path": str(dataset), "name": dataset.name},
+                                       holdout=holdout, progress=progress, **run)
+        else:
+            result = rep.report_dataset(dataset, tokenizers=toks, schemes=schemes, horizon=horizon,
+                                        vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
+                                        action_key=action_key, stride=stride, holdout=holdout, progress=progress, **run)
 
     if as_json:
         typer.echo(rep.to_json(result))

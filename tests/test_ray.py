@@ -436,7 +436,7 @@ def test_fit_groups_files_into_tasks_and_progress_reaches_the_driver(ray_local, 
     assert seen["statistics"][-1] == (50, 50)
 
 
-@pytest.mark.parametrize("command", ["fit-bpe"])
+@pytest.mark.parametrize("command", ["fit-bpe", "report"])
 def test_unreachable_ray_address_fit_and_report(command, tmp_path):
     fixture = REPO / "fixtures" / "tiny-lerobot"
     out = tmp_path / "out"
@@ -450,3 +450,64 @@ def test_unreachable_ray_address_fit_and_report(command, tmp_path):
     _nothing_at(out)
     r = _run_cli(command, fixture, *args, "--ray-address", "127.0.0.1:1")  # without --engine ray
     assert r.returncode == 1 and r.stderr.strip() == "error: --ray-address needs --engine ray; add it, or drop --ray-address.", r.stderr
+
+
+# report --engine ray: the round trips and the stored-token check run as tasks; every number equals local's.
+REPORT_CASES = [("lingzu-humanoid-50", ["--schemes", "bins,fast", "--sweep", "bins=16,64", "--stride", "3"]),
+                ("gr1-sim-picknplace", ["--schemes", "vla0,textual-fast", "--holdout", "0.2"])]
+
+
+def _report_cli(root: Path, *args) -> tuple[int, dict]:
+    r = _run_cli("report", root, "--json", *args)
+    assert r.returncode in (0, 1) and r.stdout, r.stderr
+    report = json.loads(r.stdout)
+    for m in report["schemes"]:
+        m.pop("throughput")  # measured seconds: the one field that differs from run to run
+    return r.returncode, report
+
+
+def _report_both(root: Path, address: str, *args) -> dict:
+    rc, local = _report_cli(root, *args)
+    rc_ray, ray = _report_cli(root, *args, "--engine", "ray", "--ray-address", address)
+    assert (rc_ray, ray) == (rc, local)
+    return local
+
+
+@needs_shared()
+@pytest.mark.parametrize("name,args", REPORT_CASES, ids=[c[0] for c in REPORT_CASES])
+def test_report_ray_equals_local(name, args, two_nodes):
+    report = _report_both(DATA / name, two_nodes, "--action-key", action_key(DATA / name), "--horizon", "5", *args)
+    assert report["schemes"] and all(m["n_chunks"] > 0 for m in report["schemes"])
+
+
+def test_report_ray_on_the_fixture_and_an_npy(two_nodes, tmp_path):
+    import numpy as np
+
+    _report_both(REPO / "fixtures" / "tiny-lerobot", two_nodes, "--schemes", "fast,bins")
+    x = np.cumsum(np.random.default_rng(0).normal(size=(900, 8, 3)), axis=1)
+    np.save(tmp_path / "chunks.npy", x)
+    _report_both(tmp_path / "chunks.npy", two_nodes, "--schemes", "bins")
+
+
+@needs_shared()
+def test_report_ray_checks_stored_tokens_as_local_does(two_nodes, tmp_path):
+    """Every 50th frame of an encoded copy gets a token_len past the token width: more failures than the
+    report lists, in every range the check is cut into. Ray's merged ranges list the same first ones."""
+    import numpy as np
+    import pyarrow as pa
+
+    root = tmp_path / "enc"
+    shutil.copytree(encoded(LINGZU, "bins"), root)
+    row = 0
+    for path in sorted((root / "data").rglob("*.parquet")):
+        t = pq.read_table(path)
+        lens = t.column("action.token_len").to_numpy().copy()
+        bad = (np.arange(len(lens)) + row) % 50 == 0
+        lens[bad] = 10_000
+        row += len(lens)
+        i = t.schema.get_field_index("action.token_len")
+        pq.write_table(t.set_column(i, t.schema.field(i), pa.array(lens, pa.int32())), path)
+    report = _report_both(root, two_nodes)
+    check = report["check"]
+    assert not check["ok"] and check["counts"]["bad_length"] == check["frames_failed"] == len(range(0, row, 50))
+    assert [f["row"] for f in check["failures"]] == list(range(0, row, 50))[:200]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ import numpy as np
 
 import advtok
 from advtok.errors import ClipWarning, DatasetError, DecodeError, require
+from advtok.lerobot import engines
 from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN,
                             chunk_index)
 from advtok.lerobot.reader import actions_from_column, walk
@@ -147,77 +149,109 @@ class EncodedDataset:
                "frame_index": int(self.frame_col[i] if self.frame_col is not None else self.data.frame[i])}
         return ref
 
-    def check(self, tokenizer=None, batch: int = 4096) -> dict[str, Any]:
-        """Check every frame; returns counts and the failing frames with what is wrong."""
+    def check(self, tokenizer=None, batch: int = 4096, pool=None, progress=None) -> dict[str, Any]:
+        """Check every frame; returns counts and the failing frames with what is wrong.
+
+        The frames are checked in ranges of ``batch`` rows, in this process or (with an
+        engine ``pool``) as its tasks; the ranges' results merge in row order, so the
+        result is the same either way.
+        """
         tok = tokenizer or advtok.load(self.tokenizer_dir)
         H, D = self.horizon, self.data.actions.shape[1]
-        pad_id = int(self.meta.get("pad_id", tok.pad_id))
-        n, width = self.tokens.shape
-        bound = round_trip_bound(tok, H, D)
+        n = len(self.tokens)
         idx, pad = chunk_index(self.data.starts, self.data.stops, H)
-        failures: list[dict] = []
-        n_failed = 0
+        state = engines.share(pool, (self, tok, idx, pad))  # sent once, not with every range
+        ranges = [_RowRange(state, a, min(n, a + batch), str(self.root)) for a in range(0, n, batch)]
+        parts = engines.run(_check_range, ranges, pool, "check", progress or (lambda *a: None),
+                            size=lambda r: r.stop - r.start)
         counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
-
-        faithful = 0  # over the bound, but exactly what encoding the chunk gives (encode clipped it)
-
-        def fail(i: int, kind: str, reason) -> None:
-            nonlocal n_failed
-            n_failed += 1
-            counts[kind] += 1
-            if len(failures) < MAX_LISTED:  # reasons can cost a decode each: only for listed frames
-                failures.append({**self.frame_ref(i), "kind": kind, "reason": reason() if callable(reason) else reason})
-
-        decode_kwargs = {} if getattr(tok, "horizon", None) else {"horizon": H, "action_dim": D}
-        for a in range(0, n, batch):
-            rows = np.arange(a, min(n, a + batch))
-            chunks = self.data.actions[idx[rows]]
-            lens = self.lengths[rows]
-            good_len = (lens >= 0) & (lens <= width)
-            seqs = [self.tokens[i, : int(lens[k])] if good_len[k] else np.zeros(0, np.int64)
-                    for k, i in enumerate(rows)]
-            decoded, valid = tok.decode(seqs, on_error="mask", **decode_kwargs)
-            decoded = np.asarray(decoded, dtype=np.float64)
-            excess = chunk_bound_excess(tok, chunks, decoded)
-            over = np.flatnonzero(valid & good_len & (excess > 0)) if excess is not None else np.zeros(0, int)
-            as_encoded = _reencode_to(tok, chunks[over], [seqs[k] for k in over], over.tolist()) if over.size else {}
-            for k, i in enumerate(rows):
-                i = int(i)
-                if not good_len[k]:
-                    fail(i, "bad_length", f"action.token_len is {int(lens[k])}; expected 0..{width}")
-                    continue
-                tail = self.tokens[i, int(lens[k]):]
-                if tail.size and np.any(tail != pad_id):
-                    j = int(np.flatnonzero(tail != pad_id)[0]) + int(lens[k])
-                    fail(i, "bad_padding", f"id {int(self.tokens[i, j])} at position {j}, past token_len "
-                                           f"{int(lens[k])}; expected the pad id {pad_id} there")
-                    continue
-                if self.pad_steps is not None and int(self.pad_steps[i]) != int(pad[i]):
-                    fail(i, "bad_pad_steps", f"action.pad_steps is {int(self.pad_steps[i])}; the episode end "
-                                             f"gives {int(pad[i])}")
-                    continue
-                if not valid[k]:
-                    fail(i, "decode_failure", lambda k=k: "the stored tokens do not decode: " + _decode_reason(
-                        tok, seqs[k], decode_kwargs))
-                    continue
-                if excess is not None and excess[k] > 0:
-                    if as_encoded.get(k):
-                        faithful += 1  # clipped by encode itself (counted and reported): not a corruption
-                        continue
-                    fail(i, "out_of_bound", _bound_reason(bound, excess[k]))
+        failures: list[dict] = []
+        for part in parts:  # in row order: the failures listed are the first ones
+            for kind, c in part["counts"].items():
+                counts[kind] += c
+            failures.extend(part["failures"][: MAX_LISTED - len(failures)])
+        n_failed = sum(counts.values())
         return {
             "ok": n_failed == 0,
             "column": str((self.meta.get("columns") or {}).get("tokens", "action.tokens")),
             "tokenizer": str(self.tokenizer_dir),
             "scheme": tok.scheme,
             "horizon": H,
-            "bound": bound,
+            "bound": round_trip_bound(tok, H, D),
             "frames_checked": int(n),
             "frames_failed": int(n_failed),
-            "frames_over_bound_as_encoded": int(faithful),
+            "frames_over_bound_as_encoded": int(sum(part["faithful"] for part in parts)),
             "counts": counts,
             "failures": failures,
         }
+
+
+@dataclass(frozen=True)
+class _RowRange:
+    """Rows ``start..stop-1`` of an encoded dataset to check; ``state`` is (dataset, tokenizer, chunk rows, pad steps)."""
+
+    state: engines.Shared
+    start: int
+    stop: int
+    root: str
+
+    @property
+    def src(self) -> str:  # how an engine names the unit in an error
+        return f"{self.root}: rows {self.start}..{self.stop - 1}"
+
+
+def _check_range(rows: _RowRange) -> dict[str, Any]:
+    """A work unit: check rows ``start..stop-1``; the failures of the range (at most ``MAX_LISTED``) and its counts."""
+    enc, tok, idx, pad = rows.state.get()
+    H, D = enc.horizon, enc.data.actions.shape[1]
+    pad_id = int(enc.meta.get("pad_id", tok.pad_id))
+    width = enc.tokens.shape[1]
+    bound = round_trip_bound(tok, H, D)
+    failures: list[dict] = []
+    counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
+    faithful = 0  # over the bound, but exactly what encoding the chunk gives (encode clipped it)
+
+    def fail(i: int, kind: str, reason) -> None:
+        counts[kind] += 1
+        if len(failures) < MAX_LISTED:  # reasons can cost a decode each: only for listed frames
+            failures.append({**enc.frame_ref(i), "kind": kind, "reason": reason() if callable(reason) else reason})
+
+    decode_kwargs = {} if getattr(tok, "horizon", None) else {"horizon": H, "action_dim": D}
+    rows_ = np.arange(rows.start, rows.stop)
+    chunks = enc.data.actions[idx[rows_]]
+    lens = enc.lengths[rows_]
+    good_len = (lens >= 0) & (lens <= width)
+    seqs = [enc.tokens[i, : int(lens[k])] if good_len[k] else np.zeros(0, np.int64) for k, i in enumerate(rows_)]
+    decoded, valid = tok.decode(seqs, on_error="mask", **decode_kwargs)
+    decoded = np.asarray(decoded, dtype=np.float64)
+    excess = chunk_bound_excess(tok, chunks, decoded)
+    over = np.flatnonzero(valid & good_len & (excess > 0)) if excess is not None else np.zeros(0, int)
+    as_encoded = _reencode_to(tok, chunks[over], [seqs[k] for k in over], over.tolist()) if over.size else {}
+    for k, i in enumerate(rows_):
+        i = int(i)
+        if not good_len[k]:
+            fail(i, "bad_length", f"action.token_len is {int(lens[k])}; expected 0..{width}")
+            continue
+        tail = enc.tokens[i, int(lens[k]):]
+        if tail.size and np.any(tail != pad_id):
+            j = int(np.flatnonzero(tail != pad_id)[0]) + int(lens[k])
+            fail(i, "bad_padding", f"id {int(enc.tokens[i, j])} at position {j}, past token_len "
+                                   f"{int(lens[k])}; expected the pad id {pad_id} there")
+            continue
+        if enc.pad_steps is not None and int(enc.pad_steps[i]) != int(pad[i]):
+            fail(i, "bad_pad_steps", f"action.pad_steps is {int(enc.pad_steps[i])}; the episode end "
+                                     f"gives {int(pad[i])}")
+            continue
+        if not valid[k]:
+            fail(i, "decode_failure", lambda k=k: "the stored tokens do not decode: " + _decode_reason(
+                tok, seqs[k], decode_kwargs))
+            continue
+        if excess is not None and excess[k] > 0:
+            if as_encoded.get(k):
+                faithful += 1  # clipped by encode itself (counted and reported): not a corruption
+                continue
+            fail(i, "out_of_bound", _bound_reason(bound, excess[k]))
+    return {"counts": counts, "failures": failures, "faithful": faithful}
 
 
 def _reencode_to(tok, chunks: np.ndarray, seqs: list, rows=None) -> dict:

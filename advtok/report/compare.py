@@ -18,7 +18,8 @@ import advtok
 from advtok.atomic import write_file
 from advtok.errors import AdvtokError, ShapeError
 from advtok.report.check import EncodedDataset, is_encoded
-from advtok.report.dataset import DatasetChunks
+from advtok.lerobot import engines
+from advtok.report.dataset import DatasetChunks, engine_codec
 from advtok.report.metrics import data_scale, evaluate
 from advtok.report.sweep import SCHEMES, SweepSpec, cheapest_meeting, parse_sweep, run_sweep
 
@@ -119,6 +120,10 @@ def report_chunks(
     source: dict[str, Any] | None = None,
     n_worst: int = 5,
     holdout: float = 0.0,
+    codec: Callable | None = None,
+    engine: str = "local",
+    ray_address: str | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Score fitted ``tokenizers`` and freshly fitted ``schemes`` on the same chunks.
 
@@ -127,7 +132,9 @@ def report_chunks(
     compared on one dataset. Tokenizers named by ``schemes`` (and sweeps) are
     fitted on the chunks they are scored on (in-sample), or with ``holdout=f``
     on the other episodes while every tokenizer is scored on a fraction ``f``
-    of the episodes (see :func:`holdout_mask`).
+    of the episodes (see :func:`holdout_mask`). ``engine="ray"`` runs the round
+    trips as Ray tasks (see :func:`report_dataset`); ``codec`` is the round trip
+    itself (``advtok.report.metrics.round_trip`` by default).
 
     >>> import numpy as np
     >>> x = np.cumsum(np.random.default_rng(0).normal(size=(200, 10, 3)), axis=1)
@@ -135,6 +142,12 @@ def report_chunks(
     >>> [s["scheme"] for s in r["schemes"]], r["target"]["sweeps"][0]["value"]
     (['bins', 'fast'], 64)
     """
+    if codec is None and engines.check_engine(engine, ray_address) == "ray":  # the same call, its round trips as tasks
+        with engine_codec(engine, ray_address, progress) as (_, codec):
+            return report_chunks(chunks, tokenizers=tokenizers, schemes=schemes, horizon=horizon,
+                                 vlm_tokenizer=vlm_tokenizer, normalization=normalization, sweeps=sweeps,
+                                 target_rmse=target_rmse, dim_names=dim_names, frame_ids=frame_ids, source=source,
+                                 n_worst=n_worst, holdout=holdout, codec=codec)
     scheme_list = parse_schemes(schemes)
     specs = [s if isinstance(s, SweepSpec) else parse_sweep(s) for s in sweeps]
     toks = [advtok.load(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else t
@@ -208,7 +221,7 @@ def report_chunks(
                 f"tokenizer {src} expects action_dim {tok.action_dim} but the data has {x.shape[2]} dims; "
                 "pick the matching --action-key or tokenizer"
             )
-        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half)
+        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half, codec=codec)
         m.update({"horizon": int(x.shape[1]), "source": src, "fitted_here": False})
         results.append(m)
     if scheme_list:
@@ -216,7 +229,7 @@ def report_chunks(
         train = fitting(default_h)
         for scheme in scheme_list:
             tok = fit(train, scheme)
-            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half)
+            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half, codec=codec)
             m.update({"horizon": int(x.shape[1]), "source": "fitted here", "fitted_here": True})
             results.append(m)
     if (scheme_list or specs) and not holdout:
@@ -236,7 +249,7 @@ def report_chunks(
     if specs:
         x, _ = scored(default_h)
         train = fitting(default_h)
-        ev = lambda tok, _c: evaluate(tok, x, dim_names=dim_names, n_worst=0, half_range=half)  # noqa: E731
+        ev = lambda tok, _c: evaluate(tok, x, dim_names=dim_names, n_worst=0, half_range=half, codec=codec)  # noqa: E731
         for spec in specs:
             sweep_results.append(run_sweep(spec, train, fit, ev))
 
@@ -312,6 +325,9 @@ def report_dataset(
     stride: int = 1,
     holdout: float = 0.0,
     check: bool | None = None,
+    engine: str = "local",
+    ray_address: str | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Compare tokenizers on a LeRobot dataset, and check stored tokens if it has them.
 
@@ -319,32 +335,41 @@ def report_dataset(
     :func:`advtok.report.check_encoded`); with no ``tokenizers`` or ``schemes``
     given, its stored tokenizer is also scored.
 
+    ``engine="ray"`` runs the round trips (encode and decode of the chunks) and the
+    check of stored tokens as Ray tasks over slices of the chunks (``EngineCodec``),
+    on the cluster at ``ray_address`` or on a local instance of one CPU per core;
+    fitting and the numbers made from the results stay here. The result equals the
+    local one, apart from the measured throughput.
+
     >>> r = report_dataset("fixtures/tiny-lerobot", schemes="bins,fast")   # doctest: +SKIP
     >>> r["schemes"][1]["tokens"]["mean"]                                  # doctest: +SKIP
     """
     root = Path(dataset).expanduser()
     scheme_list = parse_schemes(schemes)
+    engines.check_engine(engine, ray_address)
     check_result = None
-    if is_encoded(root):
-        enc = EncodedDataset.open(root, action_key)
-        if check is not False:
-            check_result = enc.check()
-        data = enc.data
-        horizon = horizon or enc.horizon
-        if not tokenizers and not scheme_list and not sweeps:
-            tokenizers = [str(enc.tokenizer_dir)]  # score the tokenizer the tokens were made with
-    else:
-        if check:
-            raise AdvtokError(
-                f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
-                "this one has no stored tokens. Run 'advtok encode' first."
-            )
-        data = DatasetChunks.read(root, action_key)
-    result = report_chunks(
-        lambda h: data.chunks(h, stride),
-        tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
-        sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(), holdout=holdout,
-    )
+    with engine_codec(engine, ray_address, progress) as (pool, codec):
+        if is_encoded(root):
+            enc = EncodedDataset.open(root, action_key)
+            if check is not False:
+                check_result = enc.check(pool=pool, progress=progress)
+            data = enc.data
+            horizon = horizon or enc.horizon
+            if not tokenizers and not scheme_list and not sweeps:
+                tokenizers = [str(enc.tokenizer_dir)]  # score the tokenizer the tokens were made with
+        else:
+            if check:
+                raise AdvtokError(
+                    f"{root}: expected a dataset written by 'advtok encode' (with meta/advtok.json) to check; "
+                    "this one has no stored tokens. Run 'advtok encode' first."
+                )
+            data = DatasetChunks.read(root, action_key)
+        result = report_chunks(
+            lambda h: data.chunks(h, stride),
+            tokenizers=tokenizers, schemes=scheme_list, horizon=horizon, vlm_tokenizer=vlm_tokenizer,
+            sweeps=sweeps, target_rmse=target_rmse, dim_names=data.dim_names, source=data.source(), holdout=holdout,
+            codec=codec,
+        )
     if stride > 1:
         result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")
     result["check"] = check_result

@@ -9,13 +9,18 @@ bad frames can be named.
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from advtok.errors import DatasetError
-from advtok.lerobot import chunk_index, open_dataset, read_actions
+from advtok.lerobot import chunk_index, engines, open_dataset, read_actions
+from advtok.report.metrics import round_trip
+
+VALUES_PER_TASK = 1 << 21  # chunk values a round-trip task of --engine ray carries, about (16 MB of float64)
 
 
 def action_names(info: dict, action_key: str, action_dim: int) -> list[str]:
@@ -126,3 +131,61 @@ def episode_bounds(rows: int, runs: Sequence[tuple[int, int, int]], offset: int 
         e[start:stop] = stop + offset
         ep[start:stop] = index
     return s, e, ep
+
+
+@dataclass(frozen=True)
+class _Slice:
+    """Consecutive chunks for one round-trip task, and the tokenizer (sent to the workers once)."""
+
+    tok: engines.Shared
+    chunks: np.ndarray
+    first: int
+
+    @property
+    def src(self) -> str:  # how an engine names the unit in an error
+        return f"chunks {self.first}..{self.first + len(self.chunks) - 1} of the report"
+
+
+def _round_trip_slice(part: _Slice):
+    """A work unit: ``round_trip`` on one slice, with the ids flattened (one array travels, not N)."""
+    ids, decoded, valid, enc_s, dec_s = round_trip(part.tok.get(), part.chunks)
+    lengths = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
+    flat = np.concatenate([np.asarray(i, dtype=np.int64) for i in ids]) if len(ids) else np.zeros(0, np.int64)
+    return flat, lengths, decoded, valid, enc_s, dec_s
+
+
+class EngineCodec:
+    """``round_trip`` as tasks of an engine pool: ``evaluate(..., codec=EngineCodec(pool))``.
+
+    The chunks go out in slices of about ``VALUES_PER_TASK`` values (at least two per CPU), each
+    tokenizer once. A chunk's ids and decode depend on that chunk alone, so the results equal one
+    ``round_trip`` over all chunks; the seconds are the tasks' own, summed.
+    """
+
+    def __init__(self, pool, progress=None):
+        self.pool, self.progress = pool, progress or (lambda stage, done, total: None)
+        self._shared: dict[int, tuple] = {}  # id(tok) -> (tok, its Shared handle): one put per tokenizer
+
+    def __call__(self, tok, chunks: np.ndarray):
+        if id(tok) not in self._shared:
+            self._shared[id(tok)] = (tok, engines.share(self.pool, tok))
+        shared = self._shared[id(tok)][1]
+        n = len(chunks)
+        per_task = max(1, VALUES_PER_TASK // max(1, int(np.prod(chunks.shape[1:]))))
+        cuts = np.linspace(0, n, max(2 * self.pool.slots, -(-n // per_task)) + 1).astype(np.int64)
+        slices = [_Slice(shared, chunks[a:b], int(a)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+        parts = engines.run(_round_trip_slice, slices, self.pool, "round trip", self.progress,
+                            size=lambda p: len(p.chunks))
+        if not parts:
+            return round_trip(tok, chunks)
+        flat, lengths, decoded, valid, enc_s, dec_s = zip(*parts)
+        lengths = np.concatenate(lengths)
+        ids = np.split(np.concatenate(flat), np.cumsum(lengths)[:-1])
+        return ids, np.concatenate(decoded), np.concatenate(valid), float(sum(enc_s)), float(sum(dec_s))
+
+
+@contextmanager
+def engine_codec(engine: str, ray_address: str | None = None, progress=None):
+    """``(pool, codec)`` for a report on ``engine``: ``(None, None)`` (this process) for local."""
+    with engines.pool(engine, lambda: nullcontext(None), ray_address=ray_address) as pool:
+        yield pool, (None if pool is None else EngineCodec(pool, progress))

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -266,6 +266,27 @@ def _distinct_worst(ranked: np.ndarray, ok: np.ndarray, frame_ids, horizon: int,
     return chosen
 
 
+def round_trip(tok, chunks: np.ndarray):
+    """Encode ``chunks`` (N, H, D) with ``tok`` and decode them again: ``(ids, decoded, valid, encode
+    seconds, decode seconds)``, where ``decoded`` (N, H, D) is float64 and ``valid`` (N,) marks the chunks
+    that decoded. Each chunk's ids and decode depend on that chunk alone, so slices give the same values.
+    """
+    n, h, d = chunks.shape
+    with warnings.catch_warnings():
+        # Clipping is counted apart (clip_counts) and shown in the report; the warning would repeat it.
+        warnings.simplefilter("ignore", ClipWarning)
+        t0 = time.perf_counter()
+        ids = tok.encode(chunks)
+        enc_s = time.perf_counter() - t0
+    decode_kwargs = {}
+    if getattr(tok, "horizon", None) is None:
+        decode_kwargs = {"horizon": h, "action_dim": d}
+    t0 = time.perf_counter()
+    decoded, valid = tok.decode(ids, on_error="mask", **decode_kwargs)
+    dec_s = time.perf_counter() - t0
+    return ids, np.asarray(decoded, dtype=np.float64), np.asarray(valid, dtype=bool), enc_s, dec_s
+
+
 def evaluate(
     tok,
     chunks: np.ndarray,
@@ -276,8 +297,12 @@ def evaluate(
     n_traj_dims: int = 3,
     name: str | None = None,
     half_range: Sequence[float] | None = None,
+    codec: Callable | None = None,
 ) -> dict[str, Any]:
     """Encode and decode ``chunks`` with ``tok`` and measure what the round trip costs.
+
+    ``codec`` runs the round trip (:func:`round_trip`'s signature and result), in this
+    process by default; ``advtok.report.dataset`` passes one that runs it as engine tasks.
 
     ``half_range`` (D,) is the scale of the ``scaled`` error space; by default
     :func:`data_scale` of ``chunks``. Pass the same one to compare tokenizers.
@@ -299,22 +324,8 @@ def evaluate(
     if len(names) != d:
         names = [f"dim_{j}" for j in range(d)]
 
-    with warnings.catch_warnings():
-        # Clipping is counted below (clip_counts) and shown in the report; the warning would repeat it.
-        warnings.simplefilter("ignore", ClipWarning)
-        t0 = time.perf_counter()
-        ids = tok.encode(chunks)
-        enc_s = time.perf_counter() - t0
+    ids, decoded, valid, enc_s, dec_s = (codec or round_trip)(tok, chunks)
     lengths = np.array([len(s) for s in ids], dtype=np.int64)
-
-    decode_kwargs = {}
-    if getattr(tok, "horizon", None) is None:
-        decode_kwargs = {"horizon": h, "action_dim": d}
-    t0 = time.perf_counter()
-    decoded, valid = tok.decode(ids, on_error="mask", **decode_kwargs)
-    dec_s = time.perf_counter() - t0
-    decoded = np.asarray(decoded, dtype=np.float64)
-    valid = np.asarray(valid, dtype=bool)
 
     ok = np.flatnonzero(valid)
     ref_n = normalized_reference(tok, chunks[ok])
