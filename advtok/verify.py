@@ -308,11 +308,10 @@ def _prompt_array(prompt_ids) -> np.ndarray:
 
 
 def _check_id_space(tokenizer, id_map: IdMap, text_framing: bool) -> None:
-    scheme = getattr(tokenizer, "scheme", None)
-    in_vlm_space = bool((getattr(tokenizer, "params", None) or {}).get("tail_end"))
-    if text_framing and id_map is None and scheme in ("fast", "bins") and not in_vlm_space:
+    # Any object with advtok's encode may score; only an advtok code says whether its ids are text ids.
+    if text_framing and id_map is None and not getattr(getattr(tokenizer, "code", None), "vlm_ids", True):
         raise AdvtokError(
-            f"The framing is VLM text, but {scheme} ids live in their own space 0..{tokenizer.vocab_size - 1} "
+            f"The framing is VLM text, but {tokenizer.scheme} ids live in their own space 0..{tokenizer.vocab_size - 1} "
             f"and would collide with text ids. Pass id_map= to place them in the VLM vocabulary "
             f"(openpi: id_map=lambda i: 257152 - 1 - 128 - i), fit with tail_end=, use textual-fast, "
             f"or give the framing as ids."

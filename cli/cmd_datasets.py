@@ -24,6 +24,8 @@ console = Console(stderr=True)
 out_console = Console()
 
 
+# The registry's names (advtok.SCHEMES), written out so that `advtok --help` need not import the codes
+# and numpy; tests/test_cli_errors.py checks the two agree.
 class Scheme(str, Enum):
     fast = "fast"
     textual_fast = "textual-fast"

@@ -133,6 +133,13 @@ def test_the_library_refuses_them_too():
     assert advtok.fit(x, scheme="bins", bins=None).params["bins"] == 256  # None means the default
 
 
+def test_the_cli_offers_the_registry_s_schemes():
+    import advtok
+    from advtok.cli.cmd_datasets import Scheme
+
+    assert sorted(s.value for s in Scheme) == sorted(advtok.SCHEMES)
+
+
 @pytest.mark.parametrize("workers", ["0", "-1"])
 def test_encode_refuses_fewer_than_one_worker(tmp_path, bins_tok, workers):
     out = tmp_path / "out"

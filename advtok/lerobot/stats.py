@@ -35,6 +35,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from advtok.codes import code_class
 from advtok.stages import exact_mean, exact_sums
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
@@ -45,8 +46,8 @@ SIGN = np.uint64(1 << 63)
 
 
 def scheme_default_normalization(scheme: str) -> str:
-    """VLA-0 is defined on min/max; the other codes on the 1st/99th percentiles."""
-    return "minmax" if scheme == "vla0" else "quantile"
+    """The code's own default (VLA-0 is defined on min/max, the others on the 1st/99th percentiles)."""
+    return code_class(scheme).NORMALIZATION
 
 
 def statistics_normalizer(mode: str | None, stats, names=None):
@@ -211,5 +212,5 @@ def clip_policy(tok, short: bool = False) -> str:
         return "raw input" if short else "no normalization: the code sees the raw values"
     if not getattr(n, "clip", True):
         return "kept" if short else n.range_policy + " (encoded beyond +-1)"
-    why = "finite grid" if tok.scheme in ("bins", "vla0") else "saved before advtok kept them"
+    why = "finite grid" if tok.code.CLIPS else "saved before advtok kept them"
     return f"clipped ({why})" if short else n.range_policy + f" ({why})"

@@ -30,6 +30,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from advtok.codes import CODES
 from advtok.errors import ClipWarning, ShapeError
 from advtok.lerobot.stats import clip_policy
 
@@ -52,11 +53,6 @@ def tokenizer_params(tok) -> dict[str, Any]:
                 value = value.item()
             if value is None or isinstance(value, (bool, int, float, str)):
                 out["bpe_vocab_size" if name == "vocab_size" else name] = value
-    for name in ("scale", "bins", "vla0_max"):
-        if name not in out:
-            value = _attr(tok, name)
-            if value is not None:
-                out[name] = value
     out["vocab_size"] = int(getattr(tok, "vocab_size", 0) or 0)
     norm = getattr(tok, "normalizer", None)
     out["normalization"] = None if norm is None else str(getattr(norm, "mode", "fitted"))
@@ -68,70 +64,24 @@ def tokenizer_params(tok) -> dict[str, Any]:
     return out
 
 
-def _attr(tok, name: str):
-    """``tok.name`` or ``tok.config[name]`` / ``tok.params[name]``, as a JSON scalar."""
-    value = getattr(tok, name, None)
-    if value is None:
-        for holder in ("config", "params", "manifest"):
-            cfg = getattr(tok, holder, None)
-            if isinstance(cfg, dict) and name in cfg:
-                value = cfg[name]
-                break
-            if cfg is not None and hasattr(cfg, name):
-                value = getattr(cfg, name)
-                break
-    if isinstance(value, (np.integer, np.floating)):
-        value = value.item()
-    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
-        return value
-    return None
-
-
 def scheme_label(params: dict[str, Any]) -> str:
     """A short human name such as ``fast (scale 10)`` or ``bins (256)``."""
-    scheme = params.get("scheme", "?")
-    if scheme in ("fast", "textual-fast") and "scale" in params:
-        compat = f", {params['compat']}" if params.get("compat") else ""
-        return f"{scheme} (scale {_num(params['scale'])}{compat})"
-    if scheme == "bins" and "bins" in params:
-        return f"bins ({params['bins']})"
-    if scheme == "vla0" and "vla0_max" in params:
-        return f"vla0 (B={params['vla0_max']})"
-    return str(scheme)
+    cls = CODES.get(params.get("scheme"))
+    return cls.label(params) if cls else str(params.get("scheme", "?"))
 
 
-def _num(x) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
-
-
-def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any] | None:
+def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any]:
     """The quantization bound a correct round trip stays within, in normalized units.
 
     Returns ``{"kind": "l2", "value": b}`` (FAST: the whole chunk's L2 error) or
-    ``{"kind": "max_abs", "value": b}`` (bins, vla0: every scalar), or ``None``
-    when the tokenizer does not expose the parameter the bound needs.
+    ``{"kind": "max_abs", "value": b}`` (bins, vla0: every scalar).
 
-    >>> class T: scheme, scale = "fast", 10.0
-    >>> round_trip_bound(T(), 16, 6)["kind"]
+    >>> import advtok, numpy as np
+    >>> round_trip_bound(advtok.fit(np.zeros((4, 16, 6)), scheme="fast"), 16, 6)["kind"]
     'l2'
     """
-    own = getattr(tok, "bound", None)
-    if isinstance(own, dict) and own.get("value") and (tok.horizon, tok.action_dim) in (
-            (horizon, action_dim), (None, None)) and own.get("kind") in ("l2_per_chunk", "l2", "max_abs"):
-        return {"kind": "max_abs" if own["kind"] == "max_abs" else "l2", "value": float(own["value"])}
-    scheme = tok.scheme
-    if scheme in ("fast", "textual-fast"):
-        scale = _attr(tok, "scale")
-        if not scale:
-            return None
-        return {"kind": "l2", "value": 0.5 * math.sqrt(horizon * action_dim) / float(scale)}
-    if scheme == "bins":
-        n = _attr(tok, "bins")
-        return None if not n else {"kind": "max_abs", "value": 1.0 / float(n)}
-    if scheme == "vla0":
-        b = _attr(tok, "vla0_max")
-        return None if not b else {"kind": "max_abs", "value": 1.0 / float(b)}
-    return None
+    own = tok.code.bound(horizon, action_dim)
+    return {"kind": "max_abs" if own["kind"] == "max_abs" else "l2", "value": float(own["value"])}
 
 
 def _unclipped_normalize(tok):

@@ -13,17 +13,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from advtok.codes import CODES, SCHEMES
 from advtok.errors import AdvtokError
 
-# Which scheme a bare parameter name belongs to.
-DEFAULT_SCHEME = {"scale": "fast", "vocab_size": "fast", "bins": "bins", "vla0_max": "vla0"}
-SCHEMES = ("bins", "fast", "vla0", "textual-fast")
-SWEEPABLE = {
-    "fast": ("scale", "vocab_size"),
-    "textual-fast": ("scale", "vocab_size"),
-    "bins": ("bins",),
-    "vla0": ("vla0_max",),
-}
+# Which scheme a bare parameter name belongs to: the first that sweeps it (scale: fast, not textual-fast).
+DEFAULT_SCHEME = {param: scheme for scheme, cls in reversed(CODES.items()) for param in cls.SWEEPABLE}
 
 
 @dataclass(frozen=True)
@@ -63,12 +57,11 @@ def parse_sweep(text: str) -> SweepSpec:
                 "(or SCHEME.PARAM such as textual-fast.scale)"
             )
         scheme = DEFAULT_SCHEME[param]
-    if scheme not in SWEEPABLE:
+    if scheme not in CODES:
         raise AdvtokError(f"unknown scheme {scheme!r} in sweep {text!r}; expected one of {', '.join(SCHEMES)}")
-    if param not in SWEEPABLE[scheme]:
-        raise AdvtokError(
-            f"{scheme} has no sweepable parameter {param!r}; it has {', '.join(SWEEPABLE[scheme])}"
-        )
+    cls = CODES[scheme]
+    if param not in cls.SWEEPABLE:
+        raise AdvtokError(f"{scheme} has no sweepable parameter {param!r}; it has {', '.join(cls.SWEEPABLE)}")
     values = []
     for part in raw.split(","):
         part = part.strip()
@@ -83,7 +76,7 @@ def parse_sweep(text: str) -> SweepSpec:
                 raise AdvtokError(f"sweep value {part!r} in {text!r} is not a number") from None
     if not values:
         raise AdvtokError(f"sweep {text!r} lists no values; write e.g. {param}=5,10,20")
-    if param in ("bins", "vla0_max", "vocab_size"):
+    if isinstance(cls.PARAMS[param], int):  # a count (bins, vocab_size), not a scale
         bad = [v for v in values if not float(v).is_integer() or v < 2]
         if bad:
             raise AdvtokError(f"{param} must be whole numbers >= 2, got {bad} in {text!r}")
