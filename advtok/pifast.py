@@ -1,4 +1,4 @@
-"""The reference pi-FAST processor's folder layouts: reading them, and writing one.
+"""The reference pi-FAST processor's folder layouts: reading them (``advtok.export`` writes one).
 
 Two layouts exist. transformers 4.x saves flat: ``processor_config.json``
 (action_dim, min_token, scale, time_horizon, vocab_size) next to
@@ -9,13 +9,10 @@ H or D must then be passed to ``decode``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from advtok.atomic import new_directory
-from advtok.codes import FastCode, TextualFastCode
+from advtok.codes import FastCode
 from advtok.errors import MAX_ID, AdvtokError, ArtifactError, chunk_shape, integer, positive_int, positive_number
-from advtok.export import add_processor_files
 from advtok.manifest import Fields, read_bpe, read_json
 
 CONFIG = "processor_config.json"
@@ -68,43 +65,3 @@ def _whole(check):
         return check(v, name, *args)
 
     return run
-
-
-EXPORT_MARKER = "advtok_export.json"  # says advtok wrote the folder, so --overwrite may replace it
-
-
-def export_reference(tok, out, overwrite: bool = False, *, sources=()) -> Path:
-    """Write a compat FAST tokenizer in the reference flat layout (processor_config.json + tokenizer.json).
-
-    The reference processor has no normalization step: whoever loads the
-    folder must feed it chunks normalized as this tokenizer normalizes them.
-    """
-    code = tok.code.fast if isinstance(tok.code, TextualFastCode) else tok.code
-    if not isinstance(code, FastCode):
-        raise AdvtokError(f"only FAST tokenizers export to the pi-fast layout; this one is {tok.scheme!r}. Fit one with "
-                          "advtok.fit(chunks, scheme='fast', compat='pi-fast') (or advtok fit-bpe --scheme fast "
-                          "--compat pi-fast) and export that")
-    if not code.compat:
-        raise AdvtokError("this FAST tokenizer uses advtok's own BPE, which the reference processor cannot read; "
-                          "fit it with compat='pi-fast' to export it")
-    if code.tail_end is not None:
-        raise AdvtokError("the reference layout has no vocabulary-tail mapping; fit without tail_end to export")
-    out = Path(out)
-    # ``sources`` (the tokenizer folder read) must not overlap ``out``; only advtok's own export is replaced.
-    with new_directory(out, overwrite, kind="pi-fast", sources=sources) as tmp:
-        cfg = {
-            "action_dim": tok.action_dim,
-            "min_token": code.min_token,
-            "processor_class": "UniversalActionProcessor",
-            "scale": code.scale,
-            "time_horizon": tok.horizon,
-            "vocab_size": tok.params.get("vocab_size") or code.vocab_size,
-        }
-        (tmp / CONFIG).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        (tmp / "tokenizer.json").write_text(code.bpe.to_str(), encoding="utf-8")
-        add_processor_files(tmp)  # the module, auto_map and bpe_tokenizer/ that AutoProcessor needs
-        if tok.normalizer is not None:
-            # Not read by the reference; kept so that a person knows how to normalize.
-            (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")
-        (tmp / EXPORT_MARKER).write_text(json.dumps({"format": "advtok-export", "layout": "pi-fast"}) + "\n")
-    return out

@@ -35,7 +35,7 @@ from tokenizers import Tokenizer as HFTokenizer
 import advtok
 from advtok.lerobot import full_window_starts, open_dataset, read_actions
 from advtok import ragged
-from advtok.pifast import export_reference
+from advtok.export import export_reference
 
 CASES = [("so101-record-test", "action", 16), ("dobot-cr5-81", "action", 10), ("lingzu-humanoid-50", "actions", 30),
          ("so101-bimanual-cloth", "action", 10), ("reachy2-apple-storage", "action", 10),

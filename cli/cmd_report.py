@@ -9,7 +9,6 @@ import typer
 from rich.console import Console
 
 from advtok.cli.cmd_datasets import Engine, _progress
-from advtok.errors import AdvtokError
 
 
 def report(
@@ -41,24 +40,11 @@ def report(
     """
     import advtok.report as rep
 
-    toks = [str(t) for t in tokenizer or []]
-    sweeps = list(sweep or [])
-    run = dict(engine=engine.value, ray_address=ray_address)
     with _progress(not as_json) as progress:  # bars on stderr, for people: the table or JSON follows
-        if str(dataset).endswith(".npy"):
-            import numpy as np
-
-            if not dataset.is_file():
-                raise AdvtokError(f"{dataset}: no such file; expected a .npy array of action chunks (N, H, D).")
-            result = rep.report_chunks(np.load(dataset), tokenizers=toks, schemes=schemes, horizon=horizon,
-                                       vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                       source={"kind": "npy", "path": str(dataset), "name": dataset.name},
-                                       holdout=holdout, progress=progress, **run)
-        else:
-            result = rep.report_dataset(dataset, tokenizers=toks, schemes=schemes, horizon=horizon,
-                                        vlm_tokenizer=vlm_tokenizer, sweeps=sweeps, target_rmse=target_rmse,
-                                        action_key=action_key, stride=stride, holdout=holdout, progress=progress, **run)
-
+        result = rep.report(dataset, tokenizers=[str(t) for t in tokenizer or []], schemes=schemes, horizon=horizon,
+                            vlm_tokenizer=vlm_tokenizer, sweeps=list(sweep or []), target_rmse=target_rmse,
+                            action_key=action_key, stride=stride, holdout=holdout, progress=progress,
+                            engine=engine.value, ray_address=ray_address)
     if as_json:
         typer.echo(rep.to_json(result))
     else:
@@ -69,16 +55,7 @@ def report(
     if html_out is not None:
         rep.write_html(result, html_out)
         Console(stderr=True).print(f"wrote {html_out}", highlight=False, markup=False)
-    check = result.get("check")
-    if check is not None and not check["ok"]:
-        from advtok.report.check import StoredTokensError
-
-        first = check["failures"][0]
-        raise StoredTokensError(
-            f"{check['frames_failed']} of {check['frames_checked']} frames of {dataset} hold tokens that do not "
-            f"match their actions (first: index {first.get('index')}, episode {first.get('episode_index')}, "
-            f"frame {first.get('frame_index')}: {first['kind']}); re-run 'advtok encode' on the source dataset"
-        )
+    rep.raise_for_check(result)  # after the report, which shows the failing frames
 
 
 def register(app: typer.Typer) -> None:

@@ -319,7 +319,7 @@ def test_damaged_bpe_json_and_reference_folders_are_artifact_errors(tmp_path, to
     (path / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(advtok.errors.ArtifactError, match=r"bpe\.json is not a readable tokenizers JSON"):
         advtok.load(path)  # used to be a bare Exception naming no path
-    from advtok.pifast import export_reference
+    from advtok.export import export_reference
 
     ref = export_reference(toks["fast-compat"], tmp_path / "ref")
     cfg = json.loads((ref / "processor_config.json").read_text())

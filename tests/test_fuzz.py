@@ -209,7 +209,7 @@ REFERENCE = [c / "tokenizer" for c in golden_cases()]
 def test_tampered_reference_folders_raise_only_advtok_errors(folders, tmp_path):
     """A processor folder in the reference layout (written by ``export_reference``; a golden folder has
     the same files, with a larger vocabulary that is slower to load hundreds of times)."""
-    from advtok.pifast import export_reference
+    from advtok.export import export_reference
 
     folder = export_reference(advtok.load(folders["fast-compat"]), tmp_path / "reference")
     cfg = json.loads((folder / "processor_config.json").read_text())

@@ -38,7 +38,19 @@ MAX_LISTED = 200  # failures listed in full; the count is always exact
 
 
 class StoredTokensError(DatasetError):
-    """An encoded dataset's stored tokens do not match its actions (raised by the CLI after the report)."""
+    """An encoded dataset's stored tokens do not match its actions (``raise_for_check``, after the report)."""
+
+
+def raise_for_check(result: dict[str, Any]) -> None:
+    """Raise ``StoredTokensError`` naming the first bad frame when a report's check of stored tokens failed."""
+    check = result.get("check")
+    if check is None or check["ok"]:
+        return
+    first = check["failures"][0]
+    raise StoredTokensError(
+        f"{check['frames_failed']} of {check['frames_checked']} frames of {result['source']['path']} hold tokens "
+        f"that do not match their actions (first: index {first.get('index')}, episode {first.get('episode_index')}, "
+        f"frame {first.get('frame_index')}: {first['kind']}); re-run 'advtok encode' on the source dataset")
 
 
 def is_encoded(root: str | Path) -> bool:

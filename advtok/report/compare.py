@@ -16,15 +16,15 @@ import numpy as np
 
 import advtok
 from advtok.atomic import write_file
+from advtok.codes import CODES, SCHEMES
 from advtok.errors import AdvtokError, ShapeError
 from advtok.report.check import EncodedDataset, is_encoded
 from advtok.lerobot import engines
 from advtok.report.dataset import DatasetChunks, engine_codec
 from advtok.report.metrics import data_scale, evaluate
-from advtok.report.sweep import SCHEMES, SweepSpec, cheapest_meeting, parse_sweep, run_sweep
+from advtok.report.sweep import SweepSpec, cheapest_meeting, parse_sweep, run_sweep
 
 REPORT_FORMAT = 1
-TEXT_SCHEMES = ("vla0", "textual-fast")
 
 
 def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
@@ -49,7 +49,7 @@ def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
 
 def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]:
     def fit(chunks, scheme, **kw):
-        if scheme in TEXT_SCHEMES:
+        if CODES[scheme].TEXT:
             kw.setdefault("vlm_tokenizer", vlm_tokenizer or "qwen2.5")
         if normalization is not None:
             kw.setdefault("normalization", normalization)
@@ -156,7 +156,7 @@ def report_chunks(
                    for t in tokenizers]
     if not toks and not scheme_list and not specs:
         raise AdvtokError(
-            "nothing to report: expected --tokenizer TOKDIR and/or --schemes bins,fast,vla0,textual-fast "
+            f"nothing to report: expected --tokenizer TOKDIR and/or --schemes {','.join(SCHEMES)} "
             "(or a --sweep)"
         )
     if target_rmse is not None and not target_rmse > 0:
@@ -374,6 +374,19 @@ def report_dataset(
         result["notes"].append(f"Every {stride}th frame's chunk was scored (--stride {stride}).")
     result["check"] = check_result
     return result
+
+
+def report(source: str | Path, **options) -> dict[str, Any]:
+    """``advtok report SOURCE``: a ``.npy`` file of chunks (N, H, D) is scored with ``report_chunks``, a
+    LeRobot dataset folder with ``report_dataset`` (which alone takes ``action_key``, ``stride`` and ``check``)."""
+    path = Path(source).expanduser()
+    if not path.name.endswith(".npy"):
+        return report_dataset(path, **options)
+    if not path.is_file():
+        raise AdvtokError(f"{path}: no such file; expected a .npy array of action chunks (N, H, D).")
+    for name in ("action_key", "stride", "check"):
+        options.pop(name, None)
+    return report_chunks(np.load(path), source={"kind": "npy", "path": str(path), "name": path.name}, **options)
 
 
 def jsonable(obj: Any) -> Any:
