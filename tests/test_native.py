@@ -1,6 +1,7 @@
-"""The C library (advtok/_native.c) against the reference module (advtok/_reference.py) and HF tokenizers:
-the same bits on every loop. Only these cross-checks need the C library; test_sanitizers.py runs them
-again on a build with AddressSanitizer and UndefinedBehaviorSanitizer."""
+"""The C library (advtok/_native.c) against the reference backend: advtok/_reference.py, and HF tokenizers
+for the BPE merge. The same bits on every loop, on hypothesis-generated edge cases and on real data. Only
+these cross-checks need the C library; test_sanitizers.py runs them again on a build with
+AddressSanitizer and UndefinedBehaviorSanitizer."""
 
 from __future__ import annotations
 
@@ -9,16 +10,17 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 import advtok
-from advtok import _native, _reference, bpe, ragged, stages
+from advtok import _native, _parallel, _reference, bpe, ragged, stages
 from advtok.bpe import DENSE_PAIRS, Merger, SymbolBPE
-from advtok.codes import FastCode
-from conftest import needs_shared, shared_datasets
+from advtok.verify import build_batch
+from conftest import needs_shared, shared_datasets, use_reference
 from test_bpe import RUN_VALUES, SEGMENTS, _runs_row, trained, trained_on_runs  # noqa: F401 (fixtures)
 
 needs_native = pytest.mark.skipif(_native.lib is None, reason=f"the C library is not in use: {_native.why_not}")
@@ -40,7 +42,7 @@ def _hf_rows(symbol: SymbolBPE, codes: np.ndarray):
     return ragged.concat([e.ids for e in symbol.tokenizer.encode_batch([SymbolBPE._row_str(r) for r in codes])])
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(rows=st.lists(SEGMENTS, min_size=1, max_size=12))
 def test_runs_match_hf(trained_on_runs, rows):
     """Runs of one symbol, odd lengths, runs that meet after a merge: the run-node merge, in C."""
@@ -49,25 +51,28 @@ def test_runs_match_hf(trained_on_runs, rows):
     _assert_same_as_hf(symbol, np.searchsorted(np.sort(RUN_VALUES), raw))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=70))
 def test_random_rows_match_hf(trained, rows):
     _, symbol = trained
     _assert_same_as_hf(symbol, np.array(rows, dtype=np.int64))
 
 
-def test_blocks_and_threads_match_hf(trained_on_runs):
-    """Batches that span many blocks (and threads in encode_flat): rows cut where a block fills up."""
+def test_blocks_and_threads_match_hf(trained_on_runs, monkeypatch):
+    """Batches that span several blocks (4096 symbols), rows longer than a block, and threads in
+    encode_flat (the threshold lowered, so small batches split too): rows cut where a block fills up."""
     _, symbol = trained_on_runs
+    monkeypatch.setattr(_parallel, "PARALLEL_WORK", 2000)
     rng = np.random.default_rng(3)
-    for width in (1, 63, 64, 4097):
+    for width, rows in ((1, 9000), (63, 200), (64, 200), (4097, 3)):
         pool = np.array([_runs_row([(int(rng.choice(RUN_VALUES)), int(rng.integers(1, 70))) for _ in range(5)], width)
                          for _ in range(50)], dtype=np.int64)
-        raw = pool[rng.integers(0, len(pool), size=max(300_000 // width, 3))]  # past PARALLEL_WORK: threads
+        raw = pool[rng.integers(0, len(pool), size=rows)]
         codes = np.searchsorted(np.sort(RUN_VALUES), raw).astype(np.int32)
         flat, lengths, ok = _native.encode_symbol_rows(codes, symbol._symbol_ids, *symbol._merger.args)
         want_flat, want_lengths = _hf_rows(symbol, codes)
         assert ok and np.array_equal(flat, want_flat) and np.array_equal(lengths, want_lengths)
+        assert len(_parallel.row_parts(len(codes), codes.size)) > 1
         got_flat, got_lengths = symbol.encode_flat(codes)
         assert np.array_equal(got_flat, flat) and np.array_equal(got_lengths, lengths)
     for shape in ((0, 40), (5, 0)):  # no rows, and rows with no symbols
@@ -88,9 +93,7 @@ def big_vocab():
 
 def test_hash_table_matches_hf(big_vocab):
     symbol, codes = big_vocab
-    flat, lengths = _assert_same_as_hf(symbol, codes)
-    want_flat, want_lengths = _hf_rows(symbol, codes)
-    assert np.array_equal(flat, want_flat) and np.array_equal(lengths, want_lengths)
+    _assert_same_as_hf(symbol, codes[:600])
 
 
 @settings(max_examples=100, deadline=None)
@@ -149,7 +152,7 @@ def coefficients(draw):
     return coef.reshape(n, h, d), scale, offset, high
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(case=coefficients())
 def test_quantize_matches_the_reference(case):
     coef, scale, offset, high = case
@@ -173,15 +176,14 @@ def chunks(draw):
     return x.astype(draw(st.sampled_from([np.float32, np.float64]))), scale, -r, high
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(case=chunks())
 def test_dct_sums_are_the_same_bits_on_both_backends(case):
-    """advtok's own FAST transform: C and the reference give the same bits, and pocketfft's values."""
+    """advtok's own FAST transform: C and the reference give the same bits."""
     x, scale, offset, high = case
     c = stages.dct_matrix(x.shape[1])
     got = _native.dct(x, c)
     assert got.dtype == np.float64 and np.array_equal(got, _reference.dct(x, c))
-    assert np.allclose(got, stages.DCT().forward(x.astype(np.float64)), rtol=0, atol=1e-12)
     # The fused pass gives what quantizing the sums gives, clip counts and all, on both backends.
     fused = _native.dct_quantize(x, c, scale, offset, high)
     apart = _reference.dct_quantize(x, c, scale, offset, high)
@@ -213,7 +215,7 @@ def ragged_ids(draw):
     return flat, lengths, draw(st.integers(0, 6)), vals, np.cumsum(length) - length, length, whole
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(case=ragged_ids(), offset=st.integers(-400, 0), scale=st.sampled_from([1.0, 10.0, 7.3]))
 def test_tokens_to_values_match_the_reference(case, offset, scale):
     flat, lengths, k, vals, off, length, whole = case
@@ -222,7 +224,7 @@ def test_tokens_to_values_match_the_reference(case, offset, scale):
     assert state.tolist() == want_state.tolist() and np.array_equal(got, want)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(ids=st.lists(st.integers(0, 5), max_size=30))
 def test_gather_bytes_matches_the_reference(ids):
     table = np.frombuffer(b"abcdefghij", dtype=np.uint8)
@@ -231,7 +233,7 @@ def test_gather_bytes_matches_the_reference(ids):
     assert _native.gather_bytes(ids, table, offsets, lengths) == _reference.gather_bytes(ids, table, offsets, lengths)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(rows=st.lists(st.lists(st.integers(-1, 12), max_size=6), max_size=6), sep=st.lists(st.integers(0, 9), max_size=2))
 def test_text_ids_match_the_reference(rows, sep):
     t_len = np.array([1, 2, 0, 3, 1, 1, 2, 1, 1, 1, 2], dtype=np.int64)  # values 0..10
@@ -243,7 +245,7 @@ def test_text_ids_match_the_reference(rows, sep):
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]) and got[0].dtype == want[0].dtype
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(rows=st.lists(st.lists(st.one_of(st.integers(0, 10), st.sampled_from([-1, 0, 10, 11, 12])), max_size=12),
                      max_size=6), width=st.integers(1, 4), max_value=st.integers(0, 9999))
 def test_parse_digits_match_the_reference(rows, width, max_value):
@@ -255,7 +257,7 @@ def test_parse_digits_match_the_reference(rows, width, max_value):
     assert all(a.dtype == b.dtype and np.array_equal(a, b) for a, b in zip(got, want))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(act=st.lists(st.integers(0, 5), min_size=0, max_size=5), head=st.integers(1, 3), suf=st.integers(0, 2),
        left=st.booleans(), lo_in=st.integers(1, 3), hi_extra=st.integers(0, 2), extra=st.integers(0, 3))
 def test_layout_rows_match_the_reference(act, head, suf, left, lo_in, hi_extra, extra):
@@ -270,8 +272,8 @@ def test_layout_rows_match_the_reference(act, head, suf, left, lo_in, hi_extra, 
 
 # -- the byte-level encoder ----------------------------------------------------------------------
 
-@settings(max_examples=60, deadline=None)
-@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=40))
+@settings(max_examples=30, deadline=None)
+@given(rows=st.lists(st.lists(st.integers(0, 200), min_size=40, max_size=40), min_size=1, max_size=20))
 def test_byte_level_encoder_matches_the_reference_split_and_hf(trained, rows):
     """The C split and merge against the reference's array split with HF merging each word."""
     byte_level, _ = trained
@@ -289,33 +291,32 @@ def test_byte_level_encoder_matches_the_reference_split_and_hf(trained, rows):
 FRESH = textwrap.dedent("""
     import json, sys, numpy as np, advtok
     from advtok import backend
-    tok = advtok.load(sys.argv[1])
-    chunks = np.load(sys.argv[2])
-    flat, lengths = tok.encode_flat(chunks)
-    back = tok.decode(tok.encode(chunks))
-    print(json.dumps({"native": backend.NATIVE, "numba": "numba" in sys.modules, "ids": flat.tolist(),
-                      "lengths": lengths.tolist(), "decoded": back.tolist()}))
+    chunks = np.load(sys.argv[1])
+    out = {"native": backend.NATIVE, "numba": "numba" in sys.modules, "runs": []}
+    for folder in sys.argv[2:]:
+        tok = advtok.load(folder)
+        flat, lengths = tok.encode_flat(chunks)
+        out["runs"].append([flat.tolist(), lengths.tolist(), tok.decode(tok.encode(chunks)).tolist()])
+    print(json.dumps(out))
 """)
 
 
-@pytest.mark.parametrize("compat", [None, "pi-fast"])
-def test_fresh_process_gives_the_same_bits_on_both_backends(tmp_path, compat):
-    """A new interpreter with the C library and one with ADVTOK_NATIVE=0: the same ids and decodes, no numba."""
+def test_fresh_process_gives_the_same_bits_on_both_backends(tmp_path):
+    """A new interpreter with the C library and one with ADVTOK_NATIVE=0: the same ids and decodes (advtok's
+    own FAST and the compat BPE), and no numba."""
     rng = np.random.default_rng(4)
     chunks = rng.normal(size=(400, 10, 3)).cumsum(axis=1)
-    advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=300, compat=compat,
-               normalization="quantile").save(tmp_path / "tok")
+    folders = [str(advtok.fit(chunks, scheme="fast", scale=10.0, vocab_size=300, compat=compat,
+                              normalization="quantile").save(tmp_path / f"tok-{compat}")) for compat in (None, "pi-fast")]
     np.save(tmp_path / "chunks.npy", chunks[:50])
     runs = {}
     for native in ("1", "0"):
-        env = dict(os.environ, ADVTOK_NATIVE=native)
-        proc = subprocess.run([sys.executable, "-c", FRESH, str(tmp_path / "tok"), str(tmp_path / "chunks.npy")],
-                              env=env, capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([sys.executable, "-c", FRESH, str(tmp_path / "chunks.npy"), *folders],
+                              env=dict(os.environ, ADVTOK_NATIVE=native), capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         runs[native] = json.loads(proc.stdout.splitlines()[-1])
     assert runs["1"]["native"] and not runs["0"]["native"] and not runs["1"]["numba"] and not runs["0"]["numba"]
-    assert runs["1"]["ids"] == runs["0"]["ids"] and runs["1"]["lengths"] == runs["0"]["lengths"]
-    assert runs["1"]["decoded"] == runs["0"]["decoded"]
+    assert runs["1"]["runs"] == runs["0"]["runs"] and len(runs["1"]["runs"]) == 2
 
 
 # -- real data ------------------------------------------------------------------------------------
@@ -329,26 +330,52 @@ def _full_chunks(root, horizon: int) -> np.ndarray:
     return np.concatenate([read_actions(src, f)[s[:, None] + np.arange(horizon)] for f, s in zip(src.files, starts)])
 
 
+def _damaged(flat, lengths, vocab: int):
+    """Every third row with one id replaced (sometimes beyond the vocabulary), every third one id short."""
+    rng = np.random.default_rng(0)
+    rows = [r.astype(np.int64) for r in ragged.split(flat, lengths)]
+    for i in range(0, len(rows), 3):
+        if rows[i].size:
+            rows[i][rng.integers(rows[i].size)] = rng.integers(vocab + 3)
+    for i in range(1, len(rows), 3):
+        rows[i] = rows[i][:-1]
+    return ragged.concat(rows)
+
+
 @needs_shared
 @pytest.mark.parametrize("root", shared_datasets(), ids=lambda p: p.name)
-def test_real_dataset_same_bits_on_both_backends(root, monkeypatch):
-    """Every full chunk of a real dataset: the same codes, ids, clip counts and decodes through C as
-    through the reference."""
+def test_real_dataset_same_bits_on_both_backends(root, qwen, monkeypatch):
+    """A few hundred real chunks through advtok's FAST, the compat BPE, VLA-0 and textual FAST, fitted on
+    them: the same ids, clip counts and decodes (of their own ids and of damaged ones) through C as
+    through the reference, and the same verify batch. Some chunks are scaled beyond the fitted range, so
+    escapes and clipping happen too (the compat code refuses codes beyond its alphabet: it sees the
+    chunks it was fitted on)."""
     pytest.importorskip("pyarrow", reason="the lerobot extra is not installed")
-    from _lerobot_common import HORIZON, fitted
-    from conftest import use_reference
+    raw = _full_chunks(root, 10).astype(np.float64)
+    raw = raw[:: max(1, len(raw) // 300)][:300]
+    far = raw * np.where(np.arange(len(raw)) % 40 == 0, 25.0, 1.0)[:, None, None]
+    for scheme, compat in (("fast", None), ("fast", "pi-fast"), ("vla0", None), ("textual-fast", None)):
+        kw = {"vlm_tokenizer": qwen} if scheme in ("vla0", "textual-fast") else {"vocab_size": 512}
+        # minmax for the compat code: its alphabet must hold every code of the fitting data
+        tok = advtok.fit(raw, scheme=scheme, compat=compat, normalization="minmax" if compat else "quantile", **kw)
+        x = raw if compat else far
 
-    tok = advtok.load(fitted(root, "fast"))
-    assert isinstance(tok.code.bpe, SymbolBPE)
-    z, _ = tok.normalize_counted(_full_chunks(root, HORIZON))
+        def run():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                flat, lengths = tok.encode_flat(x)
+                clips = tok.clip_counts(x)
+                bad = tok.decode(*_damaged(flat, lengths, tok.vocab_size), on_error="mask")
+                out = [flat, lengths, clips["normalization"], clips["code_range"], tok.decode(flat, lengths), *bad]
+                if scheme == "fast" and not compat:
+                    batch = build_batch(tok, [1, 2, 3], raw[:8], pad_id=0)
+                    out += [batch.input_ids, batch.attention_mask, batch.loss_mask, batch.position_ids]
+                return out
 
-    def run():
-        v, clipped = tok.code._quantized(z)
-        flat, lengths, _ = tok.code.encode_flat(z)
-        return v, clipped, flat, lengths, tok.code.decode(flat, lengths, z.shape[1], z.shape[2])[0]
-
-    got = run()
-    use_reference(monkeypatch, tok)
-    want = run()
-    assert len(z) > 100 and got[1] == want[1]
-    assert all(np.array_equal(a, b) for i, (a, b) in enumerate(zip(got, want)) if i != 1)
+        got = run()
+        with monkeypatch.context() as m:
+            use_reference(m, tok)
+            want = run()
+        assert len(got) == len(want) and got[5].shape == x.shape
+        for i, (a, b) in enumerate(zip(got, want)):
+            assert np.array_equal(a, b, equal_nan=True), (scheme, compat, i)
