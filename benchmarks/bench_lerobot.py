@@ -16,6 +16,8 @@ In one run it measures
 Run:  python benchmarks/bench_lerobot.py            (about 10 minutes on 2 cores)
       python benchmarks/bench_lerobot.py --quick    (one repeat, 0.1M and 1M frames)
       python benchmarks/bench_lerobot.py --cases lingzu-humanoid-50 --skip-generated   (part 1 on lingzu only)
+      python benchmarks/bench_lerobot.py --cases dobot-cr5-81 so101-record-test --skip-generated --skip-baseline \
+          --against ../old/venv/bin/python     (this checkout against another, side by side in one run)
 
 Needs lerobot for the baseline (``bash tests/install-heavy.sh``); without it the
 baseline rows are skipped. Targets: >= 50x lerobot's path, time linear in frames,
@@ -70,18 +72,22 @@ def _rss_tree(pid: int) -> int:
     return total
 
 
-def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int, extra: tuple = ()) -> tuple[float, int, float]:
+def run_encode_cli(dataset: Path, tok: Path, out: Path, workers: int, extra: tuple = (),
+                   python: Path | None = None) -> tuple[float, int, float]:
     """Encode seconds (as the command reports them), peak RSS and wall seconds of one ``advtok encode``.
 
     The encode seconds leave out the interpreter start and imports (about 2 s), as the
-    lerobot baseline's timer does; the wall seconds include them.
+    lerobot baseline's timer does; the wall seconds include them. ``python`` runs the
+    advtok installed for that interpreter instead of this checkout's.
     """
     if out.exists():
         shutil.rmtree(out)
-    cmd = [sys.executable, "-m", "advtok.cli.app", "encode", str(dataset), "--tokenizer", str(tok), "--out", str(out),
-           "--workers", str(workers), "--json", *extra]
+    cmd = [str(python or sys.executable), "-m", "advtok.cli.app", "encode", str(dataset), "--tokenizer", str(tok),
+           "--out", str(out), "--workers", str(workers), "--json", *extra]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # From this checkout's root its advtok is imported; from elsewhere, the interpreter's installed one.
+    proc = subprocess.Popen(cmd, cwd=REPO if python is None else out.parent, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
     peak = 0
     while proc.poll() is None:
         peak = max(peak, _rss_tree(proc.pid))
@@ -275,7 +281,11 @@ def main() -> None:
     parser.add_argument("--schemes", nargs="+", default=["fast", "bins"])
     parser.add_argument("--baseline-repeats", type=int, default=1, help="lerobot's path is slow: 1 run by default")
     parser.add_argument("--scratch", type=Path, default=None, help="working folder (default: a temp folder)")
-    parser.add_argument("--cases", nargs="+", default=[LARGEST, "six-dim-50k"], help="datasets of part 1")
+    parser.add_argument("--cases", nargs="+", default=[LARGEST, "six-dim-50k"],
+                        help="datasets of part 1: six-dim-50k (generated) or names under ../shared/data")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="also run part 1's encodes with this Python's installed advtok (another checkout, "
+                             "before a change, say), interleaved with this checkout's")
     parser.add_argument("--skip-generated", action="store_true", help="leave out part 2 (0.5M / 5M generated frames)")
     parser.add_argument("--skip-baseline", action="store_true", help="leave out lerobot's path (advtok rows only)")
     args = parser.parse_args()
@@ -301,13 +311,14 @@ def main() -> None:
 
     # 1. the largest shared dataset and a 6-dim 50k-frame dataset: advtok encode vs lerobot add_features
     cases = []
-    src = SHARED / LARGEST
-    if LARGEST not in args.cases:
-        pass
-    elif src.is_dir():
-        cases.append((LARGEST, strip_videos(src, work / "lerobot-root", f"advtok/{LARGEST}"), "actions"))
-    else:
-        print(f"{src} is absent: skipping the shared-dataset rows", file=sys.stderr)
+    for name in [c for c in args.cases if c != "six-dim-50k"]:
+        src = SHARED / name
+        if not src.is_dir():
+            print(f"{src} is absent: skipping its rows", file=sys.stderr)
+            continue
+        prov = src / "PROVENANCE.json"
+        key = json.loads(prov.read_text()).get("action_key", "action") if prov.is_file() else "action"
+        cases.append((name, strip_videos(src, work / "lerobot-root", f"advtok/{name}"), key))
     sys.path.insert(0, str(REPO / "fixtures"))
     import make_fixture
 
@@ -323,10 +334,18 @@ def main() -> None:
             fit(ds, tok, scheme=scheme, action_key=key)
             enc = work / f"enc-{name}-{scheme}"
             group = {w: [] for w in sorted({1, args.workers})}
+            other = {w: [] for w in group}
             for _ in range(repeats):  # interleaved, so load from elsewhere on the machine hits both alike
                 for w in group:
                     group[w].append(run_encode_cli(ds, tok, enc, w))
+                    if args.against:
+                        other[w].append(run_encode_cli(ds, tok, enc, w, python=args.against))
             mine = [_row(f"advtok encode {scheme}, {name}, workers={w}", frames, r) for w, r in group.items()]
+            if args.against:
+                for m, (w, r) in zip(mine, other.items()):
+                    theirs = _row(f"--against: advtok encode {scheme}, {name}, workers={w}", frames, r)
+                    m["note"] += f"; {m['sec'] / theirs['sec']:.2f}x the encode time of --against"
+                    rows.append(theirs)
             if lerobot_error or args.skip_baseline:
                 rows.extend(mine)
                 continue

@@ -182,6 +182,9 @@ def encode(
     t.add_row("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
               f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range"
               f" ({100 * cl.get('share', 0.0):.2f}% of the chunk values)")
+    t.add_row("rewritten whole", "none: every data file kept its column bytes" if not result.rewritten_files else
+              f"{result.rewritten_files} data file{'' if result.rewritten_files == 1 else 's'} ("
+              + ", ".join(f"{n} {case}" for case, n in result.rewritten_cases.items()) + ")")
     t.add_row("speed", f"{result.frames_per_second:,.0f} frames/s ({result.seconds:.1f} s)")
     t.add_row("written", result.out)
     out_console.print(t)

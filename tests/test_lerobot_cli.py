@@ -77,6 +77,29 @@ def test_fit_and_encode_print_json(tmp_path, tiny_tok, capsys):
     assert res["horizon"] == 6 and res["tokens_per_chunk"]["max"] == 36  # 0.2 s at 30 fps; bins: H*D tokens
 
 
+def test_encode_summary_counts_files_rewritten_whole(tmp_path, tiny_tok, capsys, monkeypatch):
+    # Through the console script: a normal dataset has every file spliced, which the summary and
+    # --json say. A file of a case the splice does not take (a row group larger than pyarrow writes:
+    # here every one, the limit lowered in this process) is rewritten whole and counted.
+    from advtok.lerobot import filework
+
+    script = Path(sys.executable).parent / "advtok"
+    env = {**os.environ, "COLUMNS": "200"}
+    args = ["encode", str(FIXTURE), "--tokenizer", str(tiny_tok)]
+    proc = subprocess.run([str(script), *args, "--out", str(tmp_path / "a"), "--json"], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert (res["rewritten_files"], res["rewritten_cases"]) == (0, {})
+    proc = subprocess.run([str(script), *args, "--out", str(tmp_path / "b")], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert proc.returncode == 0 and "rewritten whole" in proc.stdout and "none: every data file kept" in proc.stdout
+    monkeypatch.setattr(filework, "MAX_ROW_GROUP_ROWS", 0)
+    assert main([*args, "--out", str(tmp_path / "c"), "--workers", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert (res["rewritten_files"], res["rewritten_cases"]) == (1, {filework.LARGE_ROW_GROUP: 1})
+
+
 @pytest.mark.parametrize("case", ["missing-info", "unknown-key", "corrupt-parquet", "nan-actions", "dim-mismatch"])
 def test_bad_input_gives_one_line_exit_1_and_writes_nothing(case, tmp_path, tiny_tok, capsys):
     ds = _copy(tmp_path)

@@ -131,10 +131,11 @@ def test_quantiles_come_from_the_frames_not_lerobots_averaged_stats():
 @pytest.mark.parametrize("root", shared_datasets() + [FIXTURE], ids=lambda p: p.name)
 def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_path, monkeypatch):
     # The writer appends the token columns after the source's column chunks and writes a new footer;
-    # the source's bytes up to its footer are the output's first bytes. Where that cannot be done it
-    # decodes and rewrites the file: both ways give the same table.
+    # the source's bytes up to its footer are the output's first bytes, and no file is rewritten. A
+    # file of a case the splice does not take (a row group larger than pyarrow writes, here every
+    # row group once the limit is lowered) is rewritten whole: the same table, and counted.
     from advtok.lerobot import encode, filework
-    from advtok.lerobot.parquet_append import Unsupported, footer
+    from advtok.lerobot.parquet_append import footer
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetWarning)
@@ -144,14 +145,18 @@ def test_source_columns_are_copied_as_bytes_and_the_rewrite_agrees(root, tmp_pat
         data = f.path.read_bytes()
         start = footer(data)[1]
         assert (out / f.rel).read_bytes()[:start] == data[:start], f.rel
+    stats = json.loads((out / "meta" / "advtok.json").read_text())["stats"]
+    assert (stats["rewritten_files"], stats["rewritten_cases"]) == (0, {})
 
-    def refuse(*args):
-        raise Unsupported("test")
-
-    monkeypatch.setattr(filework, "append_columns", refuse)
+    monkeypatch.setattr(filework, "MAX_ROW_GROUP_ROWS", 0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetWarning)
-        encode.encode_dataset(root, fitted(root, "fast"), tmp_path / "rewritten")
+        result = encode.encode_dataset(root, fitted(root, "fast"), tmp_path / "rewritten")
+    nonempty = sum(pq.ParquetFile(f.path).metadata.num_row_groups > 0 and f.rows > 0 for f in src.files)
+    assert nonempty and result.rewritten_files == nonempty
+    assert result.rewritten_cases == {filework.LARGE_ROW_GROUP: nonempty}
+    stats = json.loads((tmp_path / "rewritten" / "meta" / "advtok.json").read_text())["stats"]
+    assert stats["rewritten_files"] == nonempty
     for f in src.files:
         spliced, rewritten = pq.ParquetFile(out / f.rel), pq.ParquetFile(tmp_path / "rewritten" / f.rel)
         assert spliced.schema_arrow.equals(rewritten.schema_arrow, check_metadata=True), f.rel
@@ -200,57 +205,77 @@ def test_batches_across_files_give_each_file_what_it_gets_alone(tmp_path, monkey
             assert got.clipped_code_range == alone.clipped_code_range == direct[2], n
 
 
-@settings(max_examples=60, deadline=None)
-@given(width=st.integers(1, 40), sizes=st.lists(st.integers(1, 70), min_size=1, max_size=4), page=st.sampled_from([7, 64, 1 << 20]),
-       seed=st.integers(0, 2**32 - 1))
-def test_token_columns_written_directly_read_back_exactly(width, sizes, page, seed):
-    # The writer lays out the int32 token columns itself (data page v1, RLE levels, PLAIN values,
-    # zstd) instead of pyarrow's nested-list filework. pyarrow must read back exactly what went in,
-    # over several row groups and pages that each hold whole rows.
-    import io
+@settings(max_examples=40, deadline=None)
+@given(width=st.integers(1, 40), sizes=st.lists(st.integers(0, 70), max_size=4), seed=st.integers(0, 2**32 - 1))
+def test_spliced_token_columns_read_back_exactly(tmp_path_factory, width, sizes, seed):
+    # Over row groups of any size (empty ones, and files of none, too), the source's bytes come
+    # first, its row groups stay, and pyarrow reads back exactly the padded ids, lengths and steps.
+    from advtok.lerobot import filework
+    from advtok.lerobot.parquet_append import footer
+    from advtok.lerobot.reader import parquet_file
 
-    from advtok.lerobot import filework, parquet_append
-
+    tmp = tmp_path_factory.mktemp("splice")
     rng = np.random.default_rng(seed)
     n = sum(sizes)
-    tokens = rng.integers(-2**31, 2**31 - 1, (n, width), dtype=np.int64).astype(np.int32)
-    lengths, pads = rng.integers(0, width + 1, n).astype(np.int32), rng.integers(0, 9, n).astype(np.int32)
-    schema = pa.schema([pa.field(TOKENS_COLUMN, pa.list_(pa.int32(), width)), pa.field(TOKEN_LEN_COLUMN, pa.int32()),
-                        pa.field(PAD_STEPS_COLUMN, pa.int32())])
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(parquet_append, "PAGE_VALUES", page)
-        data = parquet_append.int32_columns([tokens, lengths, pads], sizes, filework._empty_file(schema))
-    f = pq.ParquetFile(io.BytesIO(data))
-    assert [f.metadata.row_group(g).num_rows for g in range(f.metadata.num_row_groups)] == sizes
-    paths = [f"{TOKENS_COLUMN}.list.element", TOKEN_LEN_COLUMN, PAD_STEPS_COLUMN]  # pyarrow's names for them
-    for g, rows in enumerate(sizes):
-        for c, (path, per_row) in enumerate(zip(paths, (width, 1, 1))):
-            col = f.metadata.row_group(g).column(c)
-            assert (col.path_in_schema, col.physical_type, col.compression) == (path, "INT32", "ZSTD")
-            assert col.num_values == rows * per_row and col.total_compressed_size > 0
-    table = f.read()
-    got = table.column(TOKENS_COLUMN).combine_chunks().flatten().to_numpy().reshape(n, width)
-    assert np.array_equal(got, tokens)
-    assert np.array_equal(table.column(TOKEN_LEN_COLUMN).to_numpy(), lengths)
-    assert np.array_equal(table.column(PAD_STEPS_COLUMN).to_numpy(), pads)
+    table = pa.table({"a": pa.array(rng.normal(size=n)), "b": pa.array(rng.integers(0, 9, n))})
+    src = tmp / "src.parquet"
+    with pq.ParquetWriter(src, table.schema, compression="snappy") as w:
+        row = 0
+        for k in sizes:
+            w.write_table(table.slice(row, k), row_group_size=max(1, k))
+            row += k
+    lengths = rng.integers(0, width + 1, n).astype(np.int32)
+    flat = rng.integers(-2**31, 2**31 - 1, int(lengths.sum()), dtype=np.int64).astype(np.int32)
+    pads = rng.integers(0, 9, n).astype(np.int32)
+    assert filework._write_rows(parquet_file(src), str(src), str(tmp / "out.parquet"), flat, lengths, pads, width,
+                                -7) is None
+    data = src.read_bytes()
+    assert (tmp / "out.parquet").read_bytes()[: footer(data)[1]] == data[: footer(data)[1]]
+    out = pq.ParquetFile(tmp / "out.parquet")
+    assert [out.metadata.row_group(g).num_rows for g in range(out.metadata.num_row_groups)] == sizes
+    got = out.read()
+    assert got.select(["a", "b"]).equals(table)
+    ids = got.column(TOKENS_COLUMN).combine_chunks().flatten().to_numpy().reshape(n, width)
+    expect = np.full((n, width), -7, np.int32)
+    expect[np.arange(width)[None, :] < lengths[:, None]] = flat
+    assert np.array_equal(ids, expect)
+    assert np.array_equal(got.column(TOKEN_LEN_COLUMN).to_numpy(), lengths)
+    assert np.array_equal(got.column(PAD_STEPS_COLUMN).to_numpy(), pads)
 
 
-def test_token_columns_refuse_what_they_cannot_lay_out():
-    from advtok.lerobot import filework, parquet_append
+def test_a_footer_the_splice_cannot_take_is_an_error_not_a_silent_rewrite(tmp_path):
+    # A plaintext footer that declares encrypted columns: pyarrow opens the file (these columns are
+    # in fact plain), but the splice refuses it, and encode says so in one line instead of quietly
+    # rewriting the file. The source is left as it was and nothing appears at --out.
+    import shutil
+    import struct
 
-    ints = pa.schema([pa.field("a", pa.int32())])
-    with pytest.raises(parquet_append.Unsupported):  # an empty row group: pyarrow writes those
-        parquet_append.int32_columns([np.zeros(0, np.int32)], [0], filework._empty_file(ints))
-    with pytest.raises(parquet_append.Unsupported):  # not int32
-        parquet_append.int32_columns([np.zeros(3, np.int32)], [3], filework._empty_file(pa.schema([pa.field("a", pa.int64())])))
-    with pytest.raises(parquet_append.Unsupported):  # a list column given as plain values
-        parquet_append.int32_columns([np.zeros(3, np.int32)], [3],
-                                     filework._empty_file(pa.schema([pa.field("a", pa.list_(pa.int32(), 2))])))
+    from advtok.errors import DatasetError
+    from advtok.lerobot import parquet_append as P
+
+    root = tmp_path / "ds"
+    shutil.copytree(FIXTURE, root)
+    victim = sorted((root / "data").rglob("*.parquet"))[0]
+    data = victim.read_bytes()
+    meta, start = P.footer(data)
+    s, _ = P._read_struct(meta, 0, {})
+    s.fields.append([8, P._STRUCT, P.Struct([[1, P._STRUCT, P.Struct([])]])])  # encryption_algorithm: AES_GCM_V1
+    out = bytearray()
+    P._write_struct(s, out)
+    victim.write_bytes(data[:start] + bytes(out) + struct.pack("<I", len(out)) + P.MAGIC)
+    assert pq.ParquetFile(victim).read().num_rows > 0
+    before = tree_hash(root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        with pytest.raises(DatasetError, match="encrypted columns") as err:
+            advtok.lerobot.encode_dataset(root, fitted(FIXTURE, "fast"), tmp_path / "out")
+    assert str(victim) in str(err.value) and "\n" not in str(err.value)
+    assert tree_hash(root) == before and not (tmp_path / "out").exists()
 
 
 def test_a_file_with_an_empty_row_group_is_still_spliced(tmp_path):
-    # int32_columns refuses empty row groups; pyarrow then writes the token columns, and the
-    # source's column chunks are still copied as bytes rather than the whole file rewritten.
+    # An empty row group gets empty token columns, and the source's column chunks are still
+    # copied as bytes rather than the whole file rewritten.
     from advtok.lerobot import filework
     from advtok.lerobot.parquet_append import footer
     from advtok.lerobot.reader import parquet_file
@@ -262,7 +287,7 @@ def test_a_file_with_an_empty_row_group_is_still_spliced(tmp_path):
             w.write_table(part)
     lengths, pads = np.array([2, 1, 3, 1, 2, 3], np.int32), np.zeros(6, np.int32)
     flat = np.arange(int(lengths.sum()), dtype=np.int32)
-    assert filework._write_rows(parquet_file(src), str(src), str(tmp_path / "out.parquet"), flat, lengths, pads, 3, -1) == 6
+    assert filework._write_rows(parquet_file(src), str(src), str(tmp_path / "out.parquet"), flat, lengths, pads, 3, -1) is None
     data = src.read_bytes()
     assert (tmp_path / "out.parquet").read_bytes()[: footer(data)[1]] == data[: footer(data)[1]]
     out = pq.ParquetFile(tmp_path / "out.parquet")

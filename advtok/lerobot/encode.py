@@ -35,6 +35,7 @@ import signal
 import sys
 import time
 import warnings
+from collections import Counter
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -76,6 +77,8 @@ class EncodeResult:
     tokens_per_frame: dict
     padded_frames: int
     clipped: dict
+    rewritten_files: int  # data files rewritten whole by pyarrow instead of spliced (filework.REWRITE_CASES)
+    rewritten_cases: dict  # how many of them for each case
     seconds: float
     frames_per_second: float
     warnings: list[str] = field(default_factory=list)
@@ -223,9 +226,11 @@ def encode_dataset(
                 writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
                 if store:  # threads over files
                     with _threads(len(jobs)) as threads:
-                        engines.run(store.write, [w for g in writes for w in g], threads, "write", progress)
+                        rewritten = engines.run(store.write, [w for g in writes for w in g], threads, "write", progress)
                 else:  # a task per group, as in the first stage
-                    engines.run(write_files, writes, pool, "write", progress, size=len)
+                    rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
+                for s, case in zip(summaries, rewritten):  # both in file order
+                    s.rewritten = case
         shutil.rmtree(scratch, ignore_errors=True)
         _copy_other_files(src, tmp, progress, unchanged)
         frames = src.total_frames
@@ -233,6 +238,7 @@ def encode_dataset(
         clipped_norm = np.sum([s.clipped_normalization for s in summaries], axis=0).astype(int).tolist()
         clipped_code = int(sum(s.clipped_code_range for s in summaries))
         padded = int(sum(s.padded_frames for s in summaries))
+        rewritten_cases = dict(Counter(s.rewritten for s in summaries if s.rewritten))
         clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
         _write_info(src, tmp, L)
         meta = {
@@ -263,6 +269,7 @@ def encode_dataset(
                 "mean_tokens": total_tokens / max(1, frames), "max_tokens": L,
                 "padded_frames": padded, "clipped_normalization": clipped_norm, "clipped_code_range": clipped_code,
                 "clipped_share": clip_share,
+                "rewritten_files": sum(rewritten_cases.values()), "rewritten_cases": rewritten_cases,
             },
             "warnings": list(src.warnings) + clip_warnings,
         }
@@ -277,6 +284,7 @@ def encode_dataset(
         padded_frames=padded,
         clipped={"normalization_per_dim": clipped_norm, "normalization_total": int(sum(clipped_norm)), "code_range": clipped_code,
                  "share": clip_share},
+        rewritten_files=sum(rewritten_cases.values()), rewritten_cases=rewritten_cases,
         seconds=seconds, frames_per_second=frames / seconds if seconds > 0 else float("inf"),
         warnings=list(src.warnings) + clip_warnings,
     )

@@ -33,7 +33,7 @@ import advtok
 from advtok.errors import AdvtokError, DatasetError, require
 from advtok.lerobot.chunks import chunk_index, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
-from advtok.lerobot.parquet_append import Unsupported, append_columns, int32_columns
+from advtok.lerobot.parquet_append import FooterError, append_columns
 from advtok.lerobot.reader import READ, _short, actions_from_column, parquet_file
 
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
@@ -67,6 +67,7 @@ class FileSummary:
     clipped_normalization: list[int]
     clipped_code_range: int
     seconds: float
+    rewritten: str | None = None  # set by the write: the ``REWRITE_CASES`` entry if the file was rewritten whole
 
 
 def _pa():
@@ -328,7 +329,7 @@ class TokenStore:
             summaries.append(tokens.summary(job, t0))
         return summaries
 
-    def write(self, args) -> int:
+    def write(self, args) -> str | None:
         src, scratch, dst, length, pad_id = args
         tokens = self.kept.pop(scratch, None)  # writer threads pop distinct keys
         if tokens is None:
@@ -361,11 +362,12 @@ def _hf_metadata(meta: dict | None, length: int) -> dict | None:
     return out
 
 
-def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> int:
+def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> str | None:
     """Write ``dst``: the rows of ``src`` with the token columns from ``scratch`` appended.
 
-    Row groups, column order, types and compression of the source are kept;
-    returns the number of rows written.
+    Row groups, column order, types and compression of the source are kept, and
+    its column chunks are copied as bytes. Returns None, or the ``REWRITE_CASES``
+    entry for which the file was rewritten whole instead.
     """
     flat, lengths, pads = _load_scratch(scratch)
     return _write_rows(_open(src), src, dst, flat, lengths, pads, length, pad_id)
@@ -392,8 +394,10 @@ def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary
     if bad.size:
         raise AdvtokError(f"{job.src}: frame {int(bad[0])} has {int(tokens.lengths[bad[0]])} tokens, expected {length}; "
                           "this code's length is not fixed")
-    _write_rows(pf, job.src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
-    return tokens.summary(job, t0)
+    rewritten = _write_rows(pf, job.src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+    summary = tokens.summary(job, t0)
+    summary.rewritten = rewritten
+    return summary
 
 
 def _padded(flat: np.ndarray, lengths: np.ndarray, length: int, pad_id: int) -> np.ndarray:
@@ -406,20 +410,35 @@ def _padded(flat: np.ndarray, lengths: np.ndarray, length: int, pad_id: int) -> 
     return out
 
 
-def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id: int) -> int:
+# pyarrow writes a row group of at most this many rows (ParquetWriter.write_table's row_group_size), so the
+# token columns of a larger source row group could not line up with it.
+MAX_ROW_GROUP_ROWS = 64 * 1024 * 1024
+# The data files whose token columns are not spliced in, by name: each is rewritten whole by pyarrow
+# instead, and counted (``FileSummary.rewritten``, ``EncodeResult.rewritten_files``). A file the splice
+# refuses for any other reason is an error, never a silent rewrite.
+LARGE_ROW_GROUP = "row group over 64Mi rows"
+REWRITE_CASES = (LARGE_ROW_GROUP,)
+
+
+def _rewrite_case(md) -> str | None:
+    """The ``REWRITE_CASES`` entry of a data file (its parquet metadata ``md``), or None: it is spliced."""
+    if any(md.row_group(g).num_rows > MAX_ROW_GROUP_ROWS for g in range(md.num_row_groups)):
+        return LARGE_ROW_GROUP
+    return None
+
+
+def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id: int) -> str | None:
     """Write ``dst``: the data file ``src`` (opened as ``pf``) with the token columns appended.
 
     The source's column chunks are copied as bytes and only the new columns are
-    encoded (``parquet_append``); a file that cannot take appended columns that
-    way is rewritten instead, row group by row group. Either way the row groups,
-    column order, types and compression of the source are kept.
+    written, by pyarrow (``parquet_append``); the row groups, column order, types
+    and compression of the source are kept. Returns None, or the ``REWRITE_CASES``
+    entry for which the file was rewritten whole instead.
     """
     pa = _pa()
     import pyarrow.parquet as pq
 
     md = pf.metadata
-    compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
-    compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
     schema = pf.schema_arrow
     new_schema = pa.schema([
         pa.field(TOKENS_COLUMN, pa.list_(pa.int32(), length)),
@@ -429,27 +448,44 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     out_schema = pa.schema(list(schema) + list(new_schema), metadata=_hf_metadata(schema.metadata, length))
     columns = [_padded(flat, lengths, length, pad_id), np.ascontiguousarray(lengths, dtype=np.int32),
                np.ascontiguousarray(pads, dtype=np.int32)]
-
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    case = _rewrite_case(md)
+    if case is not None:
+        _rewrite(pf, dst, out_schema, columns)
+        return case
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
-    if sizes:
-        try:
-            new = _token_file(columns, sizes, new_schema)
-            append_columns(src, new, _empty_file(out_schema), dst)
-            check = pq.ParquetFile(dst).metadata
-            if check.num_rows == md.num_rows and check.num_columns == md.num_columns + 3:
-                return md.num_rows
-        except (Unsupported, IndexError, OSError, ValueError):
-            pass
-    row = 0  # the general way: decode and re-encode every row group
+    try:
+        append_columns(src, _token_file(columns, sizes, new_schema), _empty_file(out_schema), dst)
+        check = pq.ParquetFile(dst).metadata
+        written = (check.num_rows, check.num_columns)
+    except FooterError as exc:
+        raise DatasetError(f"{src}: advtok cannot append the token columns to this file's footer ({exc}). A copy "
+                           "written by pyarrow (decrypted, if it is encrypted) is one it takes; if the file is not "
+                           "encrypted, please report it.") from None
+    except Exception as exc:  # pyarrow refused what the splice wrote: a bug in the footer codec
+        written = f"an unreadable file ({_short(exc)})"
+    if written != (md.num_rows, md.num_columns + 3):
+        raise DatasetError(f"{src}: appending the token columns gave {written}, expected {md.num_rows} rows and "
+                           f"{md.num_columns + 3} columns. This is an advtok bug: please report it with this file.")
+    return None
+
+
+def _rewrite(pf, dst: str, out_schema, columns: list) -> None:
+    """Write ``dst`` through pyarrow: every row group of ``pf`` decoded and encoded again, the token columns added."""
+    pa = _pa()
+    import pyarrow.parquet as pq
+
+    md = pf.metadata
+    compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
+    compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
+    row = 0
     with pq.ParquetWriter(dst, out_schema, compression=compression) as writer:
-        for g in range(max(1, md.num_row_groups)):
-            part = pf.read_row_group(g, **READ) if md.num_row_groups else schema.empty_table()
+        for g in range(md.num_row_groups):
+            part = pf.read_row_group(g, **READ)
             n = part.num_rows
             arrays = list(part.columns) + _token_arrays(columns, row, n)
             writer.write_table(pa.Table.from_arrays(arrays, schema=out_schema), row_group_size=max(1, n))
             row += n
-    return row
 
 
 def _token_arrays(columns: list, row: int, n: int) -> list:
@@ -460,23 +496,16 @@ def _token_arrays(columns: list, row: int, n: int) -> list:
 
 
 def _token_file(columns: list, sizes: list[int], new_schema) -> bytes:
-    """The token columns alone as a parquet file with the source's row-group sizes.
+    """The token columns alone as a parquet file (zstd) with the source's row-group sizes, empty ones too."""
+    import pyarrow.parquet as pq
 
-    ``int32_columns`` lays them out directly; what it does not take (an empty row group, say)
-    pyarrow's writer does, so the source's columns are still spliced in as bytes either way.
-    """
-    try:
-        return int32_columns(columns, sizes, _empty_file(new_schema))
-    except Unsupported:
-        import pyarrow.parquet as pq
-
-        pa, buf, row = _pa(), io.BytesIO(), 0
-        with pq.ParquetWriter(buf, new_schema, compression="zstd") as writer:
-            for n in sizes:
-                writer.write_table(pa.Table.from_arrays(_token_arrays(columns, row, n), schema=new_schema),
-                                   row_group_size=max(1, n))
-                row += n
-        return buf.getvalue()
+    pa, buf, row = _pa(), io.BytesIO(), 0
+    with pq.ParquetWriter(buf, new_schema, compression="zstd") as writer:
+        for n in sizes:
+            writer.write_table(pa.Table.from_arrays(_token_arrays(columns, row, n), schema=new_schema),
+                               row_group_size=max(1, n))
+            row += n
+    return buf.getvalue()
 
 
 _EMPTY_FILES: dict[bytes, bytes] = {}
@@ -511,7 +540,7 @@ def _int32(values: np.ndarray):
 # Work units as a pool submits them: one argument each (a tuple, or a group of them for one task).
 
 
-def write_files(group: list[tuple]) -> list[int]:
+def write_files(group: list[tuple]) -> list[str | None]:
     return [write_file(*args) for args in group]
 
 

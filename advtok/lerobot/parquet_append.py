@@ -10,13 +10,9 @@ bytes, encodings and statistics, and writing costs only the new columns.
 
 The footer codec below decodes only what it changes (row groups, the root
 schema element, offsets of the new chunks) and copies every other value as the
-bytes it was read as. Anything unexpected (an encrypted footer, row groups
-that do not line up) raises ``Unsupported`` and the caller rewrites the file.
-
-The new columns themselves (int32 values and fixed-size int32 lists, never
-null) are laid out here too, by ``int32_columns``: a data page of RLE levels
-and PLAIN values is simple enough to write directly, and pyarrow's writer for
-nested lists costs five times as much per small file.
+bytes it was read as. A footer it cannot take (encrypted, or one that does not
+read as the parquet format says although pyarrow opened the file) raises
+``FooterError``; the caller reports it rather than working around it.
 
 >>> append_columns("in.parquet", new_columns_bytes, empty_file_bytes, "out.parquet")  # doctest: +SKIP
 """
@@ -24,8 +20,6 @@ nested lists costs five times as much per small file.
 from __future__ import annotations
 
 import struct
-
-import numpy as np
 
 MAGIC = b"PAR1"
 
@@ -40,8 +34,8 @@ _CC_FILE_OFFSET, _CC_META, _CC_OFFSET_INDEX, _CC_COLUMN_INDEX = 2, 3, 4, 6
 _CMD_OFFSETS = (9, 10, 11, 14)  # data_page, index_page, dictionary_page, bloom_filter offsets
 
 
-class Unsupported(Exception):
-    """This file cannot take appended columns this way; rewrite it instead."""
+class FooterError(Exception):
+    """A footer the splice cannot take: the message says what was found."""
 
 
 # --------------------------------------------------------------------------- compact protocol
@@ -112,7 +106,7 @@ def _skip(b: bytes, pos: int, t: int) -> int:
                 pos = _skip(b, pos, ft)
     if t == _UUID:
         return pos + 16
-    raise Unsupported(f"unknown thrift compact type {t}")
+    raise FooterError(f"unknown thrift compact type {t}")
 
 
 def _list_header(b: bytes, pos: int) -> tuple[int, int, int]:
@@ -234,7 +228,7 @@ def _write_value(t: int, value, out: bytearray) -> None:
     elif isinstance(value, int):
         out += _uvarint((value << 1) ^ (value >> 63))
     else:
-        raise Unsupported(f"cannot write {type(value).__name__}")
+        raise FooterError(f"cannot write {type(value).__name__}")
 
 
 # --------------------------------------------------------------------------- parquet files
@@ -257,11 +251,11 @@ _FULL = {_FMD_KV: ("list", None, None)}
 def footer(data: bytes) -> tuple[bytes, int]:
     """The footer's thrift bytes and where the footer starts, from a file's bytes (or its tail)."""
     if len(data) < 12 or data[-4:] != MAGIC:
-        raise Unsupported("encrypted footer" if data[-4:] == b"PARE" else "not a plain parquet file")
+        raise FooterError("encrypted footer (advtok appends to plain parquet files only; decrypt the file first)" if data[-4:] == b"PARE" else "not a plain parquet file")
     size = struct.unpack("<I", data[-8:-4])[0]
     start = len(data) - 8 - size
     if start < 0 or size == 0:
-        raise Unsupported("footer length out of range")
+        raise FooterError("footer length out of range")
     return data[start : len(data) - 8], start
 
 
@@ -282,24 +276,27 @@ def append_columns(src: str, new: bytes, full: bytes, dst: str) -> None:
         fh.seek(0, 2)
         size = fh.tell()
         if size < 12:
-            raise Unsupported("not a plain parquet file")
+            raise FooterError("not a plain parquet file")
         fh.seek(size - 8)
         tail = fh.read(8)
         if tail[-4:] != MAGIC:
-            raise Unsupported("encrypted footer" if tail[-4:] == b"PARE" else "not a plain parquet file")
+            raise FooterError("encrypted footer (advtok appends to plain parquet files only; decrypt the file first)" if tail[-4:] == b"PARE" else "not a plain parquet file")
         meta_size = struct.unpack("<I", tail[:4])[0]
         src_end = size - 8 - meta_size
         if src_end < len(MAGIC):
-            raise Unsupported("footer length out of range")
+            raise FooterError("footer length out of range")
         fh.seek(src_end)
-        tail_bytes = _spliced_footer(fh.read(meta_size), src_end, new, full)
+        try:
+            tail_bytes = _spliced_footer(fh.read(meta_size), src_end, new, full)
+        except IndexError:  # a struct or list runs past the footer's end
+            raise FooterError("the footer ends inside a value") from None
         fh.seek(0)
         with open(dst, "wb") as out:
             left = src_end
             while left:
                 block = fh.read(min(left, 1 << 24))
                 if not block:
-                    raise Unsupported("file shorter than its footer says")
+                    raise FooterError("file shorter than its footer says")
                 out.write(block)
                 left -= len(block)
             out.write(tail_bytes)
@@ -325,16 +322,16 @@ def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> b
     n, _ = _read_struct(new_meta, 0, _NEW)
     kv = _key_values(full)
     if s.get(_FMD_ENCRYPTION) is not None:
-        raise Unsupported("encrypted columns")
+        raise FooterError("encrypted columns (advtok appends to plain parquet files only; decrypt the file first)")
 
     # Schema: the source's elements as they are; the root gains the new top-level fields.
     schema, new_schema = _value(s, _FMD_SCHEMA), _value(n, _FMD_SCHEMA)
     if schema is None or new_schema is None or not schema.items or not isinstance(schema.items[0], Struct):
-        raise Unsupported("no schema")
+        raise FooterError("no schema")
     children = schema.items[0].get(_SE_NUM_CHILDREN)
     new_root, _ = _read_struct(new_schema.items[0], 0, {_SE_NUM_CHILDREN: int})
     if children is None or new_root.get(_SE_NUM_CHILDREN) is None:
-        raise Unsupported("schema root without children")
+        raise FooterError("schema root without children")
     children[2] += new_root.get(_SE_NUM_CHILDREN)[2]
     schema.items.extend(new_schema.items[1:])
 
@@ -343,15 +340,15 @@ def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> b
     groups, new_groups = _value(s, _FMD_ROW_GROUPS), _value(n, _FMD_ROW_GROUPS)
     groups = groups.items if groups is not None else []
     new_groups = new_groups.items if new_groups is not None else []
-    if not groups or len(groups) != len(new_groups):
-        raise Unsupported("row groups differ")
+    if len(groups) != len(new_groups):  # a file of no row groups takes new columns of none
+        raise FooterError("row groups differ")
     for g, ng in zip(groups, new_groups):
         if _value(g, _RG_NUM_ROWS) != _value(ng, _RG_NUM_ROWS) or g.get(_RG_COLUMNS) is None:
-            raise Unsupported("row group sizes differ")
+            raise FooterError("row group sizes differ")
         for chunk in _value(ng, _RG_COLUMNS).items:
             meta = _value(chunk, _CC_META)
             if meta is None:
-                raise Unsupported("column chunk without metadata")
+                raise FooterError("column chunk without metadata")
             for holder, fid in [(chunk, k) for k in (_CC_FILE_OFFSET, _CC_OFFSET_INDEX, _CC_COLUMN_INDEX)] + [
                 (meta, k) for k in _CMD_OFFSETS
             ]:
@@ -366,7 +363,7 @@ def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> b
     orders, new_orders = _value(s, _FMD_COLUMN_ORDERS), _value(n, _FMD_COLUMN_ORDERS)
     if orders is not None:
         if new_orders is None:
-            raise Unsupported("column orders missing for the new columns")
+            raise FooterError("column orders missing for the new columns")
         orders.items.extend(new_orders.items)
     s.fields = sorted([x for x in s.fields if x[0] != _FMD_KV] + ([kv] if kv is not None else []), key=lambda x: x[0])
 
@@ -374,115 +371,4 @@ def _spliced_footer(src_meta: bytes, src_end: int, new: bytes, full: bytes) -> b
     start = len(out)
     _write_struct(s, out)
     out += struct.pack("<I", len(out) - start) + MAGIC
-    return bytes(out)
-
-
-# --------------------------------------------------------------------------- new int32 columns
-
-_REQUIRED, _OPTIONAL, _REPEATED = 0, 1, 2  # FieldRepetitionType
-_SE_TYPE, _SE_REPETITION, _SE_NAME = 1, 3, 4
-_INT32, _PLAIN, _RLE, _ZSTD, _DATA_PAGE = 1, 0, 3, 6, 0
-PAGE_VALUES = 1 << 20  # values per data page at most; pages start at a row
-
-
-def _leaves(elements: list) -> list[tuple[list[bytes], int, int, int]]:
-    """(path, physical type, max definition level, max repetition level) of each leaf of a flat schema list."""
-    out: list = []
-
-    def walk(i: int, path: list, d: int, r: int) -> int:
-        e = elements[i]
-        rep = _value(e, _SE_REPETITION)
-        d, r = d + (rep in (_OPTIONAL, _REPEATED)), r + (rep == _REPEATED)
-        name = bytes(_value(e, _SE_NAME))
-        n, pos = _varint(name, 0)
-        path = path + [name[pos : pos + n]]
-        i += 1
-        children = _value(e, _SE_NUM_CHILDREN)
-        if not children:
-            out.append((path, _value(e, _SE_TYPE), d, r))
-            return i
-        for _ in range(children):
-            i = walk(i, path, d, r)
-        return i
-
-    i = 1
-    for _ in range(_value(elements[0], _SE_NUM_CHILDREN) or 0):
-        i = walk(i, [], 0, 0)
-    return out
-
-
-_TEMPLATE = {_FMD_SCHEMA: ("list", {_SE_TYPE: int, _SE_REPETITION: int, _SE_NUM_CHILDREN: int}, None)}
-
-
-def _i(fid: int, t: int, v: int) -> list:
-    return [fid, t, v]
-
-
-def int32_columns(columns: list, row_groups: list[int], template: bytes) -> bytes:
-    """A parquet file of int32 columns without nulls, zstd-compressed, as pyarrow would lay it out.
-
-    ``columns`` are (rows, width) int32 arrays for fixed-size lists of ``width`` values and (rows,)
-    arrays for plain values, in the order of ``template``'s leaves; ``template`` is a file of no
-    rows with their schema (written by pyarrow), whose schema elements, version and column orders
-    the result takes. Row groups have the sizes ``row_groups``. Each page holds whole rows, as
-    data page v1: repetition levels, definition levels (both RLE), then the values, PLAIN.
-    Writing this directly costs a fifth of what pyarrow's nested-list writer does.
-    """
-    import pyarrow as pa
-
-    meta, _ = footer(template)
-    t, _ = _read_struct(meta, 0, _TEMPLATE)
-    leaves = _leaves(_value(t, _FMD_SCHEMA).items)
-    if len(leaves) != len(columns) or any(kind != _INT32 or r > 1 for _, kind, _, r in leaves):
-        raise Unsupported("template columns are not int32 values or lists")
-    if not row_groups or min(row_groups) < 1:
-        raise Unsupported("empty row groups")
-    out = bytearray(MAGIC)
-    groups, start = [], 0
-    for rows in row_groups:
-        chunks, total, total_raw = [], 0, 0
-        for (path, _, max_def, max_rep), col in zip(leaves, columns):
-            values = np.ascontiguousarray(col[start : start + rows], dtype="<i4")
-            width = values.shape[1] if values.ndim == 2 else 1
-            if (values.ndim == 2) != (max_rep == 1) or width < 1:
-                raise Unsupported("a column's shape does not match its schema")
-            first, raw_size = len(out), 0
-            step = max(1, PAGE_VALUES // width)
-            for a in range(0, rows, step):
-                page_rows = min(step, rows - a)
-                n = page_rows * width
-                body = bytearray()
-                if max_rep:  # each row: one 0 (a new list), then width - 1 ones
-                    runs = (_uvarint(1 << 1) + b"\x00" + _uvarint((width - 1) << 1) + b"\x01") if width > 1 else (
-                        _uvarint(1 << 1) + b"\x00")
-                    runs = runs * page_rows
-                    body += struct.pack("<I", len(runs)) + runs
-                if max_def:  # every value present
-                    runs = _uvarint(n << 1) + bytes([max_def])
-                    body += struct.pack("<I", len(runs)) + runs
-                body += values[a : a + page_rows].tobytes()
-                packed = pa.compress(bytes(body), codec="zstd", asbytes=True)
-                header = bytearray()
-                _write_struct(Struct([_i(1, _I32, _DATA_PAGE), _i(2, _I32, len(body)), _i(3, _I32, len(packed)),
-                                      [5, _STRUCT, Struct([_i(1, _I32, n), _i(2, _I32, _PLAIN), _i(3, _I32, _RLE),
-                                                           _i(4, _I32, _RLE)])]]), header)
-                raw_size += len(header) + len(body)
-                out += header
-                out += packed
-            size = len(out) - first
-            total += size
-            total_raw += raw_size
-            names = [Raw(_uvarint(len(p)) + p) for p in path]
-            cmd = Struct([_i(1, _I32, _INT32), [2, _LIST, List(_I32, [_PLAIN, _RLE])], [3, _LIST, List(_BINARY, names)],
-                          _i(4, _I32, _ZSTD), _i(5, _I64, rows * width), _i(6, _I64, raw_size), _i(7, _I64, size),
-                          _i(9, _I64, first)])
-            chunks.append(Struct([_i(2, _I64, 0), [3, _STRUCT, cmd]]))
-        groups.append(Struct([[1, _LIST, List(_STRUCT, chunks)], _i(2, _I64, total_raw), _i(3, _I64, rows),
-                              _i(6, _I64, total)]))
-        start += rows
-    fields = [f for f in t.fields if f[0] in (1, _FMD_SCHEMA, 6, _FMD_COLUMN_ORDERS)]
-    fields += [_i(3, _I64, start), [_FMD_ROW_GROUPS, _LIST, List(_STRUCT, groups)]]
-    meta_out = bytearray()
-    _write_struct(Struct(sorted(fields, key=lambda f: f[0])), meta_out)
-    out += meta_out + struct.pack("<I", len(meta_out)) + MAGIC
     return bytes(out)
