@@ -57,24 +57,16 @@ def check_tail_end(tail_end, name: str, n_ids: int) -> int:
     return int(tail_end)
 
 
-def _num(x) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
-
-
 class Code:
     """What a code class says about its scheme; the Tokenizer, the pipeline and the reports ask it.
 
-    Class attributes (known from the scheme name alone): ``scheme``; ``PARAMS``, the fit
-    parameters it takes with their defaults; ``SWEEPABLE``, those ``report --sweep`` may vary;
-    ``COMPATS``, the compat modes it has; ``NORMALIZATION``, its default for raw data; ``CLIPS``,
-    whether its grid is finite so that normalization clips at +-1; ``ROW_WISE``, whether a chunk's
-    ids are its steps' ids in time order, each from its own values (so rows encode once); ``TEXT``,
-    whether its ids are a VLM tokenizer's text ids; ``FILES``, the files beside the manifest it reads.
-
-    Each class has ``fit(z, compat, **PARAMS)`` and ``from_manifest(params: Fields, folder, compat,
-    horizon, vlm)``, both returning ``(code, params)``: the code and the params its manifest records,
-    and ``bound(H, D)``, the round-trip bound in normalized ([-1, 1]) units for input it represents
-    unclipped. ``over`` puts an already fitted FAST code under this scheme (None: it cannot).
+    Known from the name alone: ``PARAMS`` (fit parameters and defaults), ``SWEEPABLE`` (those a
+    sweep varies), ``COMPATS``, ``NORMALIZATION`` (the default for raw data), ``CLIPS`` (a finite
+    grid: normalization clips at +-1), ``ROW_WISE`` (a chunk's ids are its steps' ids, each from its
+    own values), ``TEXT`` (ids are a VLM's text ids) and ``FILES`` (read beside the manifest).
+    ``fit(z, compat, **PARAMS)`` and ``from_manifest(params, folder, compat, horizon, vlm)`` return
+    (code, the params its manifest records); ``bound(H, D)`` is the round-trip bound in normalized
+    units; ``over`` puts a fitted FAST code under this scheme (None: it cannot).
     """
 
     scheme: ClassVar[str]
@@ -193,7 +185,7 @@ class FastCode(Code):
         if "scale" not in params:
             return cls.scheme
         compat = f", {params['compat']}" if params.get("compat") else ""
-        return f"{cls.scheme} (scale {_num(params['scale'])}{compat})"
+        return f"{cls.scheme} (scale {params['scale']:g}{compat})"
 
     @property
     def fast_code(self) -> "FastCode":

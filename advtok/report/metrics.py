@@ -46,20 +46,16 @@ def tokenizer_params(tok) -> dict[str, Any]:
     FAST's own BPE vocabulary setting is ``bpe_vocab_size``.
     """
     out: dict[str, Any] = {"scheme": tok.scheme}
-    params = getattr(tok, "params", None)
-    if isinstance(params, dict):
-        for name, value in params.items():
-            if isinstance(value, (np.integer, np.floating)):
-                value = value.item()
-            if value is None or isinstance(value, (bool, int, float, str)):
-                out["bpe_vocab_size" if name == "vocab_size" else name] = value
-    out["vocab_size"] = int(getattr(tok, "vocab_size", 0) or 0)
-    norm = getattr(tok, "normalizer", None)
-    out["normalization"] = None if norm is None else str(getattr(norm, "mode", "fitted"))
-    vlm = getattr(tok, "vlm", None)
-    if vlm is not None:
-        out["vlm_tokenizer"] = getattr(vlm, "name", None)
-    if getattr(tok, "compat", None):
+    for name, value in tok.params.items():
+        if isinstance(value, (np.integer, np.floating)):
+            value = value.item()
+        if value is None or isinstance(value, (bool, int, float, str)):
+            out["bpe_vocab_size" if name == "vocab_size" else name] = value
+    out["vocab_size"] = int(tok.vocab_size)
+    out["normalization"] = None if tok.normalizer is None else tok.normalizer.mode
+    if tok.vlm is not None:
+        out["vlm_tokenizer"] = tok.vlm.name
+    if tok.compat:
         out["compat"] = tok.compat
     return out
 
