@@ -21,7 +21,7 @@ __all__ = ["fit", "load", "Tokenizer", "Normalizer", "AdvtokError", "DecodeError
 # The rest of the public names import numpy, scipy and tokenizers, which take most of a second; they
 # are imported on first use, so that `advtok --help` and `from advtok.errors import ...` stay fast.
 _LAZY = {"fit": "advtok.tokenizer", "load": "advtok.tokenizer", "Tokenizer": "advtok.tokenizer",
-         "SCHEMES": "advtok.tokenizer", "Normalizer": "advtok.stages", "load_vlm_tokenizer": "advtok.vlm"}
+         "SCHEMES": "advtok.codes", "Normalizer": "advtok.stages", "load_vlm_tokenizer": "advtok.vlm"}
 
 
 def __getattr__(name: str):

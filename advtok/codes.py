@@ -484,7 +484,7 @@ class BinsCode(Code):
 
     @classmethod
     def label(cls, params):
-        return f"bins ({params['bins']})" if "bins" in params else cls.scheme
+        return f"{cls.scheme} ({params['bins']})" if "bins" in params else cls.scheme
 
     def bound(self, horizon, action_dim):
         return {"kind": "max_abs", "value": 1.0 / self.bins}  # half a bin of width 2/bins
@@ -557,7 +557,7 @@ class Vla0Code(Code):
 
     @classmethod
     def label(cls, params):
-        return f"vla0 (B={params['vla0_max']})" if "vla0_max" in params else cls.scheme
+        return f"{cls.scheme} (B={params['vla0_max']})" if "vla0_max" in params else cls.scheme
 
     @property
     def vlm(self):
@@ -666,7 +666,8 @@ class TextualFastCode(Code):
         return x, valid & ok, reasons
 
 
-# The registry: scheme name -> code class, in the order the schemes are listed to users.
+# The registry: scheme name -> code class, in the order the schemes are listed to users. A new code is one
+# class added here (the CLI's --scheme choices are written out in cli/cmd_datasets.py, for a fast --help).
 CODES: dict[str, type[Code]] = {c.scheme: c for c in (BinsCode, FastCode, Vla0Code, TextualFastCode)}
 SCHEMES = tuple(CODES)
 
@@ -675,4 +676,4 @@ def code_class(scheme) -> type[Code]:
     """The code class of a scheme name, or an AdvtokError listing the known ones."""
     if isinstance(scheme, str) and scheme in CODES:
         return CODES[scheme]
-    raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(SCHEMES)}")
+    raise AdvtokError(f"unknown scheme {scheme!r}: expected one of {', '.join(CODES)}")

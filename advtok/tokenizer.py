@@ -17,7 +17,7 @@ import numpy as np
 
 from advtok import __version__, ragged
 from advtok.atomic import new_directory
-from advtok.codes import CODES, SCHEMES, Code, code_class
+from advtok.codes import CODES, Code, code_class
 from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, FrozenError, MissingExtraError,
                            ShapeError, chunk_shape, integer, is_integer, positive_int, shown)
 from advtok.manifest import DAMAGED, MANIFEST, Fields, read_json, string
@@ -482,7 +482,8 @@ def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given)
             raise AdvtokError(
                 f"{spell(name)}={value!r} does not apply to the {scheme} scheme, which takes "
                 f"{', '.join(spell(n) for n in takes) or 'none of these'}; leave it out or choose a scheme that uses it")
-    return {name: FIT_DEFAULTS[name] if given.get(name) is None else given[name] for name in FIT_DEFAULTS}
+    defaults = {**FIT_DEFAULTS, **cls.PARAMS}  # the scheme's own defaults first
+    return {name: defaults[name] if given.get(name) is None else given[name] for name in defaults}
 
 
 def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | None = None,
@@ -606,7 +607,7 @@ def _from_manifest(path: Path, m: Fields, vlm_tokenizer=None) -> Tokenizer:
                             "Upgrade advtok to load it")
     m.get("format_version", positive_int)
     m.get("advtok_version", string, optional=True)
-    cls = CODES[m.get("scheme", _one_of, SCHEMES)]
+    cls = CODES[m.get("scheme", _one_of, tuple(CODES))]
     compat = m.get("compat", _one_of, COMPATS[1:], optional=True)
     if compat and compat not in cls.COMPATS:
         having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)

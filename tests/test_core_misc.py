@@ -31,6 +31,30 @@ def test_tail_mapping_puts_ids_at_the_end_of_a_vlm_vocab(scheme):
     assert tail.vocab_size == tail_end and tail.pad_id not in set(np.concatenate(b).tolist())
 
 
+def test_a_new_code_is_one_class(monkeypatch, tmp_path):
+    """Registered under its own name, a code class is fitted, saved, loaded and reported with no other change."""
+    import advtok.report
+    from advtok.codes import CODES, BinsCode
+
+    class CoarseBins(BinsCode):
+        scheme = "coarse"
+        PARAMS = {"bins": 8, "tail_end": None}
+
+    monkeypatch.setitem(CODES, "coarse", CoarseBins)
+    warnings.simplefilter("ignore", advtok.errors.ClipWarning)  # quantile normalization clips the tails
+    tok = advtok.fit(RAW, scheme="coarse")
+    assert (tok.scheme, tok.params["bins"], tok.fixed_length()) == ("coarse", 8, 30)
+    ids = tok.encode(RAW[:20])
+    assert all(len(s) == 30 and 0 <= s.min() and s.max() < 8 for s in ids)
+    loaded = advtok.load(tok.save(tmp_path / "coarse"))
+    assert type(loaded.code) is CoarseBins and loaded.params == tok.params
+    np.testing.assert_array_equal(np.concatenate(loaded.encode(RAW[:20])), np.concatenate(ids))
+    np.testing.assert_array_equal(loaded.decode(ids), tok.decode(ids))
+    r = advtok.report.report_chunks(RAW, schemes="coarse", sweeps=["coarse.bins=4,16"])
+    assert r["schemes"][0]["name"] == "coarse (8)" and r["schemes"][0]["bound"]["bound"]["value"] == 1 / 8
+    assert [p["value"] for p in r["sweeps"][0]["points"]] == [4, 16]
+
+
 @pytest.mark.parametrize("mode", ["quantile", "minmax", "meanstd"])
 def test_normalization_modes_map_into_range(mode):
     n = advtok.Normalizer.fit(RAW, mode)

@@ -16,7 +16,7 @@ import numpy as np
 
 import advtok
 from advtok.atomic import write_file
-from advtok.codes import CODES, SCHEMES
+from advtok.codes import CODES
 from advtok.errors import AdvtokError, ShapeError
 from advtok.report.check import EncodedDataset, is_encoded
 from advtok.lerobot import engines
@@ -40,8 +40,8 @@ def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
     for p in (p.strip() for p in parts):
         if not p:
             continue
-        if p not in SCHEMES:
-            raise AdvtokError(f"unknown scheme {p!r}: expected a comma-separated list of {', '.join(SCHEMES)}")
+        if p not in CODES:
+            raise AdvtokError(f"unknown scheme {p!r}: expected a comma-separated list of {', '.join(CODES)}")
         if p not in out:
             out.append(p)
     return out
@@ -156,7 +156,7 @@ def report_chunks(
                    for t in tokenizers]
     if not toks and not scheme_list and not specs:
         raise AdvtokError(
-            f"nothing to report: expected --tokenizer TOKDIR and/or --schemes {','.join(SCHEMES)} "
+            f"nothing to report: expected --tokenizer TOKDIR and/or --schemes {','.join(CODES)} "
             "(or a --sweep)"
         )
     if target_rmse is not None and not target_rmse > 0:

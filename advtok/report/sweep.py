@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from advtok.codes import CODES, SCHEMES
+from advtok.codes import CODES
 from advtok.errors import AdvtokError
 
 # Which scheme a bare parameter name belongs to: the first that sweeps it (scale: fast, not textual-fast).
@@ -58,7 +58,7 @@ def parse_sweep(text: str) -> SweepSpec:
             )
         scheme = DEFAULT_SCHEME[param]
     if scheme not in CODES:
-        raise AdvtokError(f"unknown scheme {scheme!r} in sweep {text!r}; expected one of {', '.join(SCHEMES)}")
+        raise AdvtokError(f"unknown scheme {scheme!r} in sweep {text!r}; expected one of {', '.join(CODES)}")
     cls = CODES[scheme]
     if param not in cls.SWEEPABLE:
         raise AdvtokError(f"{scheme} has no sweepable parameter {param!r}; it has {', '.join(cls.SWEEPABLE)}")
