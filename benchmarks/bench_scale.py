@@ -7,10 +7,16 @@ In one run, on generated LeRobot v3.0 datasets (6-dim smooth actions, FAST, H=10
   (``--ray-address``, what a real cluster looks like);
 - the same dataset with generated video files (default 2 GB) under each ``--unchanged`` mode;
 - a small-file dataset (default 300k frames in 1000 files, DROID's ~300 frames per file), so the
-  per-file and per-frame costs can be told apart; and from them a paper model of DROID.
+  per-file and per-frame costs can be told apart; and from them a paper model of DROID;
+- a dataset of half the large one's frames in half its files (the same frames per file), so "time
+  linear in frames" is checked per engine: the time per frame past the fixed cost, large over half;
+- ``fit-bpe`` (bins, quantile statistics: the passes over the files dominate) on the large
+  dataset, local against Ray on the running cluster (wall seconds of the command).
 
-Every number is the command's own ``seconds`` (``--json``): imports and the interpreter start are
-left out, a local Ray instance's start and stop are in. Ratios are taken within this one run.
+Every encode number is the command's own ``seconds`` (``--json``), the median of ``--repeats`` runs:
+imports and the interpreter start are left out, a local Ray instance's start and stop are in.
+The video runs are the median of ``--video-repeats``. Ratios are taken within this one run, and
+the load average is printed with each row (the machine may be shared).
 
     python benchmarks/bench_scale.py                      # the full size (slow on 2 cores)
     python benchmarks/bench_scale.py --frames 1000000 --files 100 --video-gb 0.5
@@ -143,7 +149,8 @@ def main() -> None:
     parser.add_argument("--video-gb", type=float, default=2.0)
     parser.add_argument("--small-frames", type=int, default=300_000, help="the small-file dataset's frames")
     parser.add_argument("--small-files", type=int, default=1000)
-    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--video-repeats", type=int, default=1)
     parser.add_argument("--s3-latency-ms", type=float, default=30.0, help="the DROID model's S3 request latency")
     parser.add_argument("--s3-requests", type=int, default=3, help="the DROID model's S3 requests per data file")
     parser.add_argument("--scratch", type=Path, default=None, help="working folder (default: a temp folder)")
@@ -159,6 +166,8 @@ def main() -> None:
     small = generate(scratch / f"gen-{args.small_frames}-{args.small_files}", args.small_frames,
                      frames_per_file=args.small_frames // args.small_files,
                      episode=min(400, args.small_frames // args.small_files))
+    half = generate(scratch / f"gen-{args.frames // 2}-{args.files // 2}", args.frames // args.files * (args.files // 2),
+                    frames_per_file=args.frames // args.files, episode=min(400, args.frames // args.files))
     tiny = generate(scratch / "gen-tiny", 300, frames_per_file=300, episode=300)  # the fixed cost of a command
     video = with_videos(big, scratch / f"gen-{args.frames}-{args.files}-video", int(args.video_gb * (1 << 30)))
     tok = scratch / "tok"
@@ -173,20 +182,44 @@ def main() -> None:
         for label, cpus, extra in configs(clusters):
             s_tiny = timed(tiny, tok, out, cpus, extra, args.repeats)
             s_big = timed(big, tok, out, cpus, extra, args.repeats)
+            s_half = timed(half, tok, out, cpus, extra, args.repeats)
             s_small = timed(small, tok, out, cpus, extra, args.repeats)
             modes = {}
             for mode in ("copy", "hardlink", "symlink"):
-                modes[mode] = timed(video, tok, out, cpus, extra + ("--unchanged", mode), args.repeats)
-            rows.append((label, cpus, s_big, s_small, modes, s_tiny))
-            print(f"{label:22} cpus={cpus}: fixed {s_tiny:5.2f} s, {s_big:7.2f} s, small files {s_small:6.2f} s, video "
-                  + ", ".join(f"{m} {s:6.2f} s" for m, s in modes.items()), flush=True)
+                modes[mode] = timed(video, tok, out, cpus, extra + ("--unchanged", mode), args.video_repeats)
+            load = os.getloadavg()[0]
+            rows.append((label, cpus, s_big, s_small, modes, s_tiny, s_half, load))
+            print(f"{label:22} cpus={cpus}: fixed {s_tiny:5.2f} s, {s_big:7.2f} s, half {s_half:7.2f} s, small files "
+                  f"{s_small:6.2f} s, video " + ", ".join(f"{m} {s:6.2f} s" for m, s in modes.items())
+                  + f"; load {load:.1f}", flush=True)
+        fits = fit_rows(big, scratch, clusters, args.repeats)
     finally:
         for c in clusters.values():
             c.stop()
-    report(rows, args, placing(video, scratch))
+    report(rows, args, placing(video, scratch), fits)
 
 
-def report(rows, args, place: dict[str, float]) -> None:
+def fit_rows(big: Path, scratch: Path, clusters: dict, repeats: int) -> list[tuple[str, int, float]]:
+    """Median wall seconds of ``advtok fit-bpe`` (bins, quantile) on ``big``: local, and Ray on the running
+    clusters. Wall time, so each includes the interpreter start and imports (about 2 s) alike."""
+    out = []
+    for label, cpus, extra in [("local", 1, ())] + [("ray, running cluster", c, ("--engine", "ray", "--ray-address",
+                                                                                 clusters[c].address)) for c in (1, 2)]:
+        runs = []
+        for _ in range(repeats):
+            cmd = [sys.executable, "-m", "advtok.cli.app", "fit-bpe", str(big), "--out", str(scratch / "fit-out"),
+                   "--scheme", "bins", "--horizon", "10", "--max-chunks", "50000", "--overwrite", "--json", *extra]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            runs.append(time.perf_counter() - t0)
+            if proc.returncode:
+                raise SystemExit(f"advtok fit-bpe failed: {proc.stderr[-2000:]}")
+        out.append((label, cpus, float(np.median(runs)), os.getloadavg()[0]))
+        print(f"fit-bpe {label:22} cpus={cpus}: {out[-1][2]:.2f} s; load {out[-1][3]:.1f}", flush=True)
+    return out
+
+
+def report(rows, args, place: dict[str, float], fits=()) -> None:
     local = {cpus: r for r in rows for cpus in [r[1]] if r[0] == "local"}
     gb = args.video_gb
     print()
@@ -194,16 +227,33 @@ def report(rows, args, place: dict[str, float]) -> None:
           f"{args.small_frames / 1e3:g}k frames, {args.small_files} files: s | vs local | "
           f"+ {gb:g} GB video, copy: s | hardlink: s | symlink: s | copy / hardlink | hardlink / no video |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for label, cpus, s_big, s_small, modes, _ in rows:
+    for label, cpus, s_big, s_small, modes, *_ in rows:
         base = local[cpus]
         print(f"| {label} | {cpus} | {s_big:.2f} | {args.frames / s_big:,.0f} | {s_big / base[2]:.2f}x | "
               f"{s_small:.2f} | {s_small / base[3]:.2f}x | {modes['copy']:.2f} | {modes['hardlink']:.2f} | "
               f"{modes['symlink']:.2f} | {modes['copy'] / modes['hardlink']:.1f}x | {modes['hardlink'] / s_big:.2f} |")
+    print()
+    print("Linear in frames: the large dataset against one of half its frames and files, per engine. Per-frame time "
+          "is (t - c) / frames, with c the one-file command's time.")
+    print("| engine | CPUs | half: s | frames/s | large: s | frames/s | per-frame time, large / half | load |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for label, cpus, s_big, _, _, s_tiny, s_half, load in rows:
+        f_half = args.frames // args.files * (args.files // 2)
+        ratio = ((s_big - s_tiny) / args.frames) / ((s_half - s_tiny) / f_half)
+        print(f"| {label} | {cpus} | {s_half:.2f} | {f_half / s_half:,.0f} | {s_big:.2f} | {args.frames / s_big:,.0f} | "
+              f"{ratio:.2f} | {load:.1f} |")
+    if fits:
+        print()
+        print("fit-bpe (bins, quantile, --max-chunks 50000) on the large dataset, wall seconds of the command:")
+        print("| engine | CPUs | s | vs local | load |")
+        print("|---|---:|---:|---:|---:|")
+        for label, cpus, secs, load in fits:
+            print(f"| {label} | {cpus} | {secs:.2f} | {secs / fits[0][2]:.2f}x | {load:.1f} |")
     # Costs from the three datasets: t = c + a * files + b * frames (c: a one-file, 300-frame dataset).
     print()
     print("Costs from the three datasets (t = c + a * files + b * frames), per engine and CPUs:")
     costs = {}
-    for label, cpus, s_big, s_small, _, s_tiny in rows:
+    for label, cpus, s_big, s_small, _, s_tiny, *_ in rows:
         A = np.array([[args.files, args.frames], [args.small_files, args.small_frames]], dtype=float)
         a, b = np.linalg.solve(A, np.array([s_big - s_tiny, s_small - s_tiny]))
         costs[f"{label}, {cpus}"] = (s_tiny, a, b)
@@ -215,7 +265,7 @@ def report(rows, args, place: dict[str, float]) -> None:
           + f"; copy / hardlink {place['copy'] / place['hardlink']:.0f}x, copy / symlink "
           f"{place['copy'] / place['symlink']:.0f}x")
     droid_model(costs["ray, running cluster, 1"], args)
-    print(json.dumps({"place": place, "rows": rows, "costs": costs, "args": {k: str(v) for k, v in vars(args).items()},
+    print(json.dumps({"place": place, "rows": rows, "costs": costs, "fits": list(fits), "args": {k: str(v) for k, v in vars(args).items()},
                       "load_average": os.getloadavg()[0]}, default=str))
 
 

@@ -231,16 +231,20 @@ def test_without_ray_the_error_names_the_extra(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.startswith("MissingExtraError ") and "pip install 'advtok[ray]'" in r.stdout, r.stdout + r.stderr
     assert issubclass(MissingExtraError, AdvtokError)
-    cli = ("import sys; sys.modules['ray'] = None\n"
-           "from advtok.cli.app import main\n"
-           f"sys.exit(main(['encode', {str(REPO / 'fixtures' / 'tiny-lerobot')!r}, '-t', {str(tmp_path / 'tok')!r}, "
-           f"'--out', {str(tmp_path / 'out')!r}, '--engine', 'ray']))\n")
     from advtok.lerobot import fit_dataset
 
-    fit_dataset(REPO / "fixtures" / "tiny-lerobot", tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
-    r = subprocess.run([sys.executable, "-c", cli], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "pip install 'advtok[ray]'" in r.stderr, r.stderr
-    _nothing_at(tmp_path / "out")
+    fixture = str(REPO / "fixtures" / "tiny-lerobot")
+    fit_dataset(fixture, tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
+    out = str(tmp_path / "out")
+    for args in (["encode", fixture, "-t", str(tmp_path / "tok"), "--out", out], ["fit-bpe", fixture, "--out", out],
+                 ["report", fixture, "--schemes", "bins", "--json-out", out]):
+        cli = ("import sys; sys.modules['ray'] = None\n"
+               "from advtok.cli.app import main\n"
+               f"sys.exit(main({args + ['--engine', 'ray']!r}))\n")
+        r = subprocess.run([sys.executable, "-c", cli], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, (args[0], r.stderr)
+        assert "pip install 'advtok[ray]'" in r.stderr, (args[0], r.stderr)
+        _nothing_at(tmp_path / "out")
 
 
 def _sessions() -> set[str]:

@@ -197,7 +197,8 @@ def groups(items: Sequence, sizes: Sequence[float], parts: int = 1, batch: float
     return [g for g in out if g]
 
 
-_SHARED: dict = {}  # this process's copies of shared objects, by key
+_SHARED: dict = {}  # this process's copies of shared objects, by key, oldest first
+SHARED_KEPT = 4
 _KEYS = itertools.count()
 
 
@@ -213,6 +214,8 @@ class Shared:
         if self.key not in _SHARED:  # first use in this worker: fetch it from the object store, once
             import ray
 
+            while len(_SHARED) >= SHARED_KEPT:  # a sweep shares a tokenizer per setting: keep the latest few
+                _SHARED.pop(next(iter(_SHARED)))
             _SHARED[self.key] = ray.get(self._ref)
         return _SHARED[self.key]
 
