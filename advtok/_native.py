@@ -170,7 +170,11 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *m
     reference drops it. ``ok`` is False when the merge table is not rank-monotone."""
     codes = _c(codes, np.int32)
     width = _c(width, np.int8)
-    needs = width[codes].sum(axis=1, dtype=np.int64)
+    n, k = codes.shape
+    if codes.size and int(codes.max()) < 0x80:  # ASCII, one byte each: no gather (a tenth of the encode)
+        needs = np.full(n, k, dtype=np.int64)
+    else:
+        needs = width[codes].sum(axis=1, dtype=np.int64)
     complete = np.ones(codes.shape[0], dtype=np.bool_)
     first = [_c(classes, np.int8), _c(first_b, np.uint8), _c(last_b, np.uint8), width, _c(inner, np.uint8),
              _c(byte_ids, np.int32)]

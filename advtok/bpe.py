@@ -31,7 +31,7 @@ import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
 from advtok import backend, ragged
-from advtok._parallel import run_parts as _run_parts
+from advtok._parallel import MERGE_WORK, run_parts as _run_parts
 from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
@@ -355,7 +355,8 @@ class ByteLevelBPE:
     def _encode_fused(self, codes, top: int):
         """Split and merge in compiled code, every word as it comes (no search for repeats)."""
         tables = self._fused_tables(max(top, 255).bit_length())
-        results = _run_parts(lambda a, b: backend.encode_byte_rows(codes[a:b], *tables), len(codes), codes.size)
+        results = _run_parts(lambda a, b: backend.encode_byte_rows(codes[a:b], *tables), len(codes),
+                             codes.size * MERGE_WORK)
         if not all(r[3] for r in results):
             return None
         if len(results) == 1:
@@ -587,7 +588,7 @@ class SymbolBPE:
             raise AdvtokError("internal: code outside the alphabet")  # callers clip and count first
         if self._merger is not None:
             results = _run_parts(lambda a, b: backend.encode_symbol_rows(codes[a:b], self._symbol_ids, *self._merger.args),
-                                 len(codes), codes.size)
+                                 len(codes), codes.size * MERGE_WORK)
             if all(r[2] for r in results):
                 if len(results) == 1:
                     return results[0][:2]
