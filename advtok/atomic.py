@@ -17,6 +17,16 @@ place at the end:
 
 Every run for a path first removes the leftovers of killed runs (partial and
 old folders of processes that are gone) and restores an orphaned old output.
+
+An object store (``s3://``, see ``advtok.fs``) has no rename, so a folder output
+there is written in place: first an object ``.advtok-partial`` naming the
+writer (host and pid), then the files, with the kind's ``finish`` file (a
+dataset's ``meta/info.json``, a tokenizer's ``manifest.json``) last, then the
+partial object is deleted. Until the finish file is there, nothing at the
+path looks finished. A later run takes over an unfinished output whose writer
+is gone (on another host: only with ``overwrite``, since its pid cannot be
+checked); ``overwrite`` of a finished one first deletes its finish file, so a
+run that dies midway leaves an unfinished output, never a mix that looks whole.
 """
 
 from __future__ import annotations
@@ -33,11 +43,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from advtok.errors import OutputError
+from advtok import fs
+from advtok.errors import OutputError, StoreError
 
 
 PARTIAL_MARK = ".advtok-partial-"
 OLD_MARK = ".advtok-old-"
+PARTIAL_OBJECT = ".advtok-partial"  # in an object store: inside the output while it is being written
 
 
 @dataclass(frozen=True)
@@ -49,11 +61,12 @@ class Kind:
     marker: str | None = None  # folder kinds: the file inside that says advtok wrote it
     format: str | None = None  # ... and the value of its "format" key (None: any JSON object)
     text: str | None = None  # file kinds: a string that advtok's files of this kind hold
+    finish: str | None = None  # folder kinds: the file written last, whose presence means finished
 
 
 KINDS = {
-    "tokenizer": Kind("an advtok tokenizer folder", True, "manifest.json", "advtok-tokenizer"),
-    "dataset": Kind("a dataset written by advtok encode", True, "meta/advtok.json"),
+    "tokenizer": Kind("an advtok tokenizer folder", True, "manifest.json", "advtok-tokenizer", finish="manifest.json"),
+    "dataset": Kind("a dataset written by advtok encode", True, "meta/advtok.json", finish="meta/info.json"),
     "pi-fast": Kind("a pi-fast folder written by advtok export", True, "advtok_export.json", "advtok-export"),
     "report-json": Kind("an advtok report JSON file", False, text='"advtok_report"'),
     "report-html": Kind("an advtok report HTML page", False, text='<meta name="generator" content="advtok report">'),
@@ -65,8 +78,12 @@ def _at(option: str, path) -> str:
     return f"{option} {path}" if option else str(path)
 
 
-def _real(path) -> Path:
-    """The absolute path with every symlink resolved (also through parts that do not exist yet)."""
+def _real(path):
+    """The absolute path with every symlink resolved (also through parts that do not exist yet); a URI
+    becomes its ``advtok.fs.ObjectPath`` (bucket and prefix, compared as they are)."""
+    path = fs.resolve(path)
+    if not fs.is_local(path):
+        return path
     return Path(os.path.realpath(os.path.expanduser(os.fspath(path))))
 
 
@@ -89,6 +106,8 @@ def check_disjoint(out, sources: Iterable, option: str = "") -> Path:
         if source is None:
             continue
         src = _real(source)
+        if type(src) is not type(real) or getattr(src, "scheme", None) != getattr(real, "scheme", None):
+            continue  # one on this machine, one in an object store (or two stores): they cannot overlap
         if real == src or src in real.parents:
             how = "is" if real == src else "lies inside"
         elif real in src.parents:
@@ -105,16 +124,20 @@ def check_disjoint(out, sources: Iterable, option: str = "") -> Path:
 def owned(path, kind: str) -> bool:
     """True when ``path`` holds an output of ``kind`` that advtok wrote."""
     k = KINDS[kind]
-    path = Path(path)
+    path = fs.resolve(path)
     try:
         if not k.folder:
             if not path.is_file():
                 return False
+            if not fs.is_local(path):
+                return k.text in path.read_bytes()[: 1 << 16].decode("utf-8", "replace")
             with open(path, encoding="utf-8", errors="replace") as fh:
                 return k.text in fh.read(1 << 16)
         if not path.is_dir():
             return False
         doc = json.loads((path / k.marker).read_text(encoding="utf-8"))
+    except StoreError:  # the store refused to answer: that is not "someone else's output"
+        raise
     except (OSError, ValueError):
         return False
     return isinstance(doc, dict) and (k.format is None or doc.get("format") == k.format)
@@ -139,6 +162,9 @@ def prepare(out, *, kind: str, overwrite: bool = False, sources: Iterable = (), 
     """
     k = KINDS[kind]
     real = check_disjoint(out, sources, option)
+    if not fs.is_local(real):
+        _remote_state(real, out, k, kind, overwrite, option)
+        return real
     _usable_parent(real.parent, out, option)
     clean_leftovers(real)
     _claimable(real, out, k, kind, overwrite, option)
@@ -378,12 +404,97 @@ def _swap(tmp: Path, out: Path, kind: str, option: str) -> None:
     _remove(old)
 
 
+# -- outputs in an object store (no rename: written in place, finished by the last file) ------------
+
+def _writer_of(real) -> dict | None:
+    """The writer recorded in an unfinished output in an object store, or None when it is not unfinished."""
+    partial = real / PARTIAL_OBJECT
+    if not partial.is_file():
+        return None
+    try:
+        doc = json.loads(partial.read_text())
+    except ValueError:
+        doc = None
+    return doc if isinstance(doc, dict) else {}
+
+
+def _remote_state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -> str:
+    """What is at an output in an object store: "new", "unfinished" (a dead run's) or "finished" (to replace).
+
+    Refuses what ``_claimable`` refuses locally, and an unfinished output whose writer may still be
+    running: alive on this host, or on another host unless ``overwrite`` says it is gone.
+    """
+    if not real.exists():  # a missing bucket is a StoreError here, before any work
+        return "new"
+    if k.folder and real.is_file():
+        raise OutputError(f"{_at(option, out)} is an existing file; a folder is to be written there. Choose another path.")
+    if not k.folder:
+        if real.is_dir():
+            raise OutputError(f"{_at(option, out)} is an existing folder; a file is to be written there. "
+                              "Choose another path.")
+        if not owned(real, kind):
+            raise OutputError(f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote "
+                              "itself. Move it away or choose another path.")
+        return "finished"
+    writer = _writer_of(real)
+    if writer is not None and not (real / k.finish).is_file():
+        me = fs.writer_id()
+        host, pid = writer.get("host"), writer.get("pid")
+        if host == me["host"] and isinstance(pid, int) and pid != me["pid"] and _alive(pid):
+            raise OutputError(f"{_at(option, out)} is being written by another advtok run (pid {pid}); wait for it "
+                              "to finish, or choose another path.")
+        if host != me["host"] and not overwrite:
+            raise OutputError(f"{_at(option, out)} holds an unfinished output of an advtok run on host {host} "
+                              f"(pid {pid}), which cannot be checked from here; if that run is gone, pass --overwrite "
+                              "(overwrite=True) to replace it, or choose another path.")
+        return "unfinished"
+    if not overwrite:
+        raise OutputError(f"{_at(option, out)} already exists; choose a new path or pass --overwrite (overwrite=True) "
+                          f"to replace it.")
+    if not owned(real, kind):
+        raise OutputError(f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote "
+                          "itself. Move it away or choose another path.")
+    return "finished"
+
+
+@contextmanager
+def _remote_directory(out, k: Kind, kind: str, overwrite: bool, option: str):
+    """Yield the output folder itself; the caller writes ``k.finish`` last (see the module's docstring)."""
+    if k.finish is None:
+        raise OutputError(f"{_at(option, out)}: {k.name} cannot be written to an object store yet; write it to a "
+                          "local folder and copy it up.")
+    state = _remote_state(out, out, k, kind, overwrite, option)
+    partial = out / PARTIAL_OBJECT
+    partial.write_text(json.dumps(fs.writer_id()) + "\n")  # first: from here on the folder is unfinished
+    if state != "new":
+        (out / k.finish).unlink(missing_ok=True)  # the old output stops looking finished before anything goes
+        _remove_all_but(out, partial)
+    try:
+        yield out
+    except BaseException:
+        _remove_all_but(out, partial)
+        partial.unlink(missing_ok=True)
+        raise
+    if not (out / k.finish).is_file():  # a caller that never wrote it made no finished output
+        raise OutputError(f"{_at(option, out)}: {k.finish} was not written, so the output is not finished")
+    partial.unlink(missing_ok=True)
+
+
+def _remove_all_but(folder, keep) -> None:
+    for f in fs.walk(folder):
+        if f != keep:
+            f.unlink(missing_ok=True)
+
+
 # -- the two shapes of output ------------------------------------------------------------------
 
 @contextmanager
 def new_directory(path, overwrite: bool = False, *, kind: str = "tokenizer", sources: Iterable = (),
                   option: str = ""):
     """Yield a hidden partial folder beside ``path``; on success it is put at ``path`` atomically.
+
+    In an object store it yields the output folder itself, marked unfinished
+    until the end; the caller writes the kind's ``finish`` file last.
 
     ``path`` is checked first (``prepare``). An exception (or an interrupt)
     removes the partial and leaves ``path`` as it was; a run killed outright
@@ -396,6 +507,11 @@ def new_directory(path, overwrite: bool = False, *, kind: str = "tokenizer", sou
     >>> sorted(p.name for p in (root / "out").iterdir())
     ['a.txt']
     """
+    out = check_disjoint(path, sources, option)
+    if not fs.is_local(out):
+        with _remote_directory(out, KINDS[kind], kind, overwrite, option) as folder:
+            yield folder
+        return
     out = prepare(path, kind=kind, overwrite=overwrite, sources=sources, option=option)
     tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
     try:
@@ -419,8 +535,11 @@ def write_file(path, data: str | bytes, *, kind: str, sources: Iterable = (), op
     '{"advtok_report": 1}'
     """
     out = prepare(path, kind=kind, overwrite=True, sources=sources, option=option)
-    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
     raw = data.encode("utf-8") if isinstance(data, str) else data
+    if not fs.is_local(out):  # one object is written whole or not at all
+        out.write_bytes(raw)
+        return out
+    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
     try:
         try:
             with open(tmp, "wb") as fh:

@@ -57,6 +57,11 @@ class OutputError(AdvtokError):
     """An output path cannot be written: it overlaps an input, is taken, or its folder is unusable."""
 
 
+class StoreError(AdvtokError):
+    """An object store (s3://, or another URI's filesystem) refused or failed a request: the message says
+    what to check (credentials, bucket, endpoint, the package for the URI's scheme)."""
+
+
 def require(module: str, extra: str, purpose: str):
     """Import ``module`` or raise a ``MissingExtraError`` naming the pip extra.
 

@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from advtok import __version__, ragged
+from advtok import __version__, fs, ragged
 from advtok.atomic import new_directory
 from advtok.codes import CODES, Code, code_class
 from advtok.errors import (MAX_ID, AdvtokError, ArtifactError, ClipWarning, DecodeError, FrozenError, MissingExtraError,
@@ -326,10 +326,10 @@ class Tokenizer:
         written beside the manifest (fit-bpe's record of the dataset).
         """
         with new_directory(path, overwrite, kind="tokenizer", sources=sources) as tmp:
-            self.write_into(tmp)
             for name, doc in (extra or {}).items():
                 (tmp / name).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        return Path(path)
+            self.write_into(tmp)  # manifest.json last: in an object store, its presence means finished
+        return fs.resolve(path)
 
     def write_into(self, tmp: Path) -> None:
         """Write the artifact's files into the existing, empty folder ``tmp`` (``save`` makes it atomic)."""
@@ -549,10 +549,20 @@ def load(path, vlm_tokenizer=None) -> Tokenizer:
     ``bpe_tokenizer/`` layout) carry no normalization: their input is chunks
     already in [-1, 1].
     """
-    path = Path(path)
-    if not path.is_dir():
-        raise ArtifactError(f"{path} is not a directory; expected an advtok tokenizer folder (with {MANIFEST}) "
+    where = fs.resolve(path)
+    if not where.is_dir():
+        raise ArtifactError(f"{where} is not a directory; expected an advtok tokenizer folder (with {MANIFEST}) "
                             "or a pi-FAST processor folder (with processor_config.json)")
+    with fs.local_folder(where) as local:  # an object store's folder: a temporary download
+        try:
+            return _load_folder(local, vlm_tokenizer)
+        except ArtifactError as exc:
+            if local == where:
+                raise
+            raise ArtifactError(str(exc).replace(str(local), str(where))) from None
+
+
+def _load_folder(path: Path, vlm_tokenizer=None) -> Tokenizer:
     if (path / MANIFEST).is_file():
         return _load_artifact(path, vlm_tokenizer)
     if (path / PIFAST_CONFIG).is_file():  # the reference has no normalization: its input is already in [-1, 1]

@@ -12,7 +12,6 @@ import json
 import warnings
 from contextlib import contextmanager
 from enum import Enum
-from pathlib import Path
 from typing import Optional
 
 import typer
@@ -82,8 +81,8 @@ def _dataset_warnings(show: bool):
 
 
 def fit_bpe(
-    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (holding meta/info.json and data/)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the tokenizer artifact to."),
+    dataset: str = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (holding meta/info.json and data/), or a URI: s3://bucket/prefix, or another fsspec URI."),
+    out: str = typer.Option(..., "--out", "-o", help="Folder (or s3:// URI) to write the tokenizer artifact to."),
     scheme: Scheme = typer.Option(Scheme.fast, "--scheme", help="Action code to fit."),
     horizon: Optional[int] = typer.Option(None, "--horizon", show_default="10 steps", help="Chunk length H in steps."),
     horizon_seconds: Optional[float] = typer.Option(None, "--horizon-seconds", help="Chunk length in seconds (uses the dataset's fps); replaces --horizon."),
@@ -142,9 +141,9 @@ def fit_bpe(
 
 
 def encode(
-    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder to read (never modified)."),
-    tokenizer: Path = typer.Option(..., "--tokenizer", "-t", help="Tokenizer folder from advtok fit-bpe."),
-    out: Path = typer.Option(..., "--out", "-o", help="Folder for the new dataset with token columns."),
+    dataset: str = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (or s3:// / fsspec URI) to read (never modified)."),
+    tokenizer: str = typer.Option(..., "--tokenizer", "-t", help="Tokenizer folder (or URI) from advtok fit-bpe."),
+    out: str = typer.Option(..., "--out", "-o", help="Folder (or s3:// URI) for the new dataset with token columns."),
     scheme: Optional[Scheme] = typer.Option(None, "--scheme", show_default="the tokenizer's",
                                             help="Render the artifact's code as another scheme where it allows that (fast <-> textual-fast)."),
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", show_default="the tokenizer's", help="VLM tokenizer for text schemes."),

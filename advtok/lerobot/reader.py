@@ -16,18 +16,17 @@ columns) the reader warns and the data wins.
 
 from __future__ import annotations
 
-import errno
 import json
-import os
 import re
-import stat
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from advtok.errors import DatasetError, require
+from advtok import fs
+from advtok.errors import AdvtokError, DatasetError, require
+from advtok.fs import walk
 from advtok.lerobot.layouts import ADDED_COLUMNS, INFO_PATH, Layout, layout_for
 
 
@@ -69,7 +68,7 @@ class Episode:
 class DataFile:
     """One parquet data file of a dataset."""
 
-    path: Path
+    path: Path  # or an ``advtok.fs.ObjectPath``
     rel: str  # path relative to the dataset root, with forward slashes
     rows: int
     episodes: tuple[Episode, ...]
@@ -79,7 +78,7 @@ class DataFile:
 class LeRobotSource:
     """An opened dataset: metadata, data files and what was noticed while reading."""
 
-    root: Path
+    root: Path  # or an ``advtok.fs.ObjectPath`` for a dataset in an object store
     info: dict
     layout: Layout
     fps: float | None
@@ -148,13 +147,19 @@ READ = {"use_threads": False}
 
 
 def parquet_file(path):
-    """``pyarrow.parquet.ParquetFile`` opened for reading local data files (raises pyarrow's errors)."""
-    return _pq().ParquetFile(path, pre_buffer=False)
+    """``pyarrow.parquet.ParquetFile`` opened for reading a data file (raises pyarrow's errors).
+
+    ``path`` may be a URI: in an object store, the coalesced reads of ``pre_buffer`` save round trips.
+    """
+    path = fs.resolve(path)
+    return _pq().ParquetFile(fs.arrow_file(path), pre_buffer=not fs.is_local(path))
 
 
 def _parquet_file(path: Path):
     try:
         return parquet_file(path)
+    except AdvtokError:  # an object store's own error says what to check
+        raise
     except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for damaged files
         raise DatasetError(
             f"{path}: not a readable parquet file ({_short(exc)}); re-download or restore this file "
@@ -221,7 +226,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     action key.
     """
     _pa()  # the lerobot extra (pyarrow), or an error that names it
-    root = Path(root).expanduser().resolve()
+    root = fs.resolve(root).expanduser().resolve()
     info = _load_info(root)
     layout = layout_for(info.get("codebase_version"), where=str(root / INFO_PATH))
     links: list[Path] = []  # where the dataset's symlinks lead: inputs too, like the root
@@ -303,54 +308,6 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     return src
 
 
-def walk(folder: Path, links: list | None = None) -> list[Path]:
-    """Every file under ``folder``, sorted, with symlinked folders and files followed.
-
-    Paths keep the names under ``folder`` (a link's own path, not its
-    target's). A dangling link, a cycle of links or a folder that cannot be
-    listed is a ``DatasetError`` naming it: a file skipped here would be a file
-    silently missing from every output. ``links`` collects the real paths the
-    symlinks lead to.
-    """
-    found: list[Path] = []
-
-    def visit(where: Path, ancestors: frozenset) -> None:
-        try:
-            entries = sorted(os.scandir(where), key=lambda e: e.name)
-        except OSError as exc:
-            raise DatasetError(f"{where}: cannot be listed ({exc.strerror or exc}); make it readable.") from None
-        for entry in entries:
-            path = Path(entry.path)
-            try:
-                st = os.stat(path)  # follows symlinks
-            except OSError as exc:
-                if not entry.is_symlink():
-                    raise DatasetError(f"{path}: cannot be read ({exc.strerror or exc}); make it readable.") from None
-                target = os.readlink(path)
-                if exc.errno == errno.ELOOP:
-                    raise DatasetError(f"{path}: a cycle of symlinks (it leads to {target}); remove the link.") from None
-                raise DatasetError(
-                    f"{path}: a symlink to {target}, which {'does not exist' if exc.errno == errno.ENOENT else 'cannot be read'}; "
-                    "restore its target or remove the link."
-                ) from None
-            if entry.is_symlink() and links is not None:
-                links.append(Path(os.path.realpath(path)))
-            if stat.S_ISDIR(st.st_mode):
-                key = (st.st_dev, st.st_ino)
-                if key in ancestors:
-                    raise DatasetError(
-                        f"{path}: a symlink cycle: it leads back to {os.path.realpath(path)}, a folder that holds it; "
-                        "remove the link."
-                    )
-                visit(path, ancestors | {key})
-            elif stat.S_ISREG(st.st_mode):
-                found.append(path)
-
-    top = os.stat(folder)
-    visit(Path(folder), frozenset({(top.st_dev, top.st_ino)}))
-    return sorted(found)
-
-
 def _check_listed_files(root: Path, info: dict, layout: Layout, present: set[str]) -> None:
     """v3.0 lists each episode's data file in meta/episodes: a listed file that is missing is an error.
 
@@ -366,10 +323,10 @@ def _check_listed_files(root: Path, info: dict, layout: Layout, present: set[str
         for meta in walk(root / layout.episodes_meta):
             if not meta.name.endswith(".parquet"):
                 continue
-            t = _pq().read_table(meta, columns=["data/chunk_index", "data/file_index"], **READ)
+            t = parquet_file(meta).read(columns=["data/chunk_index", "data/file_index"], **READ)
             for c, f in zip(t.column(0).to_pylist(), t.column(1).to_pylist()):
                 listed.add(template.format(chunk_index=c, file_index=f))
-    except DatasetError:
+    except AdvtokError:
         raise
     except Exception:  # older or hand-made metadata: nothing reliable to compare with
         return
@@ -438,7 +395,7 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
     if table is None:
         try:
             table = _parquet_file(data_file.path).read(columns=[src.action_key], **READ)
-        except DatasetError:
+        except AdvtokError:
             raise
         except Exception as exc:
             raise DatasetError(
