@@ -428,6 +428,8 @@ def _remote_state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -
         return "new"
     if k.folder and real.is_file():
         raise OutputError(f"{_at(option, out)} is an existing file; a folder is to be written there. Choose another path.")
+    if k.folder and not fs.walk(real):  # an empty folder (a store keeps one when its last object goes) holds nothing
+        return "new"
     if not k.folder:
         if real.is_dir():
             raise OutputError(f"{_at(option, out)} is an existing folder; a file is to be written there. "

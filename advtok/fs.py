@@ -176,7 +176,7 @@ def store_error(where, exc: BaseException, doing: str) -> StoreError:
     text = str(exc)
     for needles, advice in ADVICE:
         if any(n in text for n in needles):
-            return StoreError(f"{where}: {doing} failed: {advice} ({_first_line(exc)}).")
+            return StoreError(f"{where}: {advice} (while {doing}: {_first_line(exc)}).")
     return StoreError(f"{where}: {doing} failed ({_first_line(exc)}); check the URI, the credentials and the "
                       "endpoint.")
 
@@ -333,11 +333,13 @@ def arrow_file(path):
 
 def open_input(path):
     """A binary file to read (seekable): ``open(path, "rb")`` locally."""
+    path = resolve(path)
     return arrow_file(path) if isinstance(path, ObjectPath) else open(path, "rb")
 
 
 def open_output(path):
     """A binary file to write, replacing what was there: ``open(path, "wb")`` locally."""
+    path = resolve(path)
     if not isinstance(path, ObjectPath):
         return open(path, "wb")
     try:
@@ -430,7 +432,10 @@ def copy(src, dst) -> None:
 
 
 def copy_tree(src, dst) -> None:
-    """Copy every file under the folder ``src`` to the same place under ``dst``."""
+    """Copy every file under the folder ``src`` to the same place under ``dst`` (which does not exist locally)."""
+    if not isinstance(src, ObjectPath) and not isinstance(dst, ObjectPath):
+        shutil.copytree(src, dst)
+        return
     for f in walk(src):
         target = dst / f.relative_to(src).as_posix()
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -459,6 +464,21 @@ def local_folder(folder):
         yield tmp
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def scratch_folder(beside) -> Path:
+    """A local folder for intermediate files of an output at ``beside``: that path itself when it is local
+    (removed with the output's partial), else a new temporary folder (the caller removes it)."""
+    if not isinstance(beside, ObjectPath):
+        return Path(beside)
+    return Path(tempfile.mkdtemp(prefix="advtok-scratch-"))
+
+
+def arrow_output(path) -> tuple[str, object]:
+    """(where, filesystem) for pyarrow's writers: the local path and None, or the store's path and filesystem."""
+    if not isinstance(path, ObjectPath):
+        return os.fspath(path), None
+    return path.path, path.fs
 
 
 def writer_id() -> dict:

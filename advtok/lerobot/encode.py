@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 import advtok
-from advtok import _parallel
+from advtok import _parallel, fs
 from advtok.atomic import new_directory, prepare
 from advtok.errors import AdvtokError, ClipWarning, DatasetError
 from advtok.lerobot import engines, filework, unchanged as unchanged_files
@@ -161,8 +161,8 @@ def encode_dataset(
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
         raise DatasetError(f"--workers must be a whole number of processes, at least 1; got {workers!r}. "
                            "Leave it out for one per core.")
-    out = Path(out).expanduser().resolve()
-    tok_dir = Path(tokenizer).expanduser().resolve()
+    out = fs.resolve(out).expanduser().resolve()  # a local Path, or an object store's path (advtok.fs)
+    tok_dir = fs.resolve(tokenizer).expanduser().resolve()
     if not tok_dir.is_dir():
         raise DatasetError(f"{tok_dir}: no such tokenizer folder; pass the --out folder of advtok fit-bpe.")
     if action_key is None:
@@ -192,14 +192,14 @@ def encode_dataset(
 
     # Built in a hidden folder beside --out and put in place whole; see advtok.atomic.
     with new_directory(out, overwrite, kind="dataset", sources=[*src.inputs, tok_dir], option="--out") as tmp:
-        scratch = tmp / ".advtok-scratch"
+        scratch = fs.scratch_folder(tmp / ".advtok-scratch")  # token files between the stages: always local
         (tmp / "meta").mkdir(parents=True)
         tok_copy = tmp / TOKENIZER_DIR
         if changed:
             tok_copy.mkdir()
             tok.write_into(tok_copy)
         else:
-            shutil.copytree(tok_dir, tok_copy)
+            fs.copy_tree(tok_dir, tok_copy)
         jobs = file_jobs(src, H, tok_copy, scratch)
         keep_tokenizer(str(tok_copy), tok)  # this process has it loaded already (and forked workers inherit it)
         fixed = tok.fixed_length(H, src.action_dim)
@@ -240,7 +240,6 @@ def encode_dataset(
         padded = int(sum(s.padded_frames for s in summaries))
         rewritten_cases = dict(Counter(s.rewritten for s in summaries if s.rewritten))
         clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
-        _write_info(src, tmp, L)
         meta = {
             "format_version": 1,
             "advtok_version": _version(),
@@ -273,7 +272,9 @@ def encode_dataset(
             },
             "warnings": list(src.warnings) + clip_warnings,
         }
-        (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # last: it marks the output as advtok's
+        (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # it marks the output as advtok's
+        # Last: in an object store (written in place, see advtok.atomic) its presence means the dataset is whole.
+        _write_info(src, tmp, L)
     seconds = time.perf_counter() - t0
     lengths_mean = total_tokens / max(1, frames)
     return EncodeResult(

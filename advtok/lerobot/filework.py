@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 import advtok
+from advtok import fs
 from advtok.errors import AdvtokError, DatasetError, require
 from advtok.lerobot.chunks import chunk_index, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
@@ -97,6 +98,8 @@ def _read(path: str, columns: list[str] | None = None):
     try:
         pf = parquet_file(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
         return pf, pf.read(columns=columns, **READ)
+    except AdvtokError:  # an object store's own error says what to check
+        raise
     except Exception as exc:
         what = f"column {columns[0]!r}" if columns else "the data"
         raise DatasetError(f"{path}: {what} could not be read ({_short(exc)}); restore this file.") from None
@@ -376,6 +379,8 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> st
 def _open(src: str):
     try:
         return parquet_file(src)
+    except AdvtokError:
+        raise
     except Exception as exc:
         raise DatasetError(f"{src}: not a readable parquet file ({_short(exc)}); restore this file.") from None
 
@@ -448,7 +453,8 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     out_schema = pa.schema(list(schema) + list(new_schema), metadata=_hf_metadata(schema.metadata, length))
     columns = [_padded(flat, lengths, length, pad_id), np.ascontiguousarray(lengths, dtype=np.int32),
                np.ascontiguousarray(pads, dtype=np.int32)]
-    Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    dst = fs.resolve(dst)  # a local path, or a URI (advtok.fs)
+    dst.parent.mkdir(parents=True, exist_ok=True)
     case = _rewrite_case(md)
     if case is not None:
         _rewrite(pf, dst, out_schema, columns)
@@ -456,12 +462,14 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
     try:
         append_columns(src, _token_file(columns, sizes, new_schema), _empty_file(out_schema), dst)
-        check = pq.ParquetFile(dst).metadata
+        check = parquet_file(dst).metadata
         written = (check.num_rows, check.num_columns)
     except FooterError as exc:
         raise DatasetError(f"{src}: advtok cannot append the token columns to this file's footer ({exc}). A copy "
                            "written by pyarrow (decrypted, if it is encrypted) is one it takes; if the file is not "
                            "encrypted, please report it.") from None
+    except AdvtokError:  # an object store refused a read or a write: its message says what to check
+        raise
     except Exception as exc:  # pyarrow refused what the splice wrote: a bug in the footer codec
         written = f"an unreadable file ({_short(exc)})"
     if written != (md.num_rows, md.num_columns + 3):
@@ -479,7 +487,8 @@ def _rewrite(pf, dst: str, out_schema, columns: list) -> None:
     compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
     compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
     row = 0
-    with pq.ParquetWriter(dst, out_schema, compression=compression) as writer:
+    where, filesystem = fs.arrow_output(fs.resolve(dst))
+    with pq.ParquetWriter(where, out_schema, filesystem=filesystem, compression=compression) as writer:
         for g in range(md.num_row_groups):
             part = pf.read_row_group(g, **READ)
             n = part.num_rows

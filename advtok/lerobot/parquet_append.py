@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import struct
 
+from advtok import fs
+
 MAGIC = b"PAR1"
 
 # Thrift compact types
@@ -272,7 +274,7 @@ def append_columns(src: str, new: bytes, full: bytes, dst: str) -> None:
     output schema, whose key-value metadata (``ARROW:schema``, ``huggingface``)
     the result takes. ``src``'s bytes up to its footer are copied unchanged.
     """
-    with open(src, "rb") as fh:
+    with fs.open_input(src) as fh:  # src and dst may be local paths or URIs (advtok.fs)
         fh.seek(0, 2)
         size = fh.tell()
         if size < 12:
@@ -291,7 +293,7 @@ def append_columns(src: str, new: bytes, full: bytes, dst: str) -> None:
         except IndexError:  # a struct or list runs past the footer's end
             raise FooterError("the footer ends inside a value") from None
         fh.seek(0)
-        with open(dst, "wb") as out:
+        with fs.open_output(dst) as out:
             left = src_end
             while left:
                 block = fh.read(min(left, 1 << 24))

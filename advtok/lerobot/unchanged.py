@@ -1,13 +1,16 @@
 """How the files ``encode`` does not rewrite (videos, most of ``meta/``) reach the output: ``--unchanged``.
 
 - ``copy`` (the default): a byte copy, done by the kernel (``shutil.copyfile`` uses
-  ``sendfile``), so the output owes the source nothing;
+  ``sendfile``), so the output owes the source nothing; within one object store
+  (``s3://``) the server copies (CopyObject) and no bytes pass through this machine;
 - ``hardlink``: the output's name is a second name of the source's file; nothing is
   copied, but editing the file through either name edits both. Source and output
   must lie on one filesystem; if they do not, the command fails before any work
   rather than quietly copying what may be terabytes;
 - ``symlink``: an absolute link to the source's resolved file; nothing is copied,
   and the output breaks when the source moves or is deleted.
+
+Links need a local source and a local output; with an object store on either side they are refused.
 
 Files ``encode`` writes (data parquet files, ``meta/info.json``, ``meta/advtok.json``,
 the tokenizer copy) are always new files, whatever the mode.
@@ -20,9 +23,9 @@ from __future__ import annotations
 
 import errno
 import os
-import shutil
 from pathlib import Path
 
+from advtok import fs
 from advtok.errors import DatasetError
 
 MODES = ("copy", "hardlink", "symlink")
@@ -41,8 +44,16 @@ def _existing(path: Path) -> Path:
 
 
 def check_target(mode: str, source: Path, out: Path) -> None:
-    """Before any work: a hard link from ``source`` into ``out`` must be possible (one filesystem)."""
-    if check_mode(mode) != "hardlink":
+    """Before any work: a link from ``source`` into ``out`` must be possible (both local; a hard link: one
+    filesystem). An object store has no links: its files are copied by the server."""
+    check_mode(mode)
+    if mode != "copy":
+        for where in (source, out):
+            if not fs.is_local(where):
+                raise DatasetError(f"--unchanged {mode}: {where} is in an object store, which has no links; pass "
+                                   "--unchanged copy (within one store the copy is done by the server, and no bytes "
+                                   "pass through this machine).")
+    if mode != "hardlink":
         return
     if os.stat(source).st_dev != os.stat(_existing(out.parent)).st_dev:
         raise DatasetError(f"--unchanged hardlink: {source} and {out} lie on different filesystems, where hard "
@@ -53,7 +64,7 @@ def check_target(mode: str, source: Path, out: Path) -> None:
 def place(src: Path, dst: Path, mode: str) -> None:
     """Put the unchanged file ``src`` at ``dst`` (whose folder exists) as ``mode`` says."""
     if mode == "copy":
-        shutil.copyfile(src, dst)
+        fs.copy(src, dst)  # the kernel's copy locally, the server's within one object store
         return
     if mode == "symlink":
         os.symlink(os.path.realpath(src), dst)
