@@ -83,20 +83,18 @@ class Code:
     def over(cls, fast: "FastCode", params: dict, vlm_tokenizer=None, separator: str = " "):
         return None
 
+    LABEL: ClassVar[str] = "{scheme}"  # a short name from the params: "bins (256)" (``label``)
+    fast_code = None  # the fitted FAST code underneath, if any (what exports to the reference layout)
+    vlm = None  # the VLM tokenizer whose text ids the code writes, if any
+
     @classmethod
     def label(cls, params: dict) -> str:
-        """A short human name of a fitted code from its params, such as ``bins (256)``."""
-        return cls.scheme
-
-    @property
-    def fast_code(self) -> "FastCode | None":
-        """The fitted FAST code underneath (what exports to the reference layout), if any."""
-        return None
-
-    @property
-    def vlm(self):
-        """The VLM tokenizer whose text ids the code writes, if any."""
-        return None
+        """``LABEL`` filled from a fitted code's params (the scheme alone where one is missing)."""
+        try:
+            return cls.LABEL.format(**{**params, "scheme": cls.scheme, "compat": f", {params['compat']}"
+                                       if params.get("compat") else ""})
+        except (KeyError, ValueError):
+            return cls.scheme
 
     @property
     def vlm_ids(self) -> bool:
@@ -145,6 +143,7 @@ class FastCode(Code):
     SWEEPABLE: ClassVar[tuple] = ("scale", "vocab_size")
     COMPATS: ClassVar[tuple] = ("pi-fast",)
     FILES: ClassVar[tuple] = (BPE_FILE,)
+    LABEL: ClassVar[str] = "{scheme} (scale {scale:g}{compat})"
 
     @classmethod
     def fit(cls, z, compat, *, scale, vocab_size, tail_end=None):
@@ -180,16 +179,7 @@ class FastCode(Code):
     def over(cls, fast, params, vlm_tokenizer=None, separator=" "):
         return fast, {k: v for k, v in params.items() if k != "separator"}
 
-    @classmethod
-    def label(cls, params):
-        if "scale" not in params:
-            return cls.scheme
-        compat = f", {params['compat']}" if params.get("compat") else ""
-        return f"{cls.scheme} (scale {params['scale']:g}{compat})"
-
-    @property
-    def fast_code(self) -> "FastCode":
-        return self
+    fast_code = property(lambda self: self)
 
     def bound(self, horizon, action_dim):
         # Rounding moves each of the H*D orthonormal coefficients by at most 1/(2 scale): an L2 bound per chunk.
@@ -468,6 +458,7 @@ class BinsCode(Code):
     SWEEPABLE: ClassVar[tuple] = ("bins",)
     CLIPS: ClassVar[bool] = True
     ROW_WISE: ClassVar[bool] = True
+    LABEL: ClassVar[str] = "{scheme} ({bins})"
 
     @classmethod
     def fit(cls, z, compat, *, bins, tail_end=None):
@@ -481,10 +472,6 @@ class BinsCode(Code):
         bins = params.get("bins", positive_int)
         tail_end = params.get("tail_end", check_tail_end, bins, optional=True)
         return cls(bins, tail_end), {**params.obj, "bins": bins, "tail_end": tail_end}
-
-    @classmethod
-    def label(cls, params):
-        return f"{cls.scheme} ({params['bins']})" if "bins" in params else cls.scheme
 
     def bound(self, horizon, action_dim):
         return {"kind": "max_abs", "value": 1.0 / self.bins}  # half a bin of width 2/bins
@@ -541,6 +528,7 @@ class Vla0Code(Code):
     NORMALIZATION: ClassVar[str] = "minmax"  # VLA-0 is defined on min/max
     CLIPS: ClassVar[bool] = True
     TEXT: ClassVar[bool] = True
+    LABEL: ClassVar[str] = "{scheme} (B={vla0_max})"
 
     @classmethod
     def fit(cls, z, compat, *, vla0_max, vlm_tokenizer=None, separator=" "):
@@ -555,13 +543,7 @@ class Vla0Code(Code):
         separator = " " if separator is None else separator
         return cls(IntegerText(vlm, separator, b)), {**params.obj, "vla0_max": b, "separator": separator}
 
-    @classmethod
-    def label(cls, params):
-        return f"{cls.scheme} (B={params['vla0_max']})" if "vla0_max" in params else cls.scheme
-
-    @property
-    def vlm(self):
-        return self.text.vlm
+    vlm = property(lambda self: self.text.vlm)
 
     def bound(self, horizon, action_dim):
         return {"kind": "max_abs", "value": 1.0 / self.b}  # half a step of the grid 0..B over width 2
@@ -612,7 +594,7 @@ class TextualFastCode(Code):
     COMPATS: ClassVar[tuple] = FastCode.COMPATS
     TEXT: ClassVar[bool] = True
     FILES: ClassVar[tuple] = FastCode.FILES
-    label = classmethod(FastCode.label.__func__)
+    LABEL: ClassVar[str] = FastCode.LABEL
 
     @classmethod
     def fit(cls, z, compat, *, scale, vocab_size, vlm_tokenizer=None, separator=" "):
@@ -633,13 +615,8 @@ class TextualFastCode(Code):
         vlm = load_vlm_tokenizer(vlm_tokenizer if vlm_tokenizer is not None else QWEN_NAME)
         return cls(fast, IntegerText(vlm, separator, fast.vocab_size - 1)), {**params, "separator": separator}
 
-    @property
-    def fast_code(self) -> FastCode:
-        return self.fast
-
-    @property
-    def vlm(self):
-        return self.text.vlm
+    fast_code = property(lambda self: self.fast)
+    vlm = property(lambda self: self.text.vlm)
 
     def bound(self, horizon, action_dim):
         return self.fast.bound(horizon, action_dim)

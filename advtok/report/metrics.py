@@ -82,10 +82,7 @@ def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any]:
 
 def _unclipped_normalize(tok):
     """The tokenizer's normalization map without its clipping (identity without normalization)."""
-    norm = getattr(tok, "normalizer", None)
-    if norm is not None and hasattr(norm, "with_clip"):
-        return norm.with_clip(False).normalize
-    return tok.normalize
+    return tok.normalizer.with_clip(False).normalize if tok.normalizer is not None else tok.normalize
 
 
 def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
@@ -99,12 +96,9 @@ def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
 def clipped_chunks(tok, chunks: np.ndarray) -> np.ndarray:
     """(N,) True for chunks whose normalization clips a value. (A value past the code's range, FAST's
     escape reach, decodes far enough off that the error itself is over the bound.)"""
-    n = len(chunks)
-    norm = getattr(tok, "normalizer", None)
-    lost = np.zeros(n, dtype=bool)
-    if norm is not None and hasattr(norm, "clipped"):
-        lost |= norm.clipped(chunks).reshape(n, -1).any(axis=1)
-    return lost
+    if tok.normalizer is None:
+        return np.zeros(len(chunks), dtype=bool)
+    return tok.normalizer.clipped(chunks).reshape(len(chunks), -1).any(axis=1)
 
 
 def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray | None:
