@@ -78,14 +78,13 @@ class Code:
     ROW_WISE: ClassVar[bool] = False
     TEXT: ClassVar[bool] = False
     FILES: ClassVar[tuple] = ()
+    LABEL: ClassVar[str] = "{scheme}"  # a short name from the params: "bins (256)" (``label``)
+    fast_code = None  # the fitted FAST code underneath, if any (what exports to the reference layout)
+    vlm = None  # the VLM tokenizer whose text ids the code writes, if any
 
     @classmethod
     def over(cls, fast: "FastCode", params: dict, vlm_tokenizer=None, separator: str = " "):
         return None
-
-    LABEL: ClassVar[str] = "{scheme}"  # a short name from the params: "bins (256)" (``label``)
-    fast_code = None  # the fitted FAST code underneath, if any (what exports to the reference layout)
-    vlm = None  # the VLM tokenizer whose text ids the code writes, if any
 
     @classmethod
     def label(cls, params: dict) -> str:
