@@ -8,7 +8,7 @@
  *   dct_f64, dct_quantize_f64     advtok/stages.py::DCT.sums, then quantize (advtok's own FAST)
  *   build_table, encode_rows      the BPE merge: advtok's symbol BPE and the reference byte-level BPE
  *                                 (GPT-2 split and UTF-8 bytes included), HF tokenizers' ids
- *   tokens_to_values              decode: ids -> code values -> (value + offset) / scale
+ *   tokens_to_values              decode: ids -> each token's (dequantized) values
  *   gather_bytes                  decode: ids -> the bytes of their tokens
  *   text_ids                      integers -> VLM ids through a per-integer table (vla0, textual-fast)
  *   parse_digits                  decode: VLM digit ids -> integers (vla0, textual-fast)
@@ -602,13 +602,13 @@ EXPORT int64_t encode_byte_rows(const int32_t *codes, int64_t n, int64_t k, cons
 /* ---------------------------------------------------------------------------------------------- */
 /* Decode. */
 
-/* Ragged ids (row i: flat[starts[i] .. starts[i] + lengths[i])) -> out[i, :k] = (value + offset) / scale,
- * through each token's own code values (vals[off[id] .. off[id] + len[id]]). state[i]: 0 valid; 1 an id
- * out of range; 2 the wrong number of values; 3 a token that is not whole values (whole[id] == 0; the
+/* Ragged ids (row i: flat[starts[i] .. starts[i] + lengths[i])) -> out[i, :k], each token's own values
+ * (vals[off[id] .. off[id] + len[id]]; the caller's table, already dequantized). state[i]: 0 valid; 1 an
+ * id out of range; 2 the wrong number of values; 3 a token that is not whole values (whole[id] == 0; the
  * caller decodes that row another way). Rows that are not valid hold zeros. */
 EXPORT void tokens_to_values(const int64_t *flat, const int64_t *starts, const int64_t *lengths, int64_t n, int64_t k,
-                             const int64_t *vals, const int64_t *off, const int64_t *len, const uint8_t *whole,
-                             int64_t n_vocab, double offset, double scale, double *out, int8_t *state) {
+                             const double *vals, const int64_t *off, const int64_t *len, const uint8_t *whole,
+                             int64_t n_vocab, double *out, int8_t *state) {
     for (int64_t i = 0; i < n; i++) {
         const int64_t *ids = flat + starts[i];
         double *row = out + i * k;
@@ -629,9 +629,9 @@ EXPORT void tokens_to_values(const int64_t *flat, const int64_t *starts, const i
                 st = 2;
                 break;
             }
-            const int64_t *v = vals + off[id];
+            const double *v = vals + off[id];
             for (int64_t j = 0; j < c; j++)
-                row[count + j] = ((double)v[j] + offset) / scale;
+                row[count + j] = v[j];
             count += c;
         }
         if (st == 0 && count != k)

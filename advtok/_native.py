@@ -49,7 +49,7 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p, p]
     lib.encode_byte_rows.argtypes = [p, i64, i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, i64, i64, p, p, p, p]
     lib.encode_symbol_rows.restype = lib.encode_byte_rows.restype = i64
-    lib.tokens_to_values.argtypes = [p, p, p, i64, i64, p, p, p, p, i64, ctypes.c_double, ctypes.c_double, p, p]
+    lib.tokens_to_values.argtypes = [p, p, p, i64, i64, p, p, p, p, i64, p, p]
     lib.gather_bytes.argtypes = [p, i64, p, p, p, p]
     lib.tokens_to_values.restype = lib.gather_bytes.restype = None
     lib.text_ids.argtypes = [p, p, i64, p, p, p, i64, p, i64, p, p]
@@ -182,20 +182,20 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *m
     return flat, lengths, complete, ok
 
 
-def tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale):
-    """Ragged ids -> ((N, K) float64 ``(value + offset) / scale``, int8 state per row), through each token's
-    own values ``vals[off[id]:off[id] + length[id]]``. State: 0 valid; 1 an id out of range; 2 the wrong
+def tokens_to_values(flat, lengths, k, vals, off, length, whole):
+    """Ragged ids -> ((N, K) float64, int8 state per row), through each token's own values
+    ``vals[off[id]:off[id] + length[id]]`` (float64). State: 0 valid; 1 an id out of range; 2 the wrong
     number of values; 3 a token that is not whole values. Rows that are not valid hold zeros."""
     flat, lengths = _c(flat, np.int64), _c(lengths, np.int64)
-    vals, off, length, whole = _c(vals, np.int64), _c(off, np.int64), _c(length, np.int64), _c(whole, np.uint8)
+    vals, off, length, whole = _c(vals, np.float64), _c(off, np.int64), _c(length, np.int64), _c(whole, np.uint8)
     n = lengths.size
     starts = np.cumsum(lengths) - lengths
     out = np.empty((n, k), dtype=np.float64)
     state = np.empty(n, dtype=np.int8)
     run_parts(lambda a, b: lib.tokens_to_values(flat.ctypes.data, starts[a:].ctypes.data, lengths[a:].ctypes.data,
                                                 b - a, k, vals.ctypes.data, off.ctypes.data, length.ctypes.data,
-                                                whole.ctypes.data, length.size, float(offset), float(scale),
-                                                out[a:].ctypes.data, state[a:].ctypes.data), n, out.size)
+                                                whole.ctypes.data, length.size, out[a:].ctypes.data,
+                                                state[a:].ctypes.data), n, out.size)
     return out, state
 
 

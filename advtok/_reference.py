@@ -49,9 +49,9 @@ def dct_quantize(x: np.ndarray, c: np.ndarray, scale: float, offset: int, high: 
     return quantize(dct(x, c), np.float64(scale), offset, high)
 
 
-def tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale):
-    """Ragged ids -> ((N, K) float64 ``(value + offset) / scale``, int8 state per row), through each
-    token's own values ``vals[off[id]:off[id] + length[id]]``.
+def tokens_to_values(flat, lengths, k, vals, off, length, whole):
+    """Ragged ids -> ((N, K) float64, int8 state per row), through each token's own values
+    ``vals[off[id]:off[id] + length[id]]`` (float64, dequantized by the caller).
 
     State: 0 valid; 1 an id out of range; 2 the wrong number of values; 3 a token that is not whole
     values (the first bad token of a row decides). Rows that are not valid hold zeros.
@@ -78,9 +78,9 @@ def tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale):
     out = np.zeros((n, k), dtype=np.float64)
     rows = np.flatnonzero(state == 0)
     if rows.size:
-        v, _ = ragged.gather(np.asarray(vals, dtype=np.int64), np.asarray(off), np.asarray(length), safe)
+        v, _ = ragged.gather(np.asarray(vals, dtype=np.float64), np.asarray(off), np.asarray(length), safe)
         pos = np.concatenate([[0], np.cumsum(np.asarray(length)[safe])])
-        out[rows] = (v[pos[starts[rows]][:, None] + np.arange(k)] + offset) / scale
+        out[rows] = v[pos[starts[rows]][:, None] + np.arange(k)]
     return out, state
 
 

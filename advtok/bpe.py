@@ -37,6 +37,18 @@ from advtok.errors import AdvtokError
 SURROGATES = (0xD800, 0xDFFF)
 
 
+def _values(bpe, table: np.ndarray, offset, scale) -> np.ndarray:
+    """Every token's values as float64 ``(value + offset) / scale``, computed once per BPE and dequantization:
+    the bits the decode loop would compute per value, and it then only copies."""
+    cache = bpe.__dict__.setdefault("_dequantized", {})
+    key = (offset, scale)
+    if key not in cache:
+        out = (table + offset) / scale
+        out.flags.writeable = False
+        cache[key] = out
+    return cache[key]
+
+
 def _bytes_to_unicode() -> dict[int, str]:
     """GPT-2's reversible byte -> printable character table."""
     bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
@@ -418,8 +430,8 @@ class ByteLevelBPE:
 
     def _decode_whole(self, flat, lengths, k, offset, scale):
         """Rows of whole-character tokens, straight to their code points; None when some token is not."""
-        out, state = backend.tokens_to_values(flat, lengths, k, self._cp_flat, self._cp_off, self._cp_len,
-                                              self._whole, offset, scale)
+        out, state = backend.tokens_to_values(flat, lengths, k, _values(self, self._cp_flat, offset, scale),
+                                              self._cp_off, self._cp_len, self._whole)
         if (state == 3).any():
             return None
         valid = state == 0
@@ -636,8 +648,8 @@ class SymbolBPE:
         ``dequant=(offset, scale)`` gives float64 ``(code + offset) / scale`` instead (zeros where invalid).
         """
         offset, scale = dequant if dequant is not None else (0, 1.0)
-        out, state = backend.tokens_to_values(flat, lengths, k, self._flat, self._off, self._len, self._whole,
-                                              offset, scale)
+        out, state = backend.tokens_to_values(flat, lengths, k, _values(self, self._flat, offset, scale), self._off,
+                                              self._len, self._whole)
         valid = state == 0
         reasons: list[str | None] = [None] * len(lengths)
         offsets = np.concatenate([[0], np.cumsum(lengths)])

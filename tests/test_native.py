@@ -219,8 +219,9 @@ def ragged_ids(draw):
 @given(case=ragged_ids(), offset=st.integers(-400, 0), scale=st.sampled_from([1.0, 10.0, 7.3]))
 def test_tokens_to_values_match_the_reference(case, offset, scale):
     flat, lengths, k, vals, off, length, whole = case
-    got, state = _native.tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale)
-    want, want_state = _reference.tokens_to_values(flat, lengths, k, vals, off, length, whole, offset, scale)
+    table = (vals + offset) / scale  # dequantized, as advtok.bpe passes it
+    got, state = _native.tokens_to_values(flat, lengths, k, table, off, length, whole)
+    want, want_state = _reference.tokens_to_values(flat, lengths, k, table, off, length, whole)
     assert state.tolist() == want_state.tolist() and np.array_equal(got, want)
 
 
