@@ -113,7 +113,7 @@ def _fsspec(scheme: str, uri: str):
 
 # Schemes with a filesystem of their own; every other scheme is fsspec's to open.
 OPENERS = {"s3": _s3}
-LOCAL_SCHEMES = ("file",)
+LOCAL_SCHEMES = ("file", "local")  # fsspec's names for this machine: plain paths, so overlaps are caught
 
 _OPENED: dict[tuple[str, str], object] = {}  # one client per (scheme, bucket) and process
 
@@ -196,7 +196,7 @@ class ObjectPath:
     scheme: str
 
     def __str__(self) -> str:
-        return f"{self.scheme}://{self.path.lstrip('/')}"
+        return f"{self.scheme}://{self.path}"  # an absolute path (memory://, local fsspec) keeps its slash
 
     def __repr__(self) -> str:
         return f"ObjectPath({str(self)!r})"
@@ -224,7 +224,8 @@ class ObjectPath:
     @property
     def bucket(self) -> "ObjectPath":
         """The first part of the path: the bucket (or container) that everything below lives in."""
-        return ObjectPath(self.fs, self.path.lstrip("/").split("/", 1)[0], self.scheme)
+        lead = "/" if self.path.startswith("/") else ""
+        return ObjectPath(self.fs, lead + self.path.lstrip("/").split("/", 1)[0], self.scheme)
 
     def relative_to(self, other: "ObjectPath") -> PurePosixPath:
         base = other.path.rstrip("/") + "/"

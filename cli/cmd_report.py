@@ -12,8 +12,8 @@ from advtok.cli.cmd_datasets import Engine, _progress
 
 
 def report(
-    dataset: Path = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (or an encoded copy to check), or a .npy file of chunks (N, H, D)."),
-    tokenizer: Optional[List[Path]] = typer.Option(None, "--tokenizer", "-t", metavar="TOKDIR", help="Fitted tokenizer folder to score; repeatable."),
+    dataset: str = typer.Argument(..., metavar="DATASET", help="LeRobot dataset folder (or an encoded copy to check; or an s3:// / fsspec URI), or a .npy file of chunks (N, H, D)."),
+    tokenizer: Optional[List[str]] = typer.Option(None, "--tokenizer", "-t", metavar="TOKDIR", help="Fitted tokenizer folder (or URI) to score; repeatable."),
     schemes: Optional[str] = typer.Option(None, "--schemes", "-s", metavar="LIST", help="Fit and score these schemes: a comma list of bins,fast,vla0,textual-fast."),
     horizon: Optional[int] = typer.Option(None, "--horizon", "-H", show_default="the first tokenizer's, else 10",
                                           help="Chunk length H for --schemes and for tokenizers that record none."),

@@ -152,10 +152,12 @@ def test_local_paths_stay_paths_and_uris_name_their_filesystem():
 
     assert fs.resolve("~/x") == Path("~/x") and fs.resolve(Path("/a/b")) == Path("/a/b")
     assert fs.resolve("file:///tmp/a") == Path("/tmp/a")
+    assert fs.resolve("local:///tmp/a") == Path("/tmp/a")
     mem = fs.resolve("memory://advtok-test/ds")
-    assert not fs.is_local(mem) and str(mem / "meta/info.json") == "memory://advtok-test/ds/meta/info.json"
+    assert not fs.is_local(mem) and str(mem / "meta/info.json") == "memory:///advtok-test/ds/meta/info.json"
     (mem / "meta" / "info.json").write_text("{}")
-    assert (mem / "meta").is_dir() and [str(p) for p in fs.walk(mem)] == ["memory://advtok-test/ds/meta/info.json"]
+    assert (mem / "meta").is_dir() and [str(p) for p in fs.walk(mem)] == ["memory:///advtok-test/ds/meta/info.json"]
+    assert fs.resolve(str(mem)) == mem and mem.bucket == fs.resolve("memory:///advtok-test")
     with pytest.raises(StoreError, match="not a filesystem advtok or fsspec knows"):
         fs.resolve("nosuchscheme://b/x")
 
@@ -176,6 +178,10 @@ def test_encode_s3_to_s3_gives_the_local_encode_byte_for_byte(s3, tmp_path, name
     got = s3.download(f"{bucket}/out", tmp_path / "out")
     _same_output(got, encoded(DATA / name, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
     assert tree_hash(s3.download(f"{bucket}/ds", tmp_path / "ds")) == tree_hash(DATA / name)  # the source as it was
+    # report reads the encoded copy from the store and checks every frame's stored tokens.
+    check = json.loads(run("report", f"s3://{bucket}/out", "--json", env=s3.env()).stdout)["check"]
+    frames = json.loads((got / "meta" / "advtok.json").read_text())["source"]["total_frames"]
+    assert check["ok"] and check["frames_checked"] == frames and check["tokenizer"].startswith(f"s3://{bucket}/out/")
 
 
 @needs_shared()
@@ -216,6 +222,10 @@ def test_fit_bpe_from_s3_to_s3_equals_the_local_fit_and_encode_takes_it(s3, tmp_
     run("encode", DATASET, "--tokenizer", tmp_path / "local-tok", "--out", tmp_path / "enc-local-tok", env=s3.env())
     a, b = tree_hash(tmp_path / "enc-s3-tok"), tree_hash(tmp_path / "enc-local-tok")
     assert {k for k in a if a[k] != b.get(k)} == {"meta/advtok.json", "meta/advtok_tokenizer/advtok_dataset_fit.json"}
+    # report scores the tokenizer in the store on the dataset in the store as it does locally.
+    scored = [json.loads(run("report", ds, "--tokenizer", tok, "--json", env=s3.env()).stdout)["schemes"][0]
+              for ds, tok in ((f"s3://{bucket}/ds", f"s3://{bucket}/tok"), (DATASET, tmp_path / "local-tok"))]
+    assert [s["tokens"] for s in scored[:1]] == [s["tokens"] for s in scored[1:]] and scored[0]["tokens"]
 
 
 @needs_shared()
@@ -317,3 +327,23 @@ def test_denied_credentials_are_one_line_errors(tmp_path):
 
 
 FIXTURE_DIR = Path(__file__).resolve().parents[1] / "fixtures" / "tiny-lerobot"
+
+
+@needs_shared()
+def test_any_fsspec_filesystem_works_in_the_library(tmp_path):
+    """fsspec's in-memory filesystem (one process) stands for gs://, hf:// and the rest: same calls, same bytes."""
+    from _lerobot_common import encoded, fitted
+
+    from advtok import fs
+    from advtok.lerobot import encode_dataset, fit_dataset
+
+    root = fs.resolve("memory://advtok-fsspec")
+    fs.copy_tree(DATASET, root / "ds")
+    fs.copy_tree(fitted(DATASET, "fast"), root / "tok")
+    encode_dataset(str(root / "ds"), str(root / "tok"), str(root / "out"))
+    got = tmp_path / "out"
+    fs.copy_tree(root / "out", got)
+    _same_output(got, encoded(DATASET, "fast"), str(root / "ds"), str(root / "tok"))
+    fit_dataset(str(root / "ds"), str(root / "tok2"), horizon=5, vocab_size=256, max_chunks=3000)
+    assert (root / "tok2" / "bpe.json").read_bytes() == (fitted(DATASET, "fast") / "bpe.json").read_bytes()
+    fs.remove_tree(root)

@@ -25,11 +25,12 @@ from typing import Any
 import numpy as np
 
 import advtok
+from advtok import fs
 from advtok.errors import ClipWarning, DatasetError, DecodeError, require
 from advtok.lerobot import engines
 from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN,
                             chunk_index)
-from advtok.lerobot.reader import actions_from_column, walk
+from advtok.lerobot.reader import actions_from_column, parquet_file, walk
 from advtok.report.dataset import DatasetChunks, action_names, episode_bounds
 from advtok.report.metrics import chunk_bound_excess, round_trip_bound
 
@@ -55,7 +56,7 @@ def raise_for_check(result: dict[str, Any]) -> None:
 
 def is_encoded(root: str | Path) -> bool:
     """True for a dataset folder written by ``advtok encode`` (it has ``meta/advtok.json``)."""
-    return (Path(root).expanduser() / ADVTOK_META).is_file()
+    return (fs.resolve(root).expanduser() / ADVTOK_META).is_file()
 
 
 class EncodedDataset:
@@ -78,9 +79,8 @@ class EncodedDataset:
     @classmethod
     def open(cls, root: str | Path, action_key: str | None = None) -> "EncodedDataset":
         require("pyarrow", "lerobot", "Checking an encoded LeRobot dataset")
-        import pyarrow.parquet as pq
 
-        root = Path(root).expanduser().resolve()
+        root = fs.resolve(root).expanduser().resolve()  # a local path or a URI (advtok.fs)
         meta_path = root / ADVTOK_META
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
@@ -107,7 +107,7 @@ class EncodedDataset:
         offset = 0
         have_pad = have_frame = True
         for number, path in enumerate(paths):
-            pf = pq.ParquetFile(path)
+            pf = parquet_file(path)
             names = pf.schema_arrow.names
             missing = [c for c in (key, tok_col, len_col) if c not in names]
             if missing:

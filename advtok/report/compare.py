@@ -15,6 +15,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 import advtok
+from advtok import fs
 from advtok.atomic import write_file
 from advtok.codes import CODES
 from advtok.errors import AdvtokError, ShapeError
@@ -344,7 +345,7 @@ def report_dataset(
     >>> r = report_dataset("fixtures/tiny-lerobot", schemes="bins,fast")   # doctest: +SKIP
     >>> r["schemes"][1]["tokens"]["mean"]                                  # doctest: +SKIP
     """
-    root = Path(dataset).expanduser()
+    root = fs.resolve(dataset).expanduser()  # a local path or a URI (advtok.fs)
     scheme_list = parse_schemes(schemes)
     engines.check_engine(engine, ray_address)
     check_result = None
@@ -379,7 +380,7 @@ def report_dataset(
 def report(source: str | Path, **options) -> dict[str, Any]:
     """``advtok report SOURCE``: a ``.npy`` file of chunks (N, H, D) is scored with ``report_chunks``, a
     LeRobot dataset folder with ``report_dataset`` (which alone takes ``action_key``, ``stride`` and ``check``)."""
-    path = Path(source).expanduser()
+    path = fs.resolve(source).expanduser()
     if not path.name.endswith(".npy"):
         return report_dataset(path, **options)
     if not path.is_file():

@@ -16,6 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from advtok import fs
 from advtok.errors import DatasetError
 from advtok.lerobot import chunk_index, engines, open_dataset, read_actions
 from advtok.report.metrics import round_trip
@@ -61,7 +62,7 @@ class DatasetChunks:
     def __init__(self, root: Path, info: dict, action_key: str, actions: np.ndarray, starts: np.ndarray,
                  stops: np.ndarray, episode: np.ndarray, frame: np.ndarray, *, version: str | None = None,
                  fps: float | None = None, n_episodes: int | None = None, warnings: Sequence[str] = ()):
-        self.root, self.info, self.action_key = Path(root), info, action_key
+        self.root, self.info, self.action_key = fs.resolve(root), info, action_key
         self.actions = actions
         self.starts, self.stops = starts, stops
         self.episode, self.frame = episode, frame
@@ -72,7 +73,7 @@ class DatasetChunks:
     @classmethod
     def read(cls, root: str | Path, action_key: str | None = None) -> "DatasetChunks":
         """Read every action of a LeRobot dataset through :mod:`advtok.lerobot`."""
-        root = Path(root).expanduser()
+        root = fs.resolve(root).expanduser()  # a local path or a URI (advtok.fs)
         src = open_dataset(root, action_key=action_key or default_action_key(root.resolve()))
         acts, starts, stops, episode, frame = [], [], [], [], []
         offset = 0
