@@ -23,6 +23,7 @@ import json
 import shutil
 from pathlib import Path
 
+from advtok import fs
 from advtok.atomic import new_directory
 from advtok.errors import AdvtokError
 from advtok.pifast import CONFIG
@@ -99,7 +100,7 @@ def export_reference(tok, out, overwrite: bool = False, *, sources=(), where: st
                           f"the same chunks with compat='pi-fast' ({fit_hint}) and export that")
     if code.tail_end is not None:
         raise AdvtokError("the reference layout has no vocabulary-tail mapping; fit without tail_end to export")
-    out = Path(out)
+    out = fs.resolve(out)  # an object store's URI is refused by new_directory: an export is a local folder
     # ``sources`` (the tokenizer folder read) must not overlap ``out``; only advtok's own export is replaced.
     with new_directory(out, overwrite, kind="pi-fast", sources=sources) as tmp:
         cfg = {

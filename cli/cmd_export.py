@@ -10,7 +10,6 @@ it as it is (see advtok/export.py). ``advtok.load`` reads it back.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import typer
 from rich.console import Console
@@ -19,8 +18,8 @@ from rich.console import Console
 def export(
     fmt: str = typer.Option(..., "--format", "-f", help="Target layout. pi-fast: the reference FAST processor's "
                             "processor_config.json + tokenizer.json, loadable by AutoProcessor."),
-    tokdir: Path = typer.Argument(..., metavar="TOKDIR", help="Fitted advtok tokenizer folder (a compat-mode FAST tokenizer for pi-fast)."),
-    out: Path = typer.Argument(..., metavar="OUT", help="Folder to write; must not exist unless --overwrite."),
+    tokdir: str = typer.Argument(..., metavar="TOKDIR", help="Fitted advtok tokenizer folder, or its URI (a compat-mode FAST tokenizer for pi-fast)."),
+    out: str = typer.Argument(..., metavar="OUT", help="Local folder to write; must not exist unless --overwrite."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
     as_json: bool = typer.Option(False, "--json", help="Print what was written as JSON on stdout (no summary)."),
 ) -> None:

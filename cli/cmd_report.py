@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import List, Optional
 
 import typer
@@ -19,8 +18,8 @@ def report(
                                           help="Chunk length H for --schemes and for tokenizers that record none."),
     vlm_tokenizer: Optional[str] = typer.Option(None, "--vlm-tokenizer", show_default="qwen2.5", help="VLM tokenizer for vla0 / textual-fast."),
     as_json: bool = typer.Option(False, "--json", help="Print every number as JSON on stdout (no table)."),
-    json_out: Optional[Path] = typer.Option(None, "--json-out", metavar="FILE", help="Write every number as JSON to this file (the table still prints)."),
-    html_out: Optional[Path] = typer.Option(None, "--html", metavar="FILE", help="Write a self-contained HTML page with the pictures to this file."),
+    json_out: Optional[str] = typer.Option(None, "--json-out", metavar="FILE", help="Write every number as JSON to this file or URI (the table still prints)."),
+    html_out: Optional[str] = typer.Option(None, "--html", metavar="FILE", help="Write a self-contained HTML page with the pictures to this file or URI."),
     sweep: Optional[List[str]] = typer.Option(None, "--sweep", metavar="PARAM=V1,V2,..", help="Refit over settings, e.g. scale=5,10,20,50 or bins=64,256,1024; repeatable."),
     target_rmse: Optional[float] = typer.Option(None, "--target-rmse", help="Name the cheapest setting whose RMSE is at most this (scaled: 1.0 = half a dim's q01..q99 range)."),
     action_key: Optional[str] = typer.Option(None, "--action-key", show_default="action, or actions where only that exists", help="Action column."),

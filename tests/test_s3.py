@@ -307,6 +307,20 @@ def test_bad_requests_are_one_line_errors(s3, tmp_path):
     one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/mine"), "already exists", "--overwrite")
     run("encode", f"s3://{bucket}/ds", "--tokenizer", tok, "--out", f"s3://{bucket}/mine", "--overwrite", env=env)
     assert "meta/info.json" in s3.keys(f"{bucket}/mine") and ".advtok-partial" not in s3.keys(f"{bucket}/mine")
+    # report files may go to the store; an export (a folder for transformers) is refused there, and reads from it.
+    run("report", f"s3://{bucket}/ds", "--tokenizer", tok, "--json-out", f"s3://{bucket}/reports/r.json", env=env)
+    assert json.loads(s3.fs.open_input_stream(f"{bucket}/reports/r.json").read())["schemes"]
+    import numpy as np
+
+    import advtok
+
+    chunks = np.clip(np.cumsum(np.random.default_rng(0).normal(size=(300, 8, 3)), axis=1) / 10, -1, 1)
+    s3.upload(advtok.fit(chunks, scheme="fast", compat="pi-fast", vocab_size=300).save(tmp_path / "compat"),
+              f"{bucket}/compat")
+    one_line_error(run("export", "--format", "pi-fast", f"s3://{bucket}/compat", f"s3://{bucket}/exp", env=env,
+                       check=False), f"s3://{bucket}/exp", "object store")
+    run("export", "--format", "pi-fast", f"s3://{bucket}/compat", tmp_path / "exp", env=env)
+    assert (tmp_path / "exp" / "tokenizer.json").is_file() and not s3.keys(f"{bucket}/exp")
     # A scheme whose filesystem is not installed names the package.
     if not __import__("importlib").util.find_spec("gcsfs"):
         one_line_error(encode("gs://some-bucket/ds", tmp_path / "o"), "gs://", "pip install gcsfs")
