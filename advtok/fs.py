@@ -183,7 +183,7 @@ def store_error(where, exc: BaseException, doing: str) -> StoreError:
 
 # -- paths in an object store ---------------------------------------------------------------------
 
-@dataclass(frozen=True, order=True)
+@dataclass(frozen=True)
 class ObjectPath:
     """A path in a pyarrow filesystem (an object store, or an fsspec filesystem), with a ``Path``-like surface.
 
@@ -200,6 +200,11 @@ class ObjectPath:
 
     def __repr__(self) -> str:
         return f"ObjectPath({str(self)!r})"
+
+    def __lt__(self, other: "ObjectPath") -> bool:
+        # Part by part, as pathlib sorts: a listing then comes in the order a local walk of the same files has
+        # (a string sort puts "a-b/x" before "a/x"), so files, episodes and fit samples keep one order.
+        return (self.scheme, self.path.split("/")) < (other.scheme, other.path.split("/"))
 
     def __truediv__(self, rel) -> "ObjectPath":
         joined = posixpath.normpath(posixpath.join(self.path, str(rel)))

@@ -158,6 +158,9 @@ def test_local_paths_stay_paths_and_uris_name_their_filesystem():
     (mem / "meta" / "info.json").write_text("{}")
     assert (mem / "meta").is_dir() and [str(p) for p in fs.walk(mem)] == ["memory:///advtok-test/ds/meta/info.json"]
     assert fs.resolve(str(mem)) == mem and mem.bucket == fs.resolve("memory:///advtok-test")
+    names = ["a-b/x", "a/x", "a/b/c", "a.b"]  # listings sort as pathlib sorts, so a store's order is the local one
+    assert [str(p.relative_to(mem)) for p in sorted(mem / n for n in names)] == \
+        [str(p.relative_to("/r")) for p in sorted(Path("/r") / n for n in names)]
     with pytest.raises(StoreError, match="not a filesystem advtok or fsspec knows"):
         fs.resolve("nosuchscheme://b/x")
 
