@@ -7,21 +7,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-PARALLEL_WORK = 1 << 18  # scalars; below this, one thread is quicker than handing parts to others
+PARALLEL_WORK = 1 << 18  # scalars; below this, one thread is quicker than starting more
 MERGE_WORK = 8  # a symbol through the BPE merge costs about as much as eight scalars of array work
 THREADS = min(os.cpu_count() or 1, 4)  # per process; worker processes that share the cores set it lower
-
-_pool: ThreadPoolExecutor | None = None
-
-
-def _forget_pool() -> None:
-    """A forked child has none of its parent's threads; it starts its own pool when it needs one."""
-    global _pool
-    _pool = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def row_parts(n_rows: int, work: int) -> list[tuple[int, int]]:
@@ -34,14 +22,9 @@ def row_parts(n_rows: int, work: int) -> list[tuple[int, int]]:
 
 
 def run_parts(fn, n_rows: int, work: int) -> list:
-    """``fn(a, b)`` over row ranges: the first in this thread, the others in a pool kept for the process
-    (starting threads per call cost about as much as the work of a small batch, more on a busy machine)."""
-    global _pool
+    """``fn(a, b)`` over row ranges, in threads when there is more than one range."""
     parts = row_parts(n_rows, work)
     if len(parts) == 1:
         return [fn(*parts[0])]
-    if _pool is None:
-        _pool = ThreadPoolExecutor(3, thread_name_prefix="advtok")  # THREADS is at most 4
-    rest = [_pool.submit(fn, *ab) for ab in parts[1:]]
-    first = fn(*parts[0])
-    return [first] + [f.result() for f in rest]
+    with ThreadPoolExecutor(len(parts)) as pool:
+        return list(pool.map(lambda ab: fn(*ab), parts))

@@ -291,7 +291,7 @@ class FastCode(Code):
             coef, valid, reasons = self._decode_escaped(ids, lengths, h * d)
         else:  # codes come back as (code + min_token) / scale: the inverse of Quantize, in the decoding pass
             coef, valid, reasons = self.bpe.decode(ids, lengths, h * d, dequant=(self.min_token, float(self.scale)))
-        return DCT().inverse(FrequencyMajor(h, d).inverse(coef), overwrite=True), valid, reasons
+        return DCT().inverse(FrequencyMajor(h, d).inverse(coef)), valid, reasons
 
     def _decode_escaped(self, ids, lengths, k: int):
         """Rows of k core symbols (nearly all) take the compiled decode; rows it refuses or that hold an

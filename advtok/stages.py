@@ -324,29 +324,17 @@ class DCT:
         c = dct_matrix(x.shape[-2])
         return backend.dct(x.reshape((-1,) + x.shape[-2:]), c).reshape(x.shape)
 
-    def inverse(self, y, overwrite: bool = False):
-        """The inverse as batched products with the (H, H) inverse-DCT matrix: numpy's (BLAS), on both
-        backends, so that decodes keep their bits (a C loop of plain sums would change the last bits,
-        and BLAS's kernels are faster than one). Blocks of chunks go through a scratch that stays in
-        cache; ``overwrite`` writes the result into ``y`` (a float64 temporary of the caller's)."""
+    def inverse(self, y):
+        """The inverse as one batched product with the (H, H) inverse-DCT matrix: numpy's (BLAS) on both
+        backends, so that decodes keep their bits (a C loop of plain sums changes the last bits, and
+        BLAS's kernels are faster than one), about twice as fast as a strided transform per chunk."""
         y = np.asarray(y, dtype=np.float64)
         c = _idct_matrix(y.shape[-2])
         if y.ndim != 3:
             return np.matmul(c, y)
-        out = y if overwrite and y.flags.c_contiguous and y.flags.writeable else np.empty_like(y)
-
-        def part(a: int, b: int) -> None:
-            scratch = np.empty((min(INVERSE_BLOCK, b - a),) + y.shape[1:])
-            for s in range(a, b, INVERSE_BLOCK):
-                e = min(s + INVERSE_BLOCK, b)
-                np.matmul(c, y[s:e], out=scratch[: e - s])
-                out[s:e] = scratch[: e - s]
-
-        run_parts(part, len(y), y.size)
+        out = np.empty_like(y)
+        run_parts(lambda a, b: np.matmul(c, y[a:b], out=out[a:b]), len(y), y.size)
         return out
-
-
-INVERSE_BLOCK = 512  # chunks per product in DCT.inverse: their scratch fits in cache up to H*D of about 64
 
 
 @lru_cache(maxsize=64)

@@ -58,15 +58,16 @@ def test_encode_matches_hf_encode(variants, rows):
     byte_level, symbol = variants
     codes = np.array(rows, dtype=np.int64)
     expect = [byte_level.tokenizer.encode("".join(map(chr, row))).ids for row in codes]
+    # A row is complete when HF's ids decode back to it (each distinct row decoded once, on its own).
+    lossless = np.array([bool(valid[0] and (back[0] == row).all()) for row, (back, valid, _) in
+                         zip(codes, (byte_level.decode(np.asarray(w, np.int64), np.array([len(w)]), 40) for w in expect))])
     reps = 1 + (40000 // codes.size)  # also cross the size above which repeated words are searched for
     for batch in (codes, np.tile(codes, (reps, 1))):
         flat, lengths, complete = byte_level.encode_flat(batch)
-        for i, (ids, ok) in enumerate(zip(ragged.split(flat, lengths), complete)):
-            want = expect[i % len(codes)]
-            back, valid, _ = byte_level.decode(np.asarray(want, dtype=np.int64), np.array([len(want)]), 40)
-            assert ok == bool(valid[0] and (back[0] == codes[i % len(codes)]).all())
-            if ok:  # an incomplete row is refused by every caller (the reference's ids there are lossy)
-                assert ids.tolist() == want
+        assert np.array_equal(complete, np.tile(lossless, len(batch) // len(codes)))
+        for i, ids in enumerate(ragged.split(flat, lengths)):
+            if complete[i]:  # an incomplete row is refused by every caller (the reference's ids there are lossy)
+                assert ids.tolist() == expect[i % len(codes)]
     for row, ids in zip(codes, symbol.encode(codes)):
         assert ids.tolist() == symbol.tokenizer.encode(SymbolBPE._row_str(row)).ids
 
