@@ -213,6 +213,7 @@ def fit_dataset(
         del first
         # The sampled windows' positions are not needed again: they need not travel with every further pass.
         grouped = [[replace(u, picks=None) for u in g] for g in grouped]
+
         def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
             return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
                                size=lambda t: len(t.units), merge=merge)
