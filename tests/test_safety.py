@@ -1,11 +1,16 @@
 """No command destroys or writes into its input; outputs appear whole; --overwrite replaces only advtok's own.
 
-Command-line cases run the installed console script in a subprocess, on copies of the bundled fixture.
+Command-line cases run the installed console script in a subprocess (``run``), on copies of the bundled
+fixture. Each start of it costs about 0.7 s of imports, so further variants of a case that ``run`` already
+covers (another path shape, the same check with ``--overwrite``) go through the same ``main`` in this
+process (``run_here``); kills, stops and the Ctrl-C always use a real process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import os
 import random
@@ -25,6 +30,7 @@ import pyarrow.parquet as pq  # noqa: E402
 
 import advtok  # noqa: E402
 from advtok import atomic  # noqa: E402
+from advtok.cli.app import main  # noqa: E402
 from advtok.errors import OutputError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,6 +45,16 @@ def run(*args, cwd=None, check=None):
     if check is not None:
         assert proc.returncode == check, (proc.returncode, proc.stdout, proc.stderr)
     return proc.returncode, proc.stdout, proc.stderr
+
+
+def run_here(*args, check=None):
+    """``run`` through the console script's own ``main`` in this process: (exit code, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    if check is not None:
+        assert code == check, (code, out.getvalue(), err.getvalue())
+    return code, out.getvalue(), err.getvalue()
 
 
 def refused(proc, *needles):
@@ -110,12 +126,16 @@ def test_fit_bpe_refuses_outputs_that_overlap_the_dataset(tmp_path):
     ds = copy_fixture(tmp_path)
     (tmp_path / "link").symlink_to(ds)
     before = tree(ds)
-    for out, how in ((ds, "is the input"), (ds / "data", "lies inside"), (ds / "tok", "lies inside"),
-                     (ds / "meta" / "x", "lies inside"), (tmp_path, "contains"), (tmp_path / "link", "is the input"),
-                     (tmp_path / "link" / "data", "lies inside")):
-        for extra in ((), ("--overwrite",)):
-            refused(run("fit-bpe", ds, "--out", out, "--horizon", "8", *extra, cwd=tmp_path), how, ds)
-            assert tree(ds) == before
+    cases = [(out, how, extra)
+             for out, how in ((ds, "is the input"), (ds / "data", "lies inside"), (ds / "tok", "lies inside"),
+                              (ds / "meta" / "x", "lies inside"), (tmp_path, "contains"),
+                              (tmp_path / "link", "is the input"), (tmp_path / "link" / "data", "lies inside"))
+             for extra in ((), ("--overwrite",))]
+    for i, (out, how, extra) in enumerate(cases):
+        # The console script for the first case and the last (through a symlink, with --overwrite).
+        cli = run if i in (0, len(cases) - 1) else run_here
+        refused(cli("fit-bpe", ds, "--out", out, "--horizon", "8", *extra), how, ds)
+        assert tree(ds) == before
     assert not (ds / "tok").exists() and not (ds / "meta" / "x").exists()
 
 
@@ -126,20 +146,21 @@ def test_encode_export_and_report_refuse_outputs_that_overlap_an_input(tmp_path,
     before, tok_before = tree(ds), tree(mytok)
     # The tokenizer read is an input too: --overwrite must not replace it with the dataset.
     refused(run("encode", ds, "--tokenizer", mytok, "--out", mytok, "--overwrite"), "is the input", mytok)
-    refused(run("encode", ds, "--tokenizer", mytok, "--out", mytok / "enc"), "lies inside", mytok)
-    refused(run("encode", ds, "--tokenizer", mytok, "--out", ds / "enc"), "lies inside", ds)
+    refused(run_here("encode", ds, "--tokenizer", mytok, "--out", mytok / "enc"), "lies inside", mytok)
+    refused(run_here("encode", ds, "--tokenizer", mytok, "--out", ds / "enc"), "lies inside", ds)
     pi = tmp_path / "compat"
     shutil.copytree(compat_tok, pi)
     refused(run("export", "--format", "pi-fast", pi, pi, "--overwrite"), "is the input", pi)
-    refused(run("export", "--format", "pi-fast", pi, pi / "pi"), "lies inside", pi)
+    refused(run_here("export", "--format", "pi-fast", pi, pi / "pi"), "lies inside", pi)
     assert advtok.load(pi).compat == "pi-fast" and sorted(os.listdir(pi)) == sorted(os.listdir(compat_tok))
     refused(run("report", ds, "--tokenizer", mytok, "--html", ds / "r.html"), "--html", "lies inside", ds)
-    refused(run("report", ds, "--tokenizer", mytok, "--json-out", ds / "meta" / "r.json"), "--json-out", "lies inside", ds)
-    refused(run("report", ds, "--tokenizer", mytok, "--html", mytok / "r.html"), "lies inside", mytok)
+    refused(run_here("report", ds, "--tokenizer", mytok, "--json-out", ds / "meta" / "r.json"), "--json-out",
+            "lies inside", ds)
+    refused(run_here("report", ds, "--tokenizer", mytok, "--html", mytok / "r.html"), "lies inside", mytok)
     npy = tmp_path / "chunks.npy"
     np.save(npy, np.cumsum(np.random.default_rng(0).normal(size=(64, 4, 2)), axis=1))
     npy_before = npy.read_bytes()
-    refused(run("report", npy, "--schemes", "bins", "--json-out", npy), "--json-out", "is the input", npy)
+    refused(run_here("report", npy, "--schemes", "bins", "--json-out", npy), "--json-out", "is the input", npy)
     assert npy.read_bytes() == npy_before
     assert tree(ds) == before and tree(mytok) == tok_before
 
@@ -152,36 +173,36 @@ def test_overwrite_replaces_only_what_advtok_wrote(tmp_path, tok, compat_tok):
     mine.mkdir()
     (mine / "thesis.tex").write_text("years of work")
     refused(run("fit-bpe", ds, "--out", mine, "--horizon", "8", "--overwrite"), mine, "not an advtok tokenizer folder")
-    refused(run("encode", ds, "--tokenizer", tok, "--out", mine, "--overwrite"), mine, "not a dataset written by")
-    refused(run("export", "--format", "pi-fast", compat_tok, mine, "--overwrite"), mine, "not a pi-fast folder")
+    refused(run_here("encode", ds, "--tokenizer", tok, "--out", mine, "--overwrite"), mine, "not a dataset written by")
+    refused(run_here("export", "--format", "pi-fast", compat_tok, mine, "--overwrite"), mine, "not a pi-fast folder")
     assert (mine / "thesis.tex").read_text() == "years of work" and sorted(os.listdir(mine)) == ["thesis.tex"]
 
     # advtok's own outputs are replaced, each only by its own kind.
     enc, fit = tmp_path / "enc", tmp_path / "fit"
-    run("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
-    run("fit-bpe", ds, "--out", fit, "--horizon", "8", check=0)
+    run_here("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
+    run_here("fit-bpe", ds, "--out", fit, "--horizon", "8", check=0)
     run("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
     run("fit-bpe", ds, "--out", fit, "--horizon", "6", "--overwrite", check=0)
     assert advtok.load(fit).horizon == 6
-    refused(run("fit-bpe", ds, "--out", enc, "--horizon", "8", "--overwrite"), enc, "not an advtok tokenizer folder")
+    refused(run_here("fit-bpe", ds, "--out", enc, "--horizon", "8", "--overwrite"), enc, "not an advtok tokenizer folder")
     assert (enc / "meta" / "advtok.json").is_file() and (enc / DATA_FILE).is_file()
 
     # Report files: an earlier report is replaced; any other file is not.
     page, notes = tmp_path / "r.html", tmp_path / "notes.html"
     notes.write_text("<p>my notes</p>")
-    run("report", ds, "--tokenizer", tok, "--html", page, "--json-out", tmp_path / "r.json", check=0)
+    run_here("report", ds, "--tokenizer", tok, "--html", page, "--json-out", tmp_path / "r.json", check=0)
     run("report", ds, "--tokenizer", tok, "--html", page, "--json-out", tmp_path / "r.json", check=0)
     refused(run("report", ds, "--tokenizer", tok, "--html", notes), notes, "not an advtok report HTML page")
-    refused(run("report", ds, "--tokenizer", tok, "--json-out", notes), notes, "not an advtok report JSON file")
+    refused(run_here("report", ds, "--tokenizer", tok, "--json-out", notes), notes, "not an advtok report JSON file")
     assert notes.read_text() == "<p>my notes</p>" and leftovers(tmp_path) == []
 
 
 def test_export_overwrite_replaces_its_own_export(tmp_path, compat_tok):
     tokdir = compat_tok
     out = tmp_path / "pi"
-    run("export", "--format", "pi-fast", tokdir, out, check=0)
+    run_here("export", "--format", "pi-fast", tokdir, out, check=0)
     assert json.loads((out / "advtok_export.json").read_text())["format"] == "advtok-export"
-    refused(run("export", "--format", "pi-fast", tokdir, out), out, "--overwrite")
+    refused(run_here("export", "--format", "pi-fast", tokdir, out), out, "--overwrite")
     run("export", "--format", "pi-fast", tokdir, out, "--overwrite", check=0)
     (out / "advtok_export.json").unlink()  # now it looks like any reference processor folder, e.g. one downloaded
     refused(run("export", "--format", "pi-fast", tokdir, out, "--overwrite"), "not a pi-fast folder")
@@ -194,16 +215,17 @@ def test_output_paths_that_cannot_be_folders_name_the_path(tmp_path, tok, compat
     ds = copy_fixture(tmp_path)
     afile = tmp_path / "afile"
     afile.write_text("x")
-    for args in (("fit-bpe", ds, "--horizon", "8"), ("encode", ds, "--tokenizer", tok)):
-        refused(run(*args, "--out", afile), afile, "existing file")
-        refused(run(*args, "--out", afile, "--overwrite"), afile, "existing file")
-        refused(run(*args, "--out", afile / "sub"), afile, "is a file, not a folder")
+    for n, args in enumerate((("fit-bpe", ds, "--horizon", "8"), ("encode", ds, "--tokenizer", tok))):
+        refused((run if n == 0 else run_here)(*args, "--out", afile), afile, "existing file")
+        refused(run_here(*args, "--out", afile, "--overwrite"), afile, "existing file")
+        refused(run_here(*args, "--out", afile / "sub"), afile, "is a file, not a folder")
         # A parent that cannot be created (as root, permissions do not stop us: /proc refuses everyone).
-        refused(run(*args, "--out", "/proc/advtok-nope/out"), "/proc/advtok-nope", "cannot be created")
-    refused(run("export", "--format", "pi-fast", compat_tok, afile), afile, "existing file")
+        refused((run if n == 1 else run_here)(*args, "--out", "/proc/advtok-nope/out"), "/proc/advtok-nope",
+                "cannot be created")
+    refused(run_here("export", "--format", "pi-fast", compat_tok, afile), afile, "existing file")
     (tmp_path / "folder").mkdir()
     refused(run("report", ds, "--tokenizer", tok, "--html", tmp_path / "folder"), tmp_path / "folder", "existing folder")
-    refused(run("report", ds, "--tokenizer", tok, "--html", afile / "r.html"), afile, "is a file, not a folder")
+    refused(run_here("report", ds, "--tokenizer", tok, "--html", afile / "r.html"), afile, "is a file, not a folder")
     assert afile.read_text() == "x"
 
 
@@ -228,60 +250,75 @@ def _bulk_up(out: Path, files: int = 8000) -> None:
             (out / f"junk-{i}").touch()
 
 
-def _kill_loop(cmd, out: Path, complete, rounds: int, cwd: Path, budget: float, before=None,
-               after_partial: float | None = None, last_file: str = "") -> set[str]:
-    """Run ``cmd`` and SIGKILL it at random times; after each kill ``out`` must be a complete output.
+def _kill_loop(cmd, out: Path, complete, rounds: int, cwd: Path, budget: float, before, marks) -> set[str]:
+    """Run ``cmd`` and SIGKILL it; after each kill ``out`` must be a complete output.
 
-    With ``after_partial``, every other kill comes at a random moment within that many seconds after the
-    hidden partial output (or ``last_file`` in it, the last file written) appears: around the moment the
-    output is put in place.
+    Every other run is aimed at the swap: it is watched from its start, none of ``marks`` (files every
+    complete output holds) may be missing from ``out`` at any moment, and it is killed the moment another
+    folder is at the path. A run that deletes the old output before putting the new one in place is caught
+    by the first watch (the old output is made big, so that its removal outlasts many polls), and the kill
+    leaves the replaced output's remains behind for the next run to clean up. The other runs are killed
+    at a random moment within ``budget`` seconds.
     """
     seen = set()
     rng = random.Random(1)
     for n in range(rounds):
-        if before is not None:
-            before(out)
+        before(out)
+        first = os.stat(out)
         proc = subprocess.Popen([str(ADVTOK), *map(str, cmd)], cwd=cwd, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        if after_partial and n % 2 == 0:
+        whole = True
+        if n % 2 == 0:
             deadline = time.monotonic() + 120
-            partial = out.parent / f".{out.name}.advtok-partial-{proc.pid}" / last_file
-            while proc.poll() is None and time.monotonic() < deadline and not partial.exists():
-                time.sleep(0.001)
-            time.sleep(rng.uniform(0, after_partial))
+            while proc.poll() is None and time.monotonic() < deadline:
+                try:
+                    st = os.stat(out)
+                    whole = all(os.path.exists(out / m) for m in marks)
+                except FileNotFoundError:
+                    whole = False
+                if not whole or st.st_ino != first.st_ino:
+                    break
+                time.sleep(0.0005)
         else:
-            time.sleep(rng.uniform(0, budget) if n % 2 else rng.uniform(0.6 * budget, budget))  # half near the end
+            time.sleep(rng.uniform(0, budget))
         proc.send_signal(signal.SIGKILL)
         code = proc.wait()
         seen.add("finished" if code == 0 else "killed")
+        assert whole, f"during a run {out} was not a complete output (a file of {marks} was missing)"
         assert complete(out), f"after a kill ({code}) {out} is not a complete output: {leftovers(out.parent)}"
     return seen
+
+
+# Kills per command, every other one at the swap. The watched kills find a moment without a complete
+# output whenever one lasts longer than the poll, so a few rounds suffice (8 + 6 random-time ones did before).
+KILL_ROUNDS = 4
 
 
 def test_killed_overwrite_always_leaves_old_or_new_and_the_next_run_cleans_up(tmp_path, tok):
     ds = copy_fixture(tmp_path)
     fit = tmp_path / "fit"
-    run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", check=0)
+    run_here("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", check=0)
     _bulk_up(fit)
     t0 = time.monotonic()
     run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite", check=0)
     fit_time = time.monotonic() - t0
-    # The old tokenizer is made big each round: a run that deleted it before putting the new one in place
+    # The old output is made big each round: a run that deleted it before putting the new one in place
     # (as fit-bpe once did) is then caught with neither complete.
     seen = _kill_loop(["fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite"],
-                      fit, _complete_tokenizer, 8, tmp_path, fit_time * 1.1, before=_bulk_up, after_partial=0.3)
+                      fit, _complete_tokenizer, KILL_ROUNDS, tmp_path, fit_time * 1.1, _bulk_up,
+                      ("manifest.json", "bpe.json"))
     enc = tmp_path / "enc"
-    run("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
+    run_here("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
     t0 = time.monotonic()
     run("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
     enc_time = time.monotonic() - t0
     seen |= _kill_loop(["encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite"], enc,
-                       lambda p: _complete_dataset(p, 1), 6, tmp_path, enc_time * 1.1, before=_bulk_up,
-                       after_partial=0.3, last_file="meta/advtok.json")
+                       lambda p: _complete_dataset(p, 1), KILL_ROUNDS, tmp_path, enc_time * 1.1, _bulk_up,
+                       ("meta/advtok.json", "meta/info.json", DATA_FILE))
     assert "killed" in seen
     # The next run removes every leftover of the killed ones.
-    run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite", check=0)
-    run("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
+    run_here("fit-bpe", ds, "--out", fit, "--horizon", "8", "--vocab-size", "128", "--overwrite", check=0)
+    run_here("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
     assert leftovers(tmp_path) == []
 
 
@@ -294,7 +331,7 @@ def _dead_pid() -> int:
 def test_leftovers_of_every_kind_are_removed_and_an_orphaned_old_output_restored(tmp_path, tok):
     ds = copy_fixture(tmp_path)
     enc = tmp_path / "enc"
-    run("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
+    run_here("encode", ds, "--tokenizer", tok, "--out", enc, check=0)
     good = tree(enc)
     dead = _dead_pid()
     # A kill between the two renames of a replacement (the portable path, and older versions): no enc, only old.
@@ -307,8 +344,8 @@ def test_leftovers_of_every_kind_are_removed_and_an_orphaned_old_output_restored
     fit = tmp_path / "fit"
     (tmp_path / f"..fit.advtok-partial-{dead}.advtok-partial-{dead}").mkdir()
     (tmp_path / f".fit.advtok-partial-{dead}").mkdir()
-    run("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
-    run("fit-bpe", ds, "--out", fit, "--horizon", "8", check=0)
+    run_here("encode", ds, "--tokenizer", tok, "--out", enc, "--overwrite", check=0)
+    run_here("fit-bpe", ds, "--out", fit, "--horizon", "8", check=0)
     assert leftovers(tmp_path) == [] and _complete_dataset(enc, 1)
     # A leftover of a run still going is left alone.
     live = tmp_path / f".fit.advtok-partial-{os.getppid()}"
@@ -442,7 +479,7 @@ def test_symlinked_folders_and_files_are_followed_and_copied_as_real_files(tmp_p
     before = tree(ds)
 
     fit = tmp_path / "fit"
-    code, out, err = run("fit-bpe", ds, "--out", fit, "--horizon", "8", "--json", check=0)
+    code, out, err = run_here("fit-bpe", ds, "--out", fit, "--horizon", "8", "--json", check=0)
     assert json.loads(out)["frames"] == 600 and json.loads(out)["episodes"] == 4
     enc = tmp_path / "enc"
     run("encode", ds, "--tokenizer", fit, "--out", enc, check=0)
@@ -459,7 +496,7 @@ def test_symlinked_folders_and_files_are_followed_and_copied_as_real_files(tmp_p
     assert tree(ds) == before
     # What the links lead to is an input too.
     for target in (elsewhere / "chunk-001", elsewhere / "videos"):
-        refused(run("encode", ds, "--tokenizer", fit, "--out", target / "enc"), "lies inside", target)
+        refused(run_here("encode", ds, "--tokenizer", fit, "--out", target / "enc"), "lies inside", target)
 
 
 def test_cycles_dangling_links_and_listed_but_missing_files_are_errors(tmp_path, tok):
@@ -468,15 +505,15 @@ def test_cycles_dangling_links_and_listed_but_missing_files_are_errors(tmp_path,
     refused(run("fit-bpe", ds, "--out", tmp_path / "t1", "--horizon", "8"), "loop", "cycle")
     (ds / "data/chunk-000/loop").unlink()
     (ds / "data/chunk-000/self").symlink_to(ds / "data/chunk-000/self")
-    refused(run("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e1"), "self", "cycle")
+    refused(run_here("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e1"), "self", "cycle")
     (ds / "data/chunk-000/self").unlink()
     victim = ds / "data/chunk-001/file-000.parquet"
     victim.unlink()
     victim.symlink_to(tmp_path / "gone.parquet")
-    refused(run("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e2"), victim, "does not exist")
-    refused(run("fit-bpe", ds, "--out", tmp_path / "t2", "--horizon", "8"), victim, "does not exist")
+    refused(run_here("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e2"), victim, "does not exist")
+    refused(run_here("fit-bpe", ds, "--out", tmp_path / "t2", "--horizon", "8"), victim, "does not exist")
     victim.unlink()  # gone, while meta/episodes still lists it: not a silent shrink to two episodes
-    refused(run("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e3"), "data/chunk-001/file-000.parquet",
+    refused(run_here("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e3"), "data/chunk-001/file-000.parquet",
             "missing")
     (ds / "videos").symlink_to(tmp_path / "no-videos")
     refused(run("encode", ds, "--tokenizer", tok, "--out", tmp_path / "e4"), ds / "videos", "does not exist")
@@ -487,8 +524,9 @@ def test_a_counted_data_file_that_cannot_be_read_is_an_error(tmp_path, tok):
     ds = split_fixture(tmp_path)
     victim = ds / "data/chunk-001/file-000.parquet"
     raw = victim.read_bytes()
-    for broken in (raw[: len(raw) // 2], b"not parquet at all" * 20):
+    for n, broken in enumerate((raw[: len(raw) // 2], b"not parquet at all" * 20)):
         victim.write_bytes(broken)
-        refused(run("encode", ds, "--tokenizer", tok, "--out", tmp_path / "enc"), victim, "restore")
-        refused(run("fit-bpe", ds, "--out", tmp_path / "fit", "--horizon", "8"), victim, "restore")
+        refused((run if n == 0 else run_here)("encode", ds, "--tokenizer", tok, "--out", tmp_path / "enc"), victim,
+                "restore")
+        refused(run_here("fit-bpe", ds, "--out", tmp_path / "fit", "--horizon", "8"), victim, "restore")
     assert not (tmp_path / "enc").exists() and not (tmp_path / "fit").exists()
