@@ -21,6 +21,22 @@ def shared_datasets() -> list[Path]:
 
 needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is absent (fresh clone without shared data)")
 
+# The suite runs as `pytest -n 2 --dist loadfile --no-loadscope-reorder` (README quick start): each file
+# goes whole to one of two workers, in collection order. So the files that take longest come first (the
+# order of their CPU time on the 2-core machine), and the many short ones fill in at the end, when both
+# workers then finish close together. A serial run takes the same order; within a file it is unchanged.
+LONGEST_FIRST = (
+    "test_sanitizers.py", "test_defaults.py", "test_safety.py", "test_ray.py", "test_wheel.py",
+    "test_lerobot_loader.py", "test_export_autoprocessor.py", "test_lerobot_pipeline.py", "test_native.py",
+    "test_trainer_vlm.py", "test_cli_errors.py", "test_bpe.py", "test_verify_model.py", "test_report_numbers.py",
+    "test_trainer_collate.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order stays otherwise
+
 
 @pytest.fixture(scope="session")
 def qwen():
