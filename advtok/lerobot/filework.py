@@ -441,8 +441,6 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     entry for which the file was rewritten whole instead.
     """
     pa = _pa()
-    import pyarrow.parquet as pq
-
     md = pf.metadata
     schema = pf.schema_arrow
     new_schema = pa.schema([
@@ -461,7 +459,7 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
         return case
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
     try:
-        append_columns(src, _token_file(columns, sizes, new_schema), _empty_file(out_schema), dst)
+        append_columns(src, _token_file(columns, sizes, new_schema, _compression(md)), _empty_file(out_schema), dst)
         check = parquet_file(dst).metadata
         written = (check.num_rows, check.num_columns)
     except FooterError as exc:
@@ -484,11 +482,9 @@ def _rewrite(pf, dst: str, out_schema, columns: list) -> None:
     import pyarrow.parquet as pq
 
     md = pf.metadata
-    compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
-    compression = compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
     row = 0
     where, filesystem = fs.arrow_output(fs.resolve(dst))
-    with pq.ParquetWriter(where, out_schema, filesystem=filesystem, compression=compression) as writer:
+    with pq.ParquetWriter(where, out_schema, filesystem=filesystem, compression=_compression(md)) as writer:
         for g in range(md.num_row_groups):
             part = pf.read_row_group(g, **READ)
             n = part.num_rows
@@ -504,12 +500,18 @@ def _token_arrays(columns: list, row: int, n: int) -> list:
     return [pa.FixedSizeListArray.from_arrays(_int32(tokens.reshape(-1)), tokens.shape[1]), _int32(lengths), _int32(pads)]
 
 
-def _token_file(columns: list, sizes: list[int], new_schema) -> bytes:
-    """The token columns alone as a parquet file (zstd) with the source's row-group sizes, empty ones too."""
+def _compression(md) -> str:
+    """The source's compression (that of its first column chunk), which the token columns get too."""
+    compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
+    return compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
+
+
+def _token_file(columns: list, sizes: list[int], new_schema, compression: str) -> bytes:
+    """The token columns alone as a parquet file with the source's row-group sizes, empty ones too."""
     import pyarrow.parquet as pq
 
     pa, buf, row = _pa(), io.BytesIO(), 0
-    with pq.ParquetWriter(buf, new_schema, compression="zstd") as writer:
+    with pq.ParquetWriter(buf, new_schema, compression=compression) as writer:
         for n in sizes:
             writer.write_table(pa.Table.from_arrays(_token_arrays(columns, row, n), schema=new_schema),
                                row_group_size=max(1, n))
