@@ -22,14 +22,14 @@ def shared_datasets() -> list[Path]:
 needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is absent (fresh clone without shared data)")
 
 # The suite runs as `pytest -n 2 --dist loadfile --no-loadscope-reorder` (README quick start): each file
-# goes whole to one of two workers, in collection order. So the files that take longest come first (the
-# order of their CPU time on the 2-core machine), and the many short ones fill in at the end, when both
+# goes whole to one of two workers, in collection order. So the files that take longest come first (by their
+# time in a two-worker run of the whole suite), and the many short ones fill in at the end, when both
 # workers then finish close together. A serial run takes the same order; within a file it is unchanged.
 LONGEST_FIRST = (
-    "test_sanitizers.py", "test_defaults.py", "test_safety.py", "test_ray.py", "test_wheel.py",
-    "test_lerobot_loader.py", "test_export_autoprocessor.py", "test_lerobot_pipeline.py", "test_native.py",
-    "test_trainer_vlm.py", "test_cli_errors.py", "test_bpe.py", "test_verify_model.py", "test_report_numbers.py",
-    "test_trainer_collate.py",
+    "test_ray.py", "test_defaults.py", "test_safety.py", "test_s3.py", "test_sanitizers.py", "test_wheel.py",
+    "test_lerobot_loader.py", "test_export_autoprocessor.py", "test_lerobot_pipeline.py", "test_cli_errors.py",
+    "test_trainer_vlm.py", "test_native.py", "test_fuzz.py", "test_verify_model.py", "test_trainer_collate.py",
+    "test_report_numbers.py", "test_lerobot_cli.py",
 )
 
 
