@@ -27,6 +27,9 @@ path looks finished. A later run takes over an unfinished output whose writer
 is gone (on another host: only with ``overwrite``, since its pid cannot be
 checked); ``overwrite`` of a finished one first deletes its finish file, so a
 run that dies midway leaves an unfinished output, never a mix that looks whole.
+Intermediate files of a run (encode's token files, ``.advtok-scratch/``) lie
+inside the unfinished output too, so every machine of a cluster reaches them;
+they are deleted before the finish file, and a takeover deletes them with the rest.
 """
 
 from __future__ import annotations
@@ -483,9 +486,15 @@ def _remote_directory(out, k: Kind, kind: str, overwrite: bool, option: str):
 
 
 def _remove_all_but(folder, keep) -> None:
-    for f in fs.walk(folder):
-        if f != keep:
-            f.unlink(missing_ok=True)
+    """Everything under ``folder`` but ``keep``: a dead run's files, encode's token files among them, and the
+    folders whole, so no marker object of an emptied folder (``.advtok-scratch/`` say) stays behind."""
+    for child in folder.iterdir():
+        if child == keep:
+            continue
+        if child.is_dir():
+            fs.remove_tree(child)
+        else:
+            child.unlink(missing_ok=True)
 
 
 # -- the two shapes of output ------------------------------------------------------------------

@@ -281,6 +281,15 @@ class ObjectPath:
     def is_symlink(self) -> bool:
         return False
 
+    def iterdir(self):
+        """The files and folders directly under this folder, sorted."""
+        pafs = _pafs()
+        try:
+            infos = self.fs.get_file_info(pafs.FileSelector(self.path, allow_not_found=True))
+        except OSError as exc:
+            raise store_error(self, exc, "listing") from None
+        return iter(sorted(ObjectPath(self.fs, i.path, self.scheme) for i in infos))
+
     def mkdir(self, parents: bool = False, exist_ok: bool = False) -> None:
         """Nothing to do: a prefix exists once an object lies under it."""
 
@@ -453,8 +462,14 @@ def remove_tree(folder) -> None:
     if not isinstance(folder, ObjectPath):
         shutil.rmtree(folder, ignore_errors=True)
         return
-    for f in walk(folder):
-        f.unlink(missing_ok=True)
+    try:
+        # One call for the whole prefix; deleting the objects one by one would leave the emptied folder's own
+        # marker object, which pyarrow's S3 client writes so that a folder outlives its last file.
+        folder.fs.delete_dir(folder.path)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        raise store_error(folder, exc, "deleting") from None
 
 
 @contextmanager
@@ -470,14 +485,6 @@ def local_folder(folder):
         yield tmp
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def scratch_folder(beside) -> Path:
-    """A local folder for intermediate files of an output at ``beside``: that path itself when it is local
-    (removed with the output's partial), else a new temporary folder (the caller removes it)."""
-    if not isinstance(beside, ObjectPath):
-        return Path(beside)
-    return Path(tempfile.mkdtemp(prefix="advtok-scratch-"))
 
 
 def arrow_output(path) -> tuple[str, object]:

@@ -11,10 +11,12 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -275,8 +277,71 @@ def test_a_killed_encode_leaves_nothing_finished_looking_and_a_rerun_succeeds(s3
     assert ".advtok-partial" in keys and "meta/info.json" not in keys, (code, keys)
     run(*cmd[1:], env=s3.env())  # the rerun takes over the dead run's leftovers, without --overwrite
     assert ".advtok-partial" not in s3.keys(f"{bucket}/out")
+    assert not _scratch_left(s3, f"{bucket}/out")  # the dead run's token files went with the rest
     got = s3.download(f"{bucket}/out", tmp_path / "out")
     _same_output(got, encoded(DATA / name, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
+
+
+def _scratch_left(s3, prefix: str) -> list[str]:
+    """Every object and folder marker under ``prefix`` that belongs to encode's token files (none in a finished output)."""
+    return [i.path for i in s3.fs.get_file_info(pafs.FileSelector(prefix, recursive=True, allow_not_found=True))
+            if ".advtok-scratch" in i.path]
+
+
+@needs_shared()
+def test_ray_encode_s3_to_s3_keeps_its_token_files_in_the_store(s3, tmp_path):
+    """The token files between encode's two stages lie under the unfinished output in the store, where every node
+    of a cluster reaches them, not in the driver's temporary folder; the finished output holds none of them."""
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'advtok[ray]')")
+    from _lerobot_common import encoded, fitted
+
+    bucket = s3.bucket("ray-enc")
+    s3.upload(DATASET, f"{bucket}/ds")
+    s3.upload(fitted(DATASET, "fast"), f"{bucket}/tok")  # fast: a variable length, so two stages
+    # The command's own temporary folder, watched while it runs. Short: Ray keeps its sockets under TMPDIR, and a
+    # socket path has at most 107 bytes.
+    tmpdir = Path(tempfile.mkdtemp(prefix="t", dir="/tmp"))
+    try:
+        with open(tmp_path / "stderr", "w") as err:
+            proc = subprocess.Popen(
+                [str(ADVTOK), "encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out",
+                 f"s3://{bucket}/out", "--engine", "ray", "--workers", "2"],  # a local Ray of 2 CPUs, stopped with it
+                env=s3.env(TMPDIR=str(tmpdir)), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+            local_scratch = set()
+            while proc.poll() is None:
+                local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
+                time.sleep(0.02)
+        assert proc.returncode == 0, (tmp_path / "stderr").read_text()
+        local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+    assert not local_scratch, local_scratch
+    assert not _scratch_left(s3, f"{bucket}/out") and ".advtok-partial" not in s3.keys(f"{bucket}/out")
+    got = s3.download(f"{bucket}/out", tmp_path / "out")
+    _same_output(got, encoded(DATASET, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
+
+
+def test_a_takeover_deletes_a_dead_runs_token_files_with_the_rest(s3, monkeypatch):
+    """A killed encode leaves its token files under the unfinished output; the next run deletes them, folder and all."""
+    from advtok import fs
+    from advtok.atomic import PARTIAL_OBJECT, new_directory
+
+    for key in [k for k in os.environ if k.startswith("AWS_")]:
+        monkeypatch.delenv(key)
+    for key, value in s3.env().items():
+        if key.startswith("AWS_"):
+            monkeypatch.setenv(key, value)
+    bucket = s3.bucket("takeover")
+    dead = subprocess.Popen([sys.executable, "-c", ""])
+    dead.wait()  # a writer on this host that is gone
+    for key, data in ((PARTIAL_OBJECT, json.dumps({**fs.writer_id(), "pid": dead.pid})),
+                      (".advtok-scratch/000000.npy", "tokens"), ("data/chunk-000/file-000.parquet", "rows")):
+        with s3.fs.open_output_stream(f"{bucket}/out/{key}") as fh:
+            fh.write(data.encode())
+    with new_directory(f"s3://{bucket}/out", kind="dataset") as out:
+        assert s3.keys(f"{bucket}/out") == [PARTIAL_OBJECT] and not _scratch_left(s3, f"{bucket}/out")
+        (out / "meta" / "info.json").write_text("{}")
+    assert s3.keys(f"{bucket}/out") == ["meta/info.json"]
 
 
 # -- what the user can get wrong: one line, exit 1 -------------------------------------------------

@@ -30,7 +30,6 @@ import ctypes
 import json
 import multiprocessing as mp
 import os
-import shutil
 import signal
 import sys
 import time
@@ -192,7 +191,10 @@ def encode_dataset(
 
     # Built in a hidden folder beside --out and put in place whole; see advtok.atomic.
     with new_directory(out, overwrite, kind="dataset", sources=[*src.inputs, tok_dir], option="--out") as tmp:
-        scratch = fs.scratch_folder(tmp / ".advtok-scratch")  # token files between the stages: always local
+        # Token files between the two stages, inside the output being built: the local partial folder, or in an
+        # object store the unfinished output, where every node of a cluster reaches them (and a takeover of a
+        # killed run's output removes them with the rest).
+        scratch = tmp / ".advtok-scratch"
         (tmp / "meta").mkdir(parents=True)
         tok_copy = tmp / TOKENIZER_DIR
         if changed:
@@ -231,7 +233,7 @@ def encode_dataset(
                     rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
                 for s, case in zip(summaries, rewritten):  # both in file order
                     s.rewritten = case
-        shutil.rmtree(scratch, ignore_errors=True)
+        fs.remove_tree(scratch)  # before meta/info.json: a finished output holds no token files
         _copy_other_files(src, tmp, progress, unchanged)
         frames = src.total_frames
         total_tokens = sum(s.total_tokens for s in summaries)

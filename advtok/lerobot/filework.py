@@ -25,7 +25,6 @@ import io
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -296,14 +295,17 @@ def tokenize_files(jobs: list[FileJob]) -> list[FileSummary]:
 
 
 def _save_scratch(scratch: str, tokens: _Tokens, rows: int) -> None:
-    Path(scratch).parent.mkdir(parents=True, exist_ok=True)
-    with open(scratch, "wb") as fh:
+    # Through advtok.fs: with an object store's --out the token file lies in the store, under the unfinished
+    # output, so the task that writes the data file may run on another machine than the one that tokenized it.
+    path = fs.resolve(scratch)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with fs.open_output(path) as fh:
         np.save(fh, np.concatenate([[rows], tokens.lengths, tokens.pad_steps, tokens.flat]).astype(np.int32))
 
 
 def _load_scratch(scratch: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    with open(scratch, "rb") as fh:
-        data = np.load(fh)
+    # Read whole (one request to a store; np.load on a store's file would make one per header field).
+    data = np.load(io.BytesIO(fs.resolve(scratch).read_bytes()))
     rows = int(data[0])
     return data[1 + 2 * rows :], data[1 : 1 + rows], data[1 + rows : 1 + 2 * rows]
 
