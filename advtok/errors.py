@@ -140,6 +140,12 @@ def chunk_shape(horizon, action_dim, what: str = "") -> tuple[int, int]:
     return h, d
 
 
+def first_line(exc: BaseException, limit: int = 240) -> str:
+    """The first line of ``exc``'s message, cut to ``limit`` characters (its type's name if it has none)."""
+    lines = str(exc).strip().splitlines()
+    return lines[0][:limit] if lines else type(exc).__name__
+
+
 def shown(v) -> str:
     """``repr(v)``, cut to 60 characters for an error message."""
     text = repr(v)

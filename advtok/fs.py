@@ -44,7 +44,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
-from advtok.errors import DatasetError, MissingExtraError, StoreError
+from advtok.errors import DatasetError, MissingExtraError, StoreError, first_line
 
 _URI = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://(.*)$")
 COPY_BLOCK = 1 << 24  # bytes per read when a copy has to pass through this process
@@ -84,7 +84,7 @@ def _s3(rest: str):
     try:
         return pafs.S3FileSystem(**options)
     except (OSError, ValueError) as exc:
-        raise StoreError(f"s3://{rest}: the S3 client could not be set up ({_first_line(exc)}); check the AWS "
+        raise StoreError(f"s3://{rest}: the S3 client could not be set up ({first_line(exc)}); check the AWS "
                          "variables (AWS_ENDPOINT_URL, AWS_REGION, AWS_PROFILE).") from None
 
 
@@ -166,18 +166,13 @@ ADVICE = (
 )
 
 
-def _first_line(exc: BaseException) -> str:
-    lines = str(exc).strip().splitlines()
-    return lines[0][:240] if lines else type(exc).__name__
-
-
 def store_error(where, exc: BaseException, doing: str) -> StoreError:
     """A ``StoreError`` for what an object store said while ``doing`` something with ``where``."""
     text = str(exc)
     for needles, advice in ADVICE:
         if any(n in text for n in needles):
-            return StoreError(f"{where}: {advice} (while {doing}: {_first_line(exc)}).")
-    return StoreError(f"{where}: {doing} failed ({_first_line(exc)}); check the URI, the credentials and the "
+            return StoreError(f"{where}: {advice} (while {doing}: {first_line(exc)}).")
+    return StoreError(f"{where}: {doing} failed ({first_line(exc)}); check the URI, the credentials and the "
                       "endpoint.")
 
 

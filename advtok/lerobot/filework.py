@@ -30,11 +30,11 @@ import numpy as np
 
 import advtok
 from advtok import fs
-from advtok.errors import AdvtokError, DatasetError, require
+from advtok.errors import AdvtokError, DatasetError, first_line, require
 from advtok.lerobot.chunks import chunk_index, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
 from advtok.lerobot.parquet_append import FooterError, append_columns
-from advtok.lerobot.reader import READ, _short, actions_from_column, parquet_file
+from advtok.lerobot.reader import READ, actions_from_column, parquet_file
 
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
 MIN_BATCH_ROWS = 256
@@ -101,7 +101,7 @@ def _read(path: str, columns: list[str] | None = None):
         raise
     except Exception as exc:
         what = f"column {columns[0]!r}" if columns else "the data"
-        raise DatasetError(f"{path}: {what} could not be read ({_short(exc)}); restore this file.") from None
+        raise DatasetError(f"{path}: {what} could not be read ({first_line(exc, 200)}); restore this file.") from None
 
 
 @dataclass
@@ -384,7 +384,7 @@ def _open(src: str):
     except AdvtokError:
         raise
     except Exception as exc:
-        raise DatasetError(f"{src}: not a readable parquet file ({_short(exc)}); restore this file.") from None
+        raise DatasetError(f"{src}: not a readable parquet file ({first_line(exc, 200)}); restore this file.") from None
 
 
 def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary:
@@ -471,7 +471,7 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     except AdvtokError:  # an object store refused a read or a write: its message says what to check
         raise
     except Exception as exc:  # pyarrow refused what the splice wrote: a bug in the footer codec
-        written = f"an unreadable file ({_short(exc)})"
+        written = f"an unreadable file ({first_line(exc, 200)})"
     if written != (md.num_rows, md.num_columns + 3):
         raise DatasetError(f"{src}: appending the token columns gave {written}, expected {md.num_rows} rows and "
                            f"{md.num_columns + 3} columns. This is an advtok bug: please report it with this file.")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from advtok import fs
-from advtok.errors import AdvtokError, DatasetError, require
+from advtok.errors import AdvtokError, DatasetError, first_line, require
 from advtok.fs import walk
 from advtok.lerobot.layouts import ADDED_COLUMNS, INFO_PATH, Layout, layout_for
 
@@ -162,14 +162,9 @@ def _parquet_file(path: Path):
         raise
     except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for damaged files
         raise DatasetError(
-            f"{path}: not a readable parquet file ({_short(exc)}); re-download or restore this file "
+            f"{path}: not a readable parquet file ({first_line(exc, 200)}); re-download or restore this file "
             "from the original dataset."
         ) from None
-
-
-def _short(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__
 
 
 def _is_float_list(arrow_type) -> bool:
@@ -284,7 +279,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
             try:
                 ids = to_numpy(pf.read(columns=["episode_index"], **READ).column(0))
             except Exception as exc:
-                raise DatasetError(f"{path}: episode_index could not be read ({_short(exc)}); restore this file.") from None
+                raise DatasetError(f"{path}: episode_index could not be read ({first_line(exc, 200)}); restore this file.") from None
             runs = _episode_runs(np.asarray(ids), path)
         else:
             match = _EPISODE_IN_NAME.search(path.name)
@@ -399,7 +394,7 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
             raise
         except Exception as exc:
             raise DatasetError(
-                f"{data_file.path}: column {src.action_key!r} could not be read ({_short(exc)}); "
+                f"{data_file.path}: column {src.action_key!r} could not be read ({first_line(exc, 200)}); "
                 "re-download or restore this file."
             ) from None
     return actions_from_column(table.column(src.action_key), src.action_dim, data_file.path, src.action_key)
