@@ -27,6 +27,7 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # workers then finish close together. A serial run takes the same order; within a file it is unchanged.
 LONGEST_FIRST = (
     "test_ray.py", "test_defaults.py", "test_safety.py", "test_s3.py", "test_sanitizers.py", "test_wheel.py",
+    "test_ray_env.py",  # a Ray cluster and moto's server (about 35 s)
     "test_lerobot_loader.py", "test_export_autoprocessor.py", "test_lerobot_pipeline.py", "test_cli_errors.py",
     "test_trainer_vlm.py", "test_native.py", "test_fuzz.py", "test_verify_model.py", "test_trainer_collate.py",
     "test_report_numbers.py", "test_lerobot_cli.py",

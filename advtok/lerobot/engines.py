@@ -20,8 +20,11 @@ with every task. A Ray pool runs every unit as a Ray task:
 
 Tasks read and write the same paths as local workers, so on a cluster of
 several machines the dataset, ``--out`` and the tokenizer must lie on a
-filesystem every node mounts at the same path, and advtok must be installed on
-every node.
+filesystem every node mounts at the same path (or in an object store), and
+advtok must be installed on every node. A joined cluster's tasks get the
+driver's AWS endpoint, region and credential variables (``FORWARDED_ENV``) through
+the job's ``runtime_env``, so an ``s3://`` dataset works on a cluster started
+without them.
 
 >>> with ray_pool(None, cpus=1) as pool:                      # doctest: +SKIP
 ...     pool.submit(sum, [1, 2]).result()
@@ -50,6 +53,10 @@ CONNECT_TIMEOUT = 5.0  # seconds to reach --ray-address before calling it unreac
 # Ray binds its servers to the node IP it picks; with this switch off it picks the loopback address,
 # and every server then listens on 127.0.0.1 only. Ray reads it once, when it is first imported.
 _LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+# The object-store settings of the driver (advtok.fs reads them) that a joined cluster's tasks get too: its nodes
+# were started with their own environment, without the endpoint or credentials this command was given.
+FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
+                 "AWS_SESSION_TOKEN", "AWS_REGION", "AWS_DEFAULT_REGION")
 
 
 def check_engine(engine: str, ray_address: str | None = None) -> str:
@@ -80,6 +87,17 @@ def _import_ray(loopback: bool):
         else:
             os.environ[_LOOPBACK_SWITCH] = old
     return ray
+
+
+def forwarded_env() -> dict | None:
+    """A Ray ``runtime_env`` giving this job's tasks the driver's ``FORWARDED_ENV`` variables (None: it has none).
+
+    A local instance started for the command inherits the whole environment; a running cluster's
+    workers do not, so without this an ``s3://`` path fails in every task on a cluster started
+    without the credentials.
+    """
+    env = {k: os.environ[k] for k in FORWARDED_ENV if os.environ.get(k)}
+    return {"env_vars": env} if env else None
 
 
 def _is_loopback(address: str) -> bool:
@@ -318,7 +336,8 @@ def ray_pool(address: str | None, cpus: int | None = None):
         if address:
             _check_reachable(address)
             try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                         runtime_env=forwarded_env())
             except Exception as exc:
                 raise DatasetError(f"--ray-address {address}: could not join the Ray cluster "
                                    f"({type(exc).__name__}: {_first_line(exc)}).") from None

@@ -1,0 +1,71 @@
+"""Ray tasks on a running cluster reach the object store the driver was told about.
+
+The cluster (one node, 1 CPU, on 127.0.0.1) starts in a helper process whose environment has no
+AWS variable at all, as a cluster started before, or by someone else, would. The console script
+gets the endpoint and the credentials of moto's S3 server (started here on 127.0.0.1) from its own
+environment only; its tasks must read and write the store with them.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray", reason="ray is not installed (pip install 'advtok[ray]')")
+pytest.importorskip("moto.server", reason="moto's server is in the test extra: pip install 'moto[server]'")
+
+from _lerobot_common import REPO, tree_hash  # noqa: E402
+from test_s3 import run, s3  # noqa: E402,F401 (s3: moto's server, a fixture)
+
+FIXTURE = REPO / "fixtures" / "tiny-lerobot"
+
+CLUSTER = r"""
+import sys
+from advtok.lerobot import engines
+ray = engines._import_ray(loopback=True)
+from ray.cluster_utils import Cluster
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+cluster.wait_for_nodes()
+print(cluster.address, flush=True)
+sys.stdin.readline()
+cluster.shutdown()
+"""
+
+
+@pytest.fixture(scope="module")
+def bare_cluster():
+    """A running one-node Ray cluster whose processes have no AWS variable; yields its address."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    with subprocess.Popen([sys.executable, "-c", CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                          stderr=subprocess.DEVNULL, text=True, env=env) as proc:
+        try:
+            address = proc.stdout.readline().strip()
+            assert address.startswith("127.0.0.1:"), address
+            yield address
+        finally:
+            try:
+                proc.communicate("\n", timeout=60)  # the line the helper waits for: it shuts the cluster down
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.mark.parametrize("scheme", ["fast", "bins"])  # two stages with token files in the store; one pass
+def test_tasks_on_a_cluster_started_without_aws_variables_use_the_drivers(scheme, s3, bare_cluster, tmp_path):
+    from advtok.lerobot import fit_dataset
+
+    tok = tmp_path / "tok"
+    fit_dataset(FIXTURE, tok, scheme=scheme, horizon=5, max_chunks=500)
+    bucket = s3.bucket(f"env-{scheme}")
+    s3.upload(FIXTURE, f"{bucket}/ds")
+    s3.upload(Path(tok), f"{bucket}/tok")
+    run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
+        "--engine", "ray", "--ray-address", bare_cluster, env=s3.env(), timeout=240)
+    run("encode", FIXTURE, "--tokenizer", tok, "--out", tmp_path / "local", env=s3.env())
+    got, want = tree_hash(s3.download(f"{bucket}/out", tmp_path / "got")), tree_hash(tmp_path / "local")
+    assert got.keys() == want.keys()
+    data = [k for k in want if k.startswith("data/")]
+    assert data and all(got[k] == want[k] for k in data)  # the tasks wrote these, in the store
