@@ -369,8 +369,8 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
     With ``fork`` (and where the platform has it) workers are forked instead and
     inherit the loaded tokenizer. Callers pass ``fork`` only for tokenizers
     without a VLM tokenizer: the tokenizers library's threads do not survive a
-    fork, so those still spawn. advtok's own threads (the BPE stage's) live only
-    inside one encode call, so none is running when the pool forks.
+    fork, so those still spawn. advtok's own helper threads (``advtok._parallel``)
+    are idle between calls, and a forked worker starts its own.
     """
     if workers <= 1 or jobs <= 1:
         yield None
