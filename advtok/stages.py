@@ -309,8 +309,14 @@ class DCT:
     """
 
     def forward(self, x):
-        """The reference's transform (pocketfft): compatibility mode rounds exactly as it does."""
-        return fft.dct(x, axis=-2, norm="ortho", workers=_workers(x))
+        """The reference's transform (pocketfft): compatibility mode rounds exactly as it does.
+
+        Batches of chunks split over ``run_parts``: each chunk's transform is the same bits in any batch."""
+        x = np.asarray(x)
+        if x.ndim != 3:
+            return fft.dct(x, axis=-2, norm="ortho")
+        parts = run_parts(lambda a, b: fft.dct(x[a:b], axis=-2, norm="ortho"), len(x), x.size)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def sums(self, x):
         """The same transform in float64 as fixed-order sums, advtok's own FAST's forward transform.
@@ -351,11 +357,6 @@ def _idct_matrix(h: int) -> np.ndarray:
     c = fft.idct(np.eye(h), axis=0, norm="ortho")
     c.flags.writeable = False
     return c
-
-
-def _workers(x) -> int:
-    """Threads for a batched transform: every core for big batches (each 1-D transform is the same either way)."""
-    return -1 if np.size(x) >= 1 << 16 else 1
 
 
 @dataclass(frozen=True)

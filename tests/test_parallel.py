@@ -6,9 +6,11 @@ import os
 import sys
 import threading
 
+import numpy as np
 import pytest
+from scipy import fft
 
-from advtok import _parallel
+from advtok import _parallel, stages
 
 
 @pytest.fixture
@@ -108,3 +110,13 @@ def test_a_forked_child_starts_its_own_helpers(split_always):
             os._exit(0 if ok else 1)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_reference_transform_in_parts_is_the_same_bits(split_always, dtype):
+    """pi-FAST compatibility rounds as pocketfft does: a batch split over threads transforms each chunk alike."""
+    x = np.random.default_rng(0).normal(size=(101, 16, 7)).astype(dtype)
+    assert len(_parallel.row_parts(len(x), x.size)) > 1
+    got = stages.DCT().forward(x)
+    want = fft.dct(x, axis=-2, norm="ortho")
+    assert got.dtype == want.dtype and np.array_equal(got, want)
