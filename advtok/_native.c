@@ -20,6 +20,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 #if defined(_WIN32)
 #define EXPORT __declspec(dllexport)
@@ -443,15 +444,13 @@ static void word_starts(const int32_t *row, int64_t k, const Split *sp) {
             start[j] = 1;
 }
 
-/* Append the run nodes of one row's UTF-8 bytes, split into words; returns the new node count. A byte
- * without an id is dropped, as the reference drops it, and the row marked incomplete. */
-static int64_t byte_nodes(const int32_t *row, int64_t k, int64_t m, const Split *sp, Nodes *b, uint8_t *complete) {
+/* Append the run nodes of one word's UTF-8 bytes (code points cps[0 .. len)); returns the new node count.
+ * A byte without an id is dropped, as the reference drops it, and *whole cleared. The first node starts
+ * the word (the first byte that has an id). */
+static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Split *sp, Nodes *b, uint8_t *whole) {
     int64_t first = m;
-    int carry = 0; /* a word start waiting for the word's first byte that has an id */
-    word_starts(row, k, sp);
-    for (int64_t j = 0; j < k; j++) {
-        int32_t cp = row[j];
-        carry = carry || sp->start[j];
+    for (int64_t j = 0; j < len; j++) {
+        int32_t cp = cps[j];
         int nb = sp->width[cp];
         for (int i = 0; i < nb; i++) {
             int byte;
@@ -463,17 +462,16 @@ static int64_t byte_nodes(const int32_t *row, int64_t k, int64_t m, const Split 
                 byte = 0x80 | ((cp >> (6 * (nb - 1 - i))) & 0x3F);
             int32_t s = sp->byte_ids[byte];
             if (s < 0) {
-                *complete = 0;
+                *whole = 0;
                 continue;
             }
-            if (!carry && m > first && b->sym[m - 1] == s) {
+            if (m > first && b->sym[m - 1] == s) {
                 b->cnt[m - 1] += 1; /* the run goes on */
                 continue;
             }
             b->sym[m] = s;
             b->cnt[m] = 1;
-            b->wstart[m] = (unsigned char)carry;
-            carry = 0;
+            b->wstart[m] = m == first;
             m++;
         }
     }
@@ -496,18 +494,23 @@ static int64_t symbol_nodes(const int32_t *row, int64_t k, int64_t m, const int3
     return m;
 }
 
-/* _flush: link and merge the m run nodes of a block holding rows row0 .. row0 + nb_rows - 1, then append
- * each row's ids to out. Returns the new write position, or -1 when the table is not rank-monotone.
- * out never grows: a row yields at most one id per symbol, and the caller sized out for all symbols. */
-static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const int64_t *row_first, int32_t *out,
-                     int64_t o, int64_t *lengths, const Table *t) {
+/* Link the m run nodes of a block in order and merge them in place; -1 when the table is not rank-monotone. */
+static int64_t merge_block(Nodes *b, int64_t m, const Table *t) {
     for (int64_t i = 0; i < m; i++) {
         b->prv[i] = (int32_t)(i - 1);
         b->nxt[i] = (int32_t)(i + 1);
     }
     if (m)
         b->nxt[m - 1] = -1;
-    if (merge_runs(b, m, t) < 0)
+    return merge_runs(b, m, t);
+}
+
+/* _flush: merge the m run nodes of a block holding rows row0 .. row0 + nb_rows - 1, then append
+ * each row's ids to out. Returns the new write position, or -1 when the table is not rank-monotone.
+ * out never grows: a row yields at most one id per symbol, and the caller sized out for all symbols. */
+static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const int64_t *row_first, int32_t *out,
+                     int64_t o, int64_t *lengths, const Table *t) {
+    if (merge_block(b, m, t) < 0)
         return -1;
     for (int64_t r = 0; r < nb_rows; r++) {
         int64_t i = row_first[r];
@@ -530,19 +533,23 @@ static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const i
     return o;
 }
 
-/* encode_rows: (n, k) rows of codes through the merge table, each row either one word of the symbols
- * symbol_ids[code] (split NULL: advtok's BPE) or the reference's byte-level words of code points.
- * needs[i] bounds the symbols of row i; out holds sum(needs) ids, lengths n zeros, complete n ones.
- * Returns the ids written, -1 when the table is not rank-monotone (the caller falls back to HF
- * tokenizers), -2 when memory runs out. */
-static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int64_t *needs, const int32_t *symbol_ids,
-                           Split *sp, const Table *t, int32_t *out, int64_t *lengths, uint8_t *complete) {
+/* Rows per block: small batches touch small buffers, and a row longer than a block gets a block of its own. */
+static int64_t block_cap(const int64_t *needs, int64_t n) {
     int64_t total = 0, longest = 0;
     for (int64_t i = 0; i < n; i++) {
         total += needs[i];
         longest = MAX(longest, needs[i]);
     }
-    int64_t cap = MAX(MAX(MIN((int64_t)BLOCK, total), longest), 1); /* small batches touch small buffers */
+    return MAX(MAX(MIN((int64_t)BLOCK, total), longest), 1);
+}
+
+/* encode_rows: (n, k) rows of codes through the merge table, each row one word of the symbols
+ * symbol_ids[code] (advtok's BPE). needs[i] bounds the symbols of row i; out holds sum(needs) ids,
+ * lengths n zeros. Returns the ids written, -1 when the table is not rank-monotone (the caller falls
+ * back to HF tokenizers), -2 when memory runs out. */
+static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int64_t *needs, const int32_t *symbol_ids,
+                           const Table *t, int32_t *out, int64_t *lengths) {
+    int64_t cap = block_cap(needs, n);
     int64_t max_rows = MIN(cap, n) + 1;
     Nodes b;
     int64_t *row_first = malloc((size_t)(max_rows + 1) * sizeof(int64_t));
@@ -560,8 +567,7 @@ static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int
         }
         filled += needs[i];
         row_first[nb_rows] = m;
-        m = sp ? byte_nodes(codes + i * k, k, m, sp, &b, complete + i)
-               : symbol_nodes(codes + i * k, k, m, symbol_ids, &b);
+        m = symbol_nodes(codes + i * k, k, m, symbol_ids, &b);
         nb_rows++;
         row_first[nb_rows] = m;
     }
@@ -570,13 +576,223 @@ static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int
     return ok ? o : -2;
 }
 
+/* The byte-level path: each distinct word merged once per call.
+ *
+ * A word's ids depend on its code points only (no pair forms across a word start), and the words of
+ * action chunks repeat: a batch of so101-record-test's 1,432 chunks holds 9,501 words, 1,767 of them
+ * distinct. A call keeps the words it has met in a hash table; a word met before is copied from
+ * there, and only the new words of a block go through the merge. */
+
+typedef struct {
+    int64_t *slot; /* size (a power of two): entry + 1, 0 while empty */
+    int64_t size;
+    uint64_t *hash;
+    int64_t *at;    /* where its code points start in codes */
+    int32_t *len;   /* its code points */
+    int64_t *id_at; /* its ids in ids */
+    int32_t *n_id;  /* its id count; -1 while it waits for its block's merge */
+    int32_t *node;  /* while it waits: its first node in the block */
+    uint8_t *whole; /* every byte had an id */
+    int64_t n, cap;
+    int32_t *ids;
+    int64_t n_ids, cap_ids;
+} Words;
+
+static inline uint64_t hash_cps(const int32_t *c, int64_t len) {
+    uint64_t h = (uint64_t)len * UINT64_C(0x9E3779B97F4A7C15);
+    for (int64_t j = 0; j < len; j++)
+        h = (h ^ (uint32_t)c[j]) * UINT64_C(0x100000001B3);
+    return h ^ (h >> 31);
+}
+
+static void words_free(Words *w) {
+    free(w->slot);
+    free(w->hash);
+    free(w->at);
+    free(w->len);
+    free(w->id_at);
+    free(w->n_id);
+    free(w->node);
+    free(w->whole);
+    free(w->ids);
+}
+
+/* Grow *p to hold cap elements of the given size; 0 when memory runs out (*p is kept, freed later). */
+static int grow(void **p, int64_t cap, size_t elem) {
+    void *q = realloc(*p, (size_t)cap * elem);
+    if (!q)
+        return 0;
+    *p = q;
+    return 1;
+}
+
+static int words_entries(Words *w, int64_t cap) {
+    int ok = grow((void **)&w->hash, cap, sizeof(uint64_t)) && grow((void **)&w->at, cap, sizeof(int64_t)) &&
+             grow((void **)&w->len, cap, sizeof(int32_t)) && grow((void **)&w->id_at, cap, sizeof(int64_t)) &&
+             grow((void **)&w->n_id, cap, sizeof(int32_t)) && grow((void **)&w->node, cap, sizeof(int32_t)) &&
+             grow((void **)&w->whole, cap, 1);
+    if (ok)
+        w->cap = cap;
+    return ok;
+}
+
+/* A table of `size` slots (a power of two) holding every entry. */
+static int words_slots(Words *w, int64_t size) {
+    int64_t *slot = calloc((size_t)size, sizeof(int64_t));
+    if (!slot)
+        return 0;
+    for (int64_t e = 0; e < w->n; e++) {
+        int64_t s = (int64_t)(w->hash[e] & (uint64_t)(size - 1));
+        while (slot[s])
+            s = (s + 1) & (size - 1);
+        slot[s] = e + 1;
+    }
+    free(w->slot);
+    w->slot = slot;
+    w->size = size;
+    return 1;
+}
+
+static int words_init(Words *w) {
+    memset(w, 0, sizeof(*w));
+    w->cap_ids = 1 << 12;
+    return words_entries(w, 1 << 10) && words_slots(w, 1 << 12) &&
+           grow((void **)&w->ids, w->cap_ids, sizeof(int32_t));
+}
+
+/* The entry of the word cps[0 .. len) (at codes + at), or a new one; -1 when memory runs out. *is_new
+ * says which. */
+static int64_t words_get(Words *w, const int32_t *codes, int64_t at, int64_t len, int *is_new) {
+    const int32_t *cps = codes + at;
+    uint64_t h = hash_cps(cps, len);
+    int64_t mask = w->size - 1, s = (int64_t)(h & (uint64_t)mask);
+    for (; w->slot[s]; s = (s + 1) & mask) {
+        int64_t e = w->slot[s] - 1;
+        if (w->hash[e] == h && w->len[e] == len && !memcmp(codes + w->at[e], cps, (size_t)len * sizeof(int32_t))) {
+            *is_new = 0;
+            return e;
+        }
+    }
+    if (w->n == w->cap && !words_entries(w, 2 * w->cap))
+        return -1;
+    int64_t e = w->n++;
+    w->hash[e] = h;
+    w->at[e] = at;
+    w->len[e] = (int32_t)len;
+    w->slot[s] = e + 1;
+    if (2 * w->n > w->size && !words_slots(w, 2 * w->size))
+        return -1;
+    *is_new = 1;
+    return e;
+}
+
+/* Merge the waiting words' nodes, store their ids, then append every row's words to out. Returns the
+ * new write position, -1 when the table is not rank-monotone, -2 when memory runs out. */
+static int64_t flush_words(Nodes *b, int64_t m, Words *w, const int32_t *wait, int64_t n_wait, const int32_t *refs,
+                           const int64_t *row_ref, int64_t nb_rows, int64_t row0, int32_t *out, int64_t o,
+                           int64_t *lengths, uint8_t *complete, const Table *t) {
+    if (merge_block(b, m, t) < 0)
+        return -1;
+    for (int64_t q = 0; q < n_wait; q++) {
+        int64_t e = wait[q], start = w->n_ids, i = w->node[e];
+        int64_t most = start + 4 * (int64_t)w->len[e]; /* at most one id per UTF-8 byte */
+        if (most > w->cap_ids) {
+            int64_t cap = MAX(2 * w->cap_ids, most);
+            if (!grow((void **)&w->ids, cap, sizeof(int32_t)))
+                return -2;
+            w->cap_ids = cap;
+        }
+        /* A word's first node starts it and is never unlinked; the next word's first node (or -1) ends it. */
+        do {
+            for (int32_t c = 0; c < b->cnt[i]; c++)
+                w->ids[w->n_ids++] = b->sym[i];
+            i = b->nxt[i];
+        } while (i >= 0 && !b->wstart[i]);
+        w->id_at[e] = start;
+        w->n_id[e] = (int32_t)(w->n_ids - start);
+    }
+    for (int64_t r = 0; r < nb_rows; r++) {
+        int64_t count = 0;
+        for (int64_t q = row_ref[r]; q < row_ref[r + 1]; q++) {
+            int64_t e = refs[q];
+            memcpy(out + o + count, w->ids + w->id_at[e], (size_t)w->n_id[e] * sizeof(int32_t));
+            count += w->n_id[e];
+            if (!w->whole[e])
+                complete[row0 + r] = 0;
+        }
+        o += count;
+        lengths[row0 + r] += count;
+    }
+    return o;
+}
+
+/* encode_words: (n, k) rows of code points through the reference's byte-level split and the merge table.
+ * needs[i] bounds the UTF-8 bytes of row i; out holds sum(needs) ids, lengths n zeros, complete n ones.
+ * Returns as encode_rows. */
+static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const int64_t *needs, Split *sp,
+                            const Table *t, int32_t *out, int64_t *lengths, uint8_t *complete) {
+    if (k == 0)
+        return 0;
+    int64_t cap = block_cap(needs, n);
+    int64_t wcap = cap + k; /* word references per block; a row has at most k words, and every row one */
+    Nodes b;
+    Words w;
+    int32_t *refs = malloc((size_t)wcap * sizeof(int32_t)), *wait = malloc((size_t)cap * sizeof(int32_t));
+    int64_t *row_ref = malloc((size_t)(wcap + 1) * sizeof(int64_t));
+    int ok = nodes_alloc(&b, cap, t->n_ranks) && words_init(&w) && refs && wait && row_ref;
+    int64_t o = ok ? 0 : -2, m = 0, n_refs = 0, nb_rows = 0, n_wait = 0, row0 = 0;
+    for (int64_t i = 0; ok && i <= n; i++) {
+        if (i == n || m + needs[i] > cap || n_refs + k > wcap) {
+            row_ref[nb_rows] = n_refs;
+            o = flush_words(&b, m, &w, wait, n_wait, refs, row_ref, nb_rows, row0, out, o, lengths, complete, t);
+            if (o < 0 || i == n)
+                break;
+            m = n_refs = nb_rows = n_wait = 0;
+            row0 = i;
+        }
+        const int32_t *row = codes + i * k;
+        word_starts(row, k, sp);
+        row_ref[nb_rows++] = n_refs;
+        for (int64_t j0 = 0, j1; j0 < k; j0 = j1) {
+            for (j1 = j0 + 1; j1 < k && !sp->start[j1]; j1++) {
+            }
+            int is_new;
+            int64_t e = words_get(&w, codes, i * k + j0, j1 - j0, &is_new);
+            if (e < 0) {
+                o = -2;
+                ok = 0;
+                break;
+            }
+            if (is_new) {
+                w.whole[e] = 1;
+                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w.whole[e]);
+                w.n_id[e] = 0; /* a word whose every byte was dropped has no ids */
+                w.id_at[e] = 0;
+                if (m2 > m) {
+                    w.node[e] = (int32_t)m;
+                    w.n_id[e] = -1;
+                    wait[n_wait++] = (int32_t)e;
+                }
+                m = m2;
+            }
+            refs[n_refs++] = (int32_t)e;
+        }
+    }
+    nodes_free(&b);
+    words_free(&w);
+    free(refs);
+    free(wait);
+    free(row_ref);
+    return o;
+}
+
 EXPORT int64_t encode_symbol_rows(const int32_t *codes, int64_t n, int64_t k, const int32_t *symbol_ids,
                                   const int64_t *table_keys, int64_t n_keys, const int32_t *table_ranks,
                                   const int32_t *left_of, const int32_t *right_of, const int32_t *new_of,
                                   const int32_t *self_rank, int64_t n_ranks, int64_t n_ids, int32_t *out,
                                   int64_t *lengths, const int64_t *needs) {
     Table t = {n_keys ? table_keys : NULL, n_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ranks, n_ids};
-    return encode_rows(codes, n, k, needs, symbol_ids, NULL, &t, out, lengths, NULL);
+    return encode_rows(codes, n, k, needs, symbol_ids, &t, out, lengths);
 }
 
 /* The reference byte-level BPE: needs[i] is row i's UTF-8 byte count; complete (n) comes filled with 1. */
@@ -592,7 +808,7 @@ EXPORT int64_t encode_byte_rows(const int32_t *codes, int64_t n, int64_t k, cons
                 malloc((size_t)MAX(k, 1)), malloc((size_t)MAX(k, 1) * sizeof(int64_t))};
     int64_t o = -2;
     if (sp.cls && sp.start && sp.apos)
-        o = encode_rows(codes, n, k, needs, NULL, &sp, &t, out, lengths, complete);
+        o = encode_words(codes, n, k, needs, &sp, &t, out, lengths, complete);
     free(sp.cls);
     free(sp.start);
     free(sp.apos);

@@ -287,6 +287,24 @@ def test_byte_level_encoder_matches_the_reference_split_and_hf(trained, rows):
     assert got is not None and all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
+def test_byte_level_words_met_again_match_the_reference(trained):
+    """The C encoder merges each distinct word once per call and copies it where it comes again: many
+    rows over several blocks (4096 bytes), drawn from a few rows and mutated, so that most words repeat,
+    some first met in an earlier block, some with bytes the vocabulary lacks (incomplete rows)."""
+    byte_level, _ = trained
+    rng = np.random.default_rng(5)
+    pool = rng.integers(0, 100, size=(12, 40))
+    codes = pool[rng.integers(0, len(pool), size=3000)]
+    mutate = rng.random(codes.shape) < 0.005
+    codes[mutate] = rng.integers(0, 250, size=int(mutate.sum()))
+    got = byte_level._encode_fused(codes, int(codes.max()))
+    reference = bpe.ByteLevelBPE(byte_level.tokenizer)
+    reference._merger = None
+    want = reference.encode_flat(codes)
+    assert got is not None and all(np.array_equal(a, b) for a, b in zip(got, want))
+    assert not want[2].all() and want[2].any()  # both kinds of rows are there
+
+
 # -- a fresh process ----------------------------------------------------------------------------
 
 FRESH = textwrap.dedent("""
