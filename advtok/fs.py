@@ -176,6 +176,26 @@ def store_error(where, exc: BaseException, doing: str) -> StoreError:
                       "endpoint.")
 
 
+@contextmanager
+def _store_call(where, doing: str, missing: str = "error"):
+    """Turns an ``OSError`` of the object store into ``store_error(where, exc, doing)``.
+
+    ``missing`` says what a missing object is instead: ``"raise"``, a ``FileNotFoundError`` naming
+    ``where`` (after checking its bucket, so a wrong bucket is named as such), or ``"ignore"``.
+    """
+    try:
+        yield
+    except FileNotFoundError as exc:
+        if missing == "ignore":
+            return
+        if missing == "raise":
+            where._check_bucket()
+            raise FileNotFoundError(2, "no such object", str(where)) from None
+        raise store_error(where, exc, doing) from None
+    except OSError as exc:
+        raise store_error(where, exc, doing) from None
+
+
 # -- paths in an object store ---------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -241,12 +261,9 @@ class ObjectPath:
 
     # -- metadata
     def _info(self):
-        pafs = _pafs()
-        try:
+        with _store_call(self, "looking it up"):
             info = self.fs.get_file_info(self.path)
-        except OSError as exc:
-            raise store_error(self, exc, "looking it up") from None
-        if info.type == pafs.FileType.NotFound:
+        if info.type == _pafs().FileType.NotFound:
             self._check_bucket()
         return info
 
@@ -255,10 +272,8 @@ class ObjectPath:
         bucket = self.bucket
         if (self.scheme, bucket.path) in _BUCKETS_SEEN:
             return
-        try:
+        with _store_call(bucket, "looking up the bucket"):
             found = self.fs.get_file_info(bucket.path).type != _pafs().FileType.NotFound
-        except OSError as exc:
-            raise store_error(bucket, exc, "looking up the bucket") from None
         if not found:
             raise StoreError(f"{self}: the bucket {bucket} does not exist (or these credentials cannot see it); "
                              "check the URI, AWS_ENDPOINT_URL or the region, or create the bucket.")
@@ -279,10 +294,8 @@ class ObjectPath:
     def iterdir(self):
         """The files and folders directly under this folder, sorted."""
         pafs = _pafs()
-        try:
+        with _store_call(self, "listing"):
             infos = self.fs.get_file_info(pafs.FileSelector(self.path, allow_not_found=True))
-        except OSError as exc:
-            raise store_error(self, exc, "listing") from None
         return iter(sorted(ObjectPath(self.fs, i.path, self.scheme) for i in infos))
 
     def mkdir(self, parents: bool = False, exist_ok: bool = False) -> None:
@@ -290,37 +303,23 @@ class ObjectPath:
 
     # -- bytes
     def read_bytes(self) -> bytes:
-        try:
-            with self.fs.open_input_stream(self.path) as fh:
-                return fh.read()
-        except FileNotFoundError:
-            self._check_bucket()
-            raise FileNotFoundError(2, "no such object", str(self)) from None
-        except OSError as exc:
-            raise store_error(self, exc, "reading") from None
+        with _store_call(self, "reading", missing="raise"), self.fs.open_input_stream(self.path) as fh:
+            return fh.read()
 
     def read_text(self, encoding: str = "utf-8", errors: str = "strict") -> str:
         return self.read_bytes().decode(encoding, errors)
 
     def write_bytes(self, data: bytes) -> int:
-        try:
-            with self.fs.open_output_stream(self.path) as fh:
-                fh.write(data)
-        except OSError as exc:
-            raise store_error(self, exc, "writing") from None
+        with _store_call(self, "writing"), self.fs.open_output_stream(self.path) as fh:
+            fh.write(data)
         return len(data)
 
     def write_text(self, text: str, encoding: str = "utf-8") -> int:
         return self.write_bytes(text.encode(encoding))
 
     def unlink(self, missing_ok: bool = False) -> None:
-        try:
+        with _store_call(self, "deleting", missing="ignore" if missing_ok else "raise"):
             self.fs.delete_file(self.path)
-        except FileNotFoundError:
-            if not missing_ok:
-                raise
-        except OSError as exc:
-            raise store_error(self, exc, "deleting") from None
 
 
 _BUCKETS_SEEN: set[tuple[str, str]] = set()  # buckets found to exist, by scheme
@@ -332,13 +331,8 @@ def arrow_file(path):
     """What pyarrow's readers take for ``path``: the local path itself, or an open file of the store."""
     if not isinstance(path, ObjectPath):
         return os.fspath(path)
-    try:
+    with _store_call(path, "opening", missing="raise"):
         return path.fs.open_input_file(path.path)
-    except FileNotFoundError:
-        path._check_bucket()
-        raise FileNotFoundError(2, "no such object", str(path)) from None
-    except OSError as exc:
-        raise store_error(path, exc, "opening") from None
 
 
 def open_input(path):
@@ -352,10 +346,8 @@ def open_output(path):
     path = resolve(path)
     if not isinstance(path, ObjectPath):
         return open(path, "wb")
-    try:
+    with _store_call(path, "writing"):
         return path.fs.open_output_stream(path.path)
-    except OSError as exc:
-        raise store_error(path, exc, "writing") from None
 
 
 def walk(folder, links: list | None = None) -> list:
@@ -366,10 +358,8 @@ def walk(folder, links: list | None = None) -> list:
     if not isinstance(folder, ObjectPath):
         return _local_walk(Path(folder), links)
     pafs = _pafs()
-    try:
+    with _store_call(folder, "listing"):
         infos = folder.fs.get_file_info(pafs.FileSelector(folder.path, recursive=True, allow_not_found=True))
-    except OSError as exc:
-        raise store_error(folder, exc, "listing") from None
     return sorted(ObjectPath(folder.fs, i.path, folder.scheme) for i in infos if i.type == pafs.FileType.File)
 
 
@@ -428,10 +418,8 @@ def copy(src, dst) -> None:
         shutil.copyfile(src, dst)
         return
     if isinstance(src, ObjectPath) and isinstance(dst, ObjectPath) and src.fs is dst.fs:
-        try:
+        with _store_call(src, f"copying to {dst}"):
             src.fs.copy_file(src.path, dst.path)  # S3: CopyObject, the bytes never leave the store
-        except OSError as exc:
-            raise store_error(src, exc, f"copying to {dst}") from None
         return
     with open_input(src) as fin, open_output(dst) as fout:
         while True:
@@ -457,14 +445,10 @@ def remove_tree(folder) -> None:
     if not isinstance(folder, ObjectPath):
         shutil.rmtree(folder, ignore_errors=True)
         return
-    try:
-        # One call for the whole prefix; deleting the objects one by one would leave the emptied folder's own
-        # marker object, which pyarrow's S3 client writes so that a folder outlives its last file.
+    # One call for the whole prefix; deleting the objects one by one would leave the emptied folder's own
+    # marker object, which pyarrow's S3 client writes so that a folder outlives its last file.
+    with _store_call(folder, "deleting", missing="ignore"):
         folder.fs.delete_dir(folder.path)
-    except FileNotFoundError:
-        pass
-    except OSError as exc:
-        raise store_error(folder, exc, "deleting") from None
 
 
 @contextmanager
