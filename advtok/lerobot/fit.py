@@ -21,7 +21,7 @@ from advtok.errors import DatasetError
 from advtok.lerobot import engines
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
 from advtok.lerobot.reader import DataFile, open_dataset, read_actions
-from advtok.lerobot.stats import (NORMALIZATIONS, clip_policy, dataset_statistics, file_summary,
+from advtok.lerobot.stats import (NORMALIZATIONS, chunk_error, clip_policy, dataset_statistics, file_summary,
                                   scheme_default_normalization, statistics_normalizer)
 
 # Written next to the tokenizer's own files; encode reads the action key from it.
@@ -237,7 +237,7 @@ def fit_dataset(
     # Against the chunks as they were, before any clipping: what clipping took away counts as error.
     err_raw = np.abs(decoded - chunks)
     bound = dict(getattr(tok, "bound", {}) or {})
-    err_norm = normalized_error(tok, decoded, chunks, bound.get("kind"))
+    err_norm = chunk_error(tok, chunks, decoded)
     clips = tok.clip_counts(chunks)
     progress("evaluate", 1, 1)
 
@@ -274,17 +274,3 @@ def fit_dataset(
         bound=bound,
         warnings=list(src.warnings),
     )
-
-
-def normalized_error(tok, decoded: np.ndarray, chunks: np.ndarray, kind: str | None) -> np.ndarray:
-    """Per chunk (FAST: L2 norm) or per value round-trip error in normalized units, against the
-    unclipped original: a chunk that lost values to clipping shows that loss."""
-    n = tok.normalizer
-    if n is None:
-        diff = np.asarray(decoded, dtype=np.float64) - chunks
-    else:
-        n = n.with_clip(False)
-        diff = n.normalize(decoded) - n.normalize(chunks)
-    if kind == "l2_per_chunk":  # FAST's bound is on each chunk's L2 norm
-        return np.sqrt((diff**2).sum(axis=(1, 2)))
-    return np.abs(diff)

@@ -214,3 +214,20 @@ def clip_policy(tok, short: bool = False) -> str:
         return "kept" if short else n.range_policy + " (encoded beyond +-1)"
     why = "finite grid" if tok.code.CLIPS else "saved before advtok kept them"
     return f"clipped ({why})" if short else n.range_policy + f" ({why})"
+
+
+def unclipped_normalize(tok):
+    """The tokenizer's normalization map without its clipping (identity without normalization)."""
+    return tok.normalizer.with_clip(False).normalize if tok.normalizer is not None else tok.normalize
+
+
+def chunk_error(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+    """Per chunk (N,), the round-trip error the code's bound is stated for (FAST: the chunk's L2 norm; bins
+    and vla0: its largest value), in normalized units against the original before any clipping: a chunk
+    that lost values to clipping shows that loss. fit-bpe and report summarize it alike."""
+    n, h, d = chunks.shape
+    norm = unclipped_normalize(tok)
+    err = np.asarray(norm(decoded), dtype=np.float64) - np.asarray(norm(chunks), dtype=np.float64)
+    if tok.code.bound(h, d)["kind"] == "max_abs":
+        return np.max(np.abs(err.reshape(n, -1)), axis=1)
+    return np.sqrt(np.sum(err.reshape(n, -1) ** 2, axis=1))

@@ -32,7 +32,7 @@ import numpy as np
 
 from advtok.codes import CODES
 from advtok.errors import ClipWarning, ShapeError
-from advtok.lerobot.stats import clip_policy
+from advtok.lerobot.stats import chunk_error, clip_policy, unclipped_normalize
 
 # Tolerance added to the quantization bounds: decode runs through float64 DCTs
 # and denormalization, which are exact only to a few ulps.
@@ -80,19 +80,6 @@ def round_trip_bound(tok, horizon: int, action_dim: int) -> dict[str, Any]:
     return {"kind": "max_abs" if own["kind"] == "max_abs" else "l2", "value": float(own["value"])}
 
 
-def _unclipped_normalize(tok):
-    """The tokenizer's normalization map without its clipping (identity without normalization)."""
-    return tok.normalizer.with_clip(False).normalize if tok.normalizer is not None else tok.normalize
-
-
-def normalized_reference(tok, chunks: np.ndarray) -> np.ndarray:
-    """The original chunks in the tokenizer's normalized units, before any clipping.
-
-    A tokenizer without normalization (``compat="pi-fast"``) sees the raw values.
-    """
-    return np.asarray(_unclipped_normalize(tok)(chunks), dtype=np.float64)
-
-
 def clipped_chunks(tok, chunks: np.ndarray) -> np.ndarray:
     """(N,) True for chunks whose normalization clips a value. (A value past the code's range, FAST's
     escape reach, decodes far enough off that the error itself is over the bound.)"""
@@ -101,22 +88,14 @@ def clipped_chunks(tok, chunks: np.ndarray) -> np.ndarray:
     return tok.normalizer.clipped(chunks).reshape(len(chunks), -1).any(axis=1)
 
 
-def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray | None:
-    """Per chunk: error minus its bound (> 0 means out of bounds), or None without a bound.
+def chunk_bound_excess(tok, chunks: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+    """Per chunk: error minus its bound (> 0 means out of bounds).
 
     ``decoded`` rows that are NaN (decode failures) give ``inf``.
     """
-    n, h, d = chunks.shape
-    bound = round_trip_bound(tok, h, d)
-    if bound is None:
-        return None
-    err = np.asarray(_unclipped_normalize(tok)(decoded), dtype=np.float64) - normalized_reference(tok, chunks)
-    if bound["kind"] == "l2":
-        stat = np.sqrt(np.sum(err.reshape(n, -1) ** 2, axis=1))
-    else:
-        stat = np.max(np.abs(err.reshape(n, -1)), axis=1)
+    stat = chunk_error(tok, chunks, decoded)
     stat = np.where(np.isfinite(stat), stat, np.inf)
-    excess = stat - (bound["value"] + BOUND_TOL)
+    excess = stat - (round_trip_bound(tok, *chunks.shape[1:])["value"] + BOUND_TOL)
     # A clipped chunk is over the bound even when the clipped amount is small: the bound is the
     # code's promise for what it can represent, and this chunk's data was not.
     return np.where(clipped_chunks(tok, chunks), np.maximum(excess, np.finfo(float).tiny), excess)
@@ -268,8 +247,9 @@ def evaluate(
     lengths = np.array([len(s) for s in ids], dtype=np.int64)
 
     ok = np.flatnonzero(valid)
-    ref_n = normalized_reference(tok, chunks[ok])
-    err_n = np.asarray(_unclipped_normalize(tok)(decoded[ok]), dtype=np.float64) - ref_n
+    # In normalized units, against the original before any clipping (raw values without normalization).
+    norm = unclipped_normalize(tok)
+    err_n = np.asarray(norm(decoded[ok]), dtype=np.float64) - np.asarray(norm(chunks[ok]), dtype=np.float64)
     err_p = decoded[ok] - chunks[ok]
     half = np.asarray(half_range if half_range is not None else data_scale(chunks)["half_range"], dtype=np.float64)
     err_s = err_p / half
@@ -304,11 +284,8 @@ def evaluate(
         }
 
     excess = chunk_bound_excess(tok, chunks[ok], decoded[ok])
-    bound = round_trip_bound(tok, h, d)
-    within = None
-    if excess is not None:
-        within = {"bound": bound, "out_of_bound": int(np.sum(excess > 0)),
-                  "out_of_bound_chunks": [int(ok[k]) for k in np.flatnonzero(excess > 0)[:20]]}
+    within = {"bound": round_trip_bound(tok, h, d), "out_of_bound": int(np.sum(excess > 0)),
+              "out_of_bound_chunks": [int(ok[k]) for k in np.flatnonzero(excess > 0)[:20]]}
 
     clip = tok.clip_counts(chunks)
     norm_clip = np.asarray(clip.get("normalization", np.zeros(d)), dtype=np.int64).reshape(-1)
