@@ -81,6 +81,17 @@ def _at(option: str, path) -> str:
     return f"{option} {path}" if option else str(path)
 
 
+def _refusal(why: str, out, option: str, k: Kind) -> OutputError:
+    """The error for an existing ``out`` that this run may not replace, by reason (local and object store alike)."""
+    return OutputError(f"{_at(option, out)} " + {
+        "file": "is an existing file; a folder is to be written there. Choose another path.",
+        "folder": "is an existing folder; a file is to be written there. Choose another path.",
+        "exists": "already exists; choose a new path or pass --overwrite (overwrite=True) to replace it.",
+        "foreign": f"exists and is not {k.name}; advtok replaces only what it wrote itself. Move it away or choose "
+                   "another path.",
+    }[why])
+
+
 def _real(path):
     """The absolute path with every symlink resolved (also through parts that do not exist yet); a URI
     becomes its ``advtok.fs.ObjectPath`` (bucket and prefix, compared as they are)."""
@@ -197,19 +208,15 @@ def _claimable(real: Path, out, k: Kind, kind: str, overwrite: bool, option: str
     if not os.path.lexists(real):
         return
     if k.folder and not real.is_dir():
-        raise OutputError(f"{_at(option, out)} is an existing file; a folder is to be written there. Choose another path.")
+        raise _refusal("file", out, option, k)
     if not k.folder and real.is_dir():
-        raise OutputError(f"{_at(option, out)} is an existing folder; a file is to be written there. Choose another path.")
+        raise _refusal("folder", out, option, k)
     if k.folder and _empty_dir(real):
         return
     if k.folder and not overwrite:
-        raise OutputError(f"{_at(option, out)} already exists; choose a new path or pass --overwrite (overwrite=True) "
-                          f"to replace it.")
+        raise _refusal("exists", out, option, k)
     if not owned(real, kind):
-        raise OutputError(
-            f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote itself. "
-            "Move it away or choose another path."
-        )
+        raise _refusal("foreign", out, option, k)
 
 
 # -- leftovers ---------------------------------------------------------------------------------
@@ -279,15 +286,9 @@ def _remove(path: Path) -> None:
             pass
 
 
-def partial_dir(path) -> Path:
-    """The hidden partial where ``path`` is built by this process: ``.NAME.advtok-partial-PID`` beside it.
-
-    Leftovers of killed runs are removed first. The returned path does not exist.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    clean_leftovers(path)
-    return path.parent / f".{path.name}{PARTIAL_MARK}{os.getpid()}"
+def _partial(out: Path) -> Path:
+    """The hidden partial where ``out`` is built by this process: ``.NAME.advtok-partial-PID`` beside it."""
+    return out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
 
 
 # -- renames -----------------------------------------------------------------------------------
@@ -430,16 +431,14 @@ def _remote_state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -
     if not real.exists():  # a missing bucket is a StoreError here, before any work
         return "new"
     if k.folder and real.is_file():
-        raise OutputError(f"{_at(option, out)} is an existing file; a folder is to be written there. Choose another path.")
+        raise _refusal("file", out, option, k)
     if k.folder and not fs.walk(real):  # an empty folder (a store keeps one when its last object goes) holds nothing
         return "new"
     if not k.folder:
         if real.is_dir():
-            raise OutputError(f"{_at(option, out)} is an existing folder; a file is to be written there. "
-                              "Choose another path.")
+            raise _refusal("folder", out, option, k)
         if not owned(real, kind):
-            raise OutputError(f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote "
-                              "itself. Move it away or choose another path.")
+            raise _refusal("foreign", out, option, k)
         return "finished"
     writer = _writer_of(real)
     if writer is not None and not (real / k.finish).is_file():
@@ -454,11 +453,9 @@ def _remote_state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -
                               "(overwrite=True) to replace it, or choose another path.")
         return "unfinished"
     if not overwrite:
-        raise OutputError(f"{_at(option, out)} already exists; choose a new path or pass --overwrite (overwrite=True) "
-                          f"to replace it.")
+        raise _refusal("exists", out, option, k)
     if not owned(real, kind):
-        raise OutputError(f"{_at(option, out)} exists and is not {k.name}; advtok replaces only what it wrote "
-                          "itself. Move it away or choose another path.")
+        raise _refusal("foreign", out, option, k)
     return "finished"
 
 
@@ -524,13 +521,13 @@ def new_directory(path, overwrite: bool = False, *, kind: str = "tokenizer", sou
             yield folder
         return
     out = prepare(path, kind=kind, overwrite=overwrite, sources=sources, option=option)
-    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
-    try:
-        tmp.mkdir()
-    except OSError as exc:
-        raise OutputError(f"{_at(option, path)}: cannot create {tmp} ({exc.strerror or exc}); "
-                          "choose a folder you can write to.") from None
-    try:
+    tmp = _partial(out)
+    try:  # the partial is removed even when an interrupt comes just after it was made
+        try:
+            tmp.mkdir()
+        except OSError as exc:
+            raise OutputError(f"{_at(option, path)}: cannot create {tmp} ({exc.strerror or exc}); "
+                              "choose a folder you can write to.") from None
         yield tmp
         commit(tmp, out, kind=kind, overwrite=overwrite, option=option)
     finally:
@@ -550,7 +547,7 @@ def write_file(path, data: str | bytes, *, kind: str, sources: Iterable = (), op
     if not fs.is_local(out):  # one object is written whole or not at all
         out.write_bytes(raw)
         return out
-    tmp = out.parent / f".{out.name}{PARTIAL_MARK}{os.getpid()}"
+    tmp = _partial(out)
     try:
         try:
             with open(tmp, "wb") as fh:
