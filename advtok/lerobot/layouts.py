@@ -12,7 +12,7 @@ False
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from advtok.errors import DatasetError
 
@@ -40,15 +40,8 @@ V2_0 = Layout(
     stats_meta=("meta/stats.json",),
 )
 
-V2_1 = Layout(
-    version="v2.1",
-    data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-    data_glob="data/*/episode_*.parquet",
-    one_episode_per_file=True,
-    episodes_meta="meta/episodes.jsonl",
-    tasks_meta="meta/tasks.jsonl",
-    stats_meta=("meta/episodes_stats.jsonl", "meta/stats.json"),
-)
+# v2.1 is v2.0 with per-episode stats added.
+V2_1 = replace(V2_0, version="v2.1", stats_meta=("meta/episodes_stats.jsonl", "meta/stats.json"))
 
 V3_0 = Layout(
     version="v3.0",
