@@ -21,6 +21,9 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
+from advtok.cli.cmd_datasets import encode, fit_bpe
+from advtok.cli.cmd_export import export
+from advtok.cli.cmd_report import report
 from advtok.errors import AdvtokError
 
 app = typer.Typer(
@@ -33,16 +36,9 @@ app = typer.Typer(
 err_console = Console(stderr=True)
 INTERRUPTED = 130  # the shell convention for SIGINT, and what typer returns for a KeyboardInterrupt
 
-
-def _register() -> None:
-    # One module per area keeps each command next to the options it owns.
-    from advtok.cli import cmd_datasets, cmd_export, cmd_report
-
-    for module in (cmd_datasets, cmd_report, cmd_export):
-        module.register(app)
-
-
-_register()
+# One module per area keeps each command next to the options it owns; --help lists them in this order.
+for name, command in (("fit-bpe", fit_bpe), ("encode", encode), ("report", report), ("export", export)):
+    app.command(name)(command)
 
 # What to do about an OS error, by errno; the path comes first in the message.
 _OS_ADVICE = {

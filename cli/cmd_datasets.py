@@ -66,6 +66,16 @@ def _progress(enabled: bool):
         yield update
 
 
+def _print_summary(title: str, rows: list[tuple[str, str]]) -> None:
+    """A command's summary for people: a two-column table on stdout."""
+    t = Table(title=title, show_header=False)
+    t.add_column(style="bold")
+    t.add_column()
+    for row in rows:
+        t.add_row(*row)
+    out_console.print(t)
+
+
 @contextmanager
 def _dataset_warnings(show: bool):
     """The reader's metadata warnings become yellow lines (the library keeps them in the result too)."""
@@ -118,26 +128,21 @@ def fit_bpe(
     if as_json:
         out_console.print_json(json.dumps(result.to_json()))
         return
-    t = Table(title=f"advtok fit-bpe: {result.scheme}, H={result.horizon}, D={result.action_dim}", show_header=False)
-    t.add_column(style="bold")
-    t.add_column()
-    tpc = result.tokens_per_chunk
-    t.add_row("dataset", f"{result.dataset} ({result.frames} frames, {result.episodes} episodes)")
-    t.add_row("fitted on", f"{result.chunks_fitted} of {result.windows_available} full windows, normalization {result.normalization}")
-    t.add_row("clipping", result.clipped.get("policy", ""))
-    t.add_row("tokens per chunk", f"mean {tpc['mean']:.1f}, median {tpc['median']:.0f}, max {tpc['max']}")
-    rt = result.roundtrip
+    tpc, rt, cl = result.tokens_per_chunk, result.roundtrip, result.clipped
     bound = result.bound.get("value")
-    t.add_row("round-trip error", f"max {rt['max_abs_error']:.4g} in action units; {rt['max_error_normalized']:.4g} "
-              f"normalized ({rt['metric_normalized'].replace('_', ' ')}" + (f", bound {bound:.4g}" if bound else "")
-              + f"), over all {rt.get('evaluated_chunks', result.chunks_fitted)} fitted chunks")
-    cl = result.clipped
-    clipped = "nothing" if not (cl["normalization_total"] or cl["code_range"]) else (
-        f"{cl['normalization_total']} of {cl['values']} values at the normalization range, {cl['code_range']} at the code range")
-    t.add_row("clipped", clipped)
-    t.add_row("vocab / pad id", f"{result.vocab_size} / {result.pad_id}")
-    t.add_row("saved", result.tokenizer_dir)
-    out_console.print(t)
+    _print_summary(f"advtok fit-bpe: {result.scheme}, H={result.horizon}, D={result.action_dim}", [
+        ("dataset", f"{result.dataset} ({result.frames} frames, {result.episodes} episodes)"),
+        ("fitted on", f"{result.chunks_fitted} of {result.windows_available} full windows, normalization {result.normalization}"),
+        ("clipping", cl.get("policy", "")),
+        ("tokens per chunk", f"mean {tpc['mean']:.1f}, median {tpc['median']:.0f}, max {tpc['max']}"),
+        ("round-trip error", f"max {rt['max_abs_error']:.4g} in action units; {rt['max_error_normalized']:.4g} "
+         f"normalized ({rt['metric_normalized'].replace('_', ' ')}" + (f", bound {bound:.4g}" if bound else "")
+         + f"), over all {rt.get('evaluated_chunks', result.chunks_fitted)} fitted chunks"),
+        ("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
+         f"{cl['normalization_total']} of {cl['values']} values at the normalization range, {cl['code_range']} at the code range"),
+        ("vocab / pad id", f"{result.vocab_size} / {result.pad_id}"),
+        ("saved", result.tokenizer_dir),
+    ])
 
 
 def encode(
@@ -171,25 +176,17 @@ def encode(
     if as_json:
         out_console.print_json(json.dumps(result.to_json()))
         return
-    t = Table(title=f"advtok encode: {result.scheme}, H={result.horizon}", show_header=False)
-    t.add_column(style="bold")
-    t.add_column()
-    t.add_row("dataset", f"{result.dataset} ({result.codebase_version}, {result.frames} frames, {result.files} file{'' if result.files == 1 else 's'})")
-    t.add_row("tokens per frame", f"mean {result.tokens_per_frame['mean']:.1f}, padded to L={result.token_length} with id {result.pad_id}")
-    t.add_row("frames past episode end", str(result.padded_frames))
     cl = result.clipped
-    t.add_row("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
-              f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range"
-              f" ({100 * cl.get('share', 0.0):.2f}% of the chunk values)")
-    t.add_row("rewritten whole", "none: every data file kept its column bytes" if not result.rewritten_files else
-              f"{result.rewritten_files} data file{'' if result.rewritten_files == 1 else 's'} ("
-              + ", ".join(f"{n} {case}" for case, n in result.rewritten_cases.items()) + ")")
-    t.add_row("speed", f"{result.frames_per_second:,.0f} frames/s ({result.seconds:.1f} s)")
-    t.add_row("written", result.out)
-    out_console.print(t)
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``fit-bpe`` and ``encode`` to ``app``."""
-    app.command("fit-bpe")(fit_bpe)
-    app.command("encode")(encode)
+    _print_summary(f"advtok encode: {result.scheme}, H={result.horizon}", [
+        ("dataset", f"{result.dataset} ({result.codebase_version}, {result.frames} frames, {result.files} file{'' if result.files == 1 else 's'})"),
+        ("tokens per frame", f"mean {result.tokens_per_frame['mean']:.1f}, padded to L={result.token_length} with id {result.pad_id}"),
+        ("frames past episode end", str(result.padded_frames)),
+        ("clipped", "nothing" if not (cl["normalization_total"] or cl["code_range"]) else
+         f"{cl['normalization_total']} values at the normalization range, {cl['code_range']} at the code range"
+         f" ({100 * cl.get('share', 0.0):.2f}% of the chunk values)"),
+        ("rewritten whole", "none: every data file kept its column bytes" if not result.rewritten_files else
+         f"{result.rewritten_files} data file{'' if result.rewritten_files == 1 else 's'} ("
+         + ", ".join(f"{n} {case}" for case, n in result.rewritten_cases.items()) + ")"),
+        ("speed", f"{result.frames_per_second:,.0f} frames/s ({result.seconds:.1f} s)"),
+        ("written", result.out),
+    ])

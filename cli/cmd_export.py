@@ -45,8 +45,3 @@ def export(
         f"min_token={cfg.get('min_token')} vocab_size={cfg.get('vocab_size')}", highlight=False)
     for note in result["notes"]:
         console.print(f"  note: {note}", highlight=False)
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``advtok export`` to ``app``."""
-    app.command("export")(export)

@@ -55,8 +55,3 @@ def report(
         rep.write_html(result, html_out)
         Console(stderr=True).print(f"wrote {html_out}", highlight=False, markup=False)
     rep.raise_for_check(result)  # after the report, which shows the failing frames
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``advtok report`` to ``app``."""
-    app.command("report")(report)
