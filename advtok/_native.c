@@ -576,26 +576,30 @@ static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int
     return ok ? o : -2;
 }
 
-/* The byte-level path: each distinct word merged once per call.
+/* The byte-level path: each distinct word merged once.
  *
  * A word's ids depend on its code points only (no pair forms across a word start), and the words of
  * action chunks repeat: a batch of so101-record-test's 1,432 chunks holds 9,501 words, 1,767 of them
- * distinct. A call keeps the words it has met in a hash table; a word met before is copied from
- * there, and only the new words of a block go through the merge. */
+ * distinct, and the next batch of the same data mostly the same ones. A cache (one per thread of a
+ * tokenizer, kept between calls, as HF tokenizers keeps its word cache) holds the words met so far in
+ * a hash table; a word met before is copied from there, and only the new words of a block go through
+ * the merge. Past WORDS_KEPT words a cache starts over after the call, so it stays small. */
+
+#define WORDS_KEPT (1 << 16)
 
 typedef struct {
     int64_t *slot; /* size (a power of two): entry + 1, 0 while empty */
     int64_t size;
     uint64_t *hash;
-    int64_t *at;    /* where its code points start in codes */
+    int64_t *at;    /* where its code points start in cps */
     int32_t *len;   /* its code points */
     int64_t *id_at; /* its ids in ids */
     int32_t *n_id;  /* its id count; -1 while it waits for its block's merge */
     int32_t *node;  /* while it waits: its first node in the block */
     uint8_t *whole; /* every byte had an id */
     int64_t n, cap;
-    int32_t *ids;
-    int64_t n_ids, cap_ids;
+    int32_t *cps, *ids;
+    int64_t n_cps, cap_cps, n_ids, cap_ids;
 } Words;
 
 static inline uint64_t hash_cps(const int32_t *c, int64_t len) {
@@ -614,7 +618,9 @@ static void words_free(Words *w) {
     free(w->n_id);
     free(w->node);
     free(w->whole);
+    free(w->cps);
     free(w->ids);
+    memset(w, 0, sizeof(*w));
 }
 
 /* Grow *p to hold cap elements of the given size; 0 when memory runs out (*p is kept, freed later). */
@@ -653,31 +659,60 @@ static int words_slots(Words *w, int64_t size) {
     return 1;
 }
 
+/* An empty cache; 0 when memory runs out (free it still). */
 static int words_init(Words *w) {
     memset(w, 0, sizeof(*w));
-    w->cap_ids = 1 << 12;
+    w->cap_ids = w->cap_cps = 1 << 12;
     return words_entries(w, 1 << 10) && words_slots(w, 1 << 12) &&
-           grow((void **)&w->ids, w->cap_ids, sizeof(int32_t));
+           grow((void **)&w->ids, w->cap_ids, sizeof(int32_t)) && grow((void **)&w->cps, w->cap_cps, sizeof(int32_t));
 }
 
-/* The entry of the word cps[0 .. len) (at codes + at), or a new one; -1 when memory runs out. *is_new
- * says which. */
-static int64_t words_get(Words *w, const int32_t *codes, int64_t at, int64_t len, int *is_new) {
-    const int32_t *cps = codes + at;
+/* room for `more` values past *n in *p (capacity *cap); 0 when memory runs out. */
+static int reserve(int32_t **p, int64_t n, int64_t *cap, int64_t more) {
+    if (n + more <= *cap)
+        return 1;
+    int64_t c = MAX(2 * *cap, n + more);
+    if (!grow((void **)p, c, sizeof(int32_t)))
+        return 0;
+    *cap = c;
+    return 1;
+}
+
+EXPORT void *words_open(void) {
+    Words *w = malloc(sizeof(Words));
+    if (w && !words_init(w)) {
+        words_free(w);
+        free(w);
+        w = NULL;
+    }
+    return w;
+}
+
+EXPORT void words_close(void *w) {
+    if (w)
+        words_free((Words *)w);
+    free(w);
+}
+
+/* The entry of the word cps[0 .. len), or a new one (its code points copied); -1 when memory runs out.
+ * *is_new says which. */
+static int64_t words_get(Words *w, const int32_t *cps, int64_t len, int *is_new) {
     uint64_t h = hash_cps(cps, len);
     int64_t mask = w->size - 1, s = (int64_t)(h & (uint64_t)mask);
     for (; w->slot[s]; s = (s + 1) & mask) {
         int64_t e = w->slot[s] - 1;
-        if (w->hash[e] == h && w->len[e] == len && !memcmp(codes + w->at[e], cps, (size_t)len * sizeof(int32_t))) {
+        if (w->hash[e] == h && w->len[e] == len && !memcmp(w->cps + w->at[e], cps, (size_t)len * sizeof(int32_t))) {
             *is_new = 0;
             return e;
         }
     }
-    if (w->n == w->cap && !words_entries(w, 2 * w->cap))
+    if ((w->n == w->cap && !words_entries(w, 2 * w->cap)) || !reserve(&w->cps, w->n_cps, &w->cap_cps, len))
         return -1;
     int64_t e = w->n++;
+    memcpy(w->cps + w->n_cps, cps, (size_t)len * sizeof(int32_t));
     w->hash[e] = h;
-    w->at[e] = at;
+    w->at[e] = w->n_cps;
+    w->n_cps += len;
     w->len[e] = (int32_t)len;
     w->slot[s] = e + 1;
     if (2 * w->n > w->size && !words_slots(w, 2 * w->size))
@@ -695,13 +730,8 @@ static int64_t flush_words(Nodes *b, int64_t m, Words *w, const int32_t *wait, i
         return -1;
     for (int64_t q = 0; q < n_wait; q++) {
         int64_t e = wait[q], start = w->n_ids, i = w->node[e];
-        int64_t most = start + 4 * (int64_t)w->len[e]; /* at most one id per UTF-8 byte */
-        if (most > w->cap_ids) {
-            int64_t cap = MAX(2 * w->cap_ids, most);
-            if (!grow((void **)&w->ids, cap, sizeof(int32_t)))
-                return -2;
-            w->cap_ids = cap;
-        }
+        if (!reserve(&w->ids, w->n_ids, &w->cap_ids, 4 * (int64_t)w->len[e])) /* one id per UTF-8 byte at most */
+            return -2;
         /* A word's first node starts it and is never unlinked; the next word's first node (or -1) ends it. */
         do {
             for (int32_t c = 0; c < b->cnt[i]; c++)
@@ -726,25 +756,26 @@ static int64_t flush_words(Nodes *b, int64_t m, Words *w, const int32_t *wait, i
     return o;
 }
 
-/* encode_words: (n, k) rows of code points through the reference's byte-level split and the merge table.
- * needs[i] bounds the UTF-8 bytes of row i; out holds sum(needs) ids, lengths n zeros, complete n ones.
- * Returns as encode_rows. */
+/* encode_words: (n, k) rows of code points through the reference's byte-level split and the merge table,
+ * with the words of cache w. needs[i] bounds the UTF-8 bytes of row i; out holds sum(needs) ids, lengths n
+ * zeros, complete n ones. Returns as encode_rows. */
 static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const int64_t *needs, Split *sp,
-                            const Table *t, int32_t *out, int64_t *lengths, uint8_t *complete) {
+                            const Table *t, int32_t *out, int64_t *lengths, uint8_t *complete, Words *w) {
     if (k == 0)
         return 0;
+    if (!w->slot && !words_init(w)) /* a cache that ran out of memory before */
+        return -2;
     int64_t cap = block_cap(needs, n);
     int64_t wcap = cap + k; /* word references per block; a row has at most k words, and every row one */
     Nodes b;
-    Words w;
     int32_t *refs = malloc((size_t)wcap * sizeof(int32_t)), *wait = malloc((size_t)cap * sizeof(int32_t));
     int64_t *row_ref = malloc((size_t)(wcap + 1) * sizeof(int64_t));
-    int ok = nodes_alloc(&b, cap, t->n_ranks) && words_init(&w) && refs && wait && row_ref;
+    int ok = nodes_alloc(&b, cap, t->n_ranks) && refs && wait && row_ref;
     int64_t o = ok ? 0 : -2, m = 0, n_refs = 0, nb_rows = 0, n_wait = 0, row0 = 0;
     for (int64_t i = 0; ok && i <= n; i++) {
         if (i == n || m + needs[i] > cap || n_refs + k > wcap) {
             row_ref[nb_rows] = n_refs;
-            o = flush_words(&b, m, &w, wait, n_wait, refs, row_ref, nb_rows, row0, out, o, lengths, complete, t);
+            o = flush_words(&b, m, w, wait, n_wait, refs, row_ref, nb_rows, row0, out, o, lengths, complete, t);
             if (o < 0 || i == n)
                 break;
             m = n_refs = nb_rows = n_wait = 0;
@@ -757,20 +788,20 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
             for (j1 = j0 + 1; j1 < k && !sp->start[j1]; j1++) {
             }
             int is_new;
-            int64_t e = words_get(&w, codes, i * k + j0, j1 - j0, &is_new);
+            int64_t e = words_get(w, row + j0, j1 - j0, &is_new);
             if (e < 0) {
                 o = -2;
                 ok = 0;
                 break;
             }
             if (is_new) {
-                w.whole[e] = 1;
-                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w.whole[e]);
-                w.n_id[e] = 0; /* a word whose every byte was dropped has no ids */
-                w.id_at[e] = 0;
+                w->whole[e] = 1;
+                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w->whole[e]);
+                w->n_id[e] = 0; /* a word whose every byte was dropped has no ids */
+                w->id_at[e] = 0;
                 if (m2 > m) {
-                    w.node[e] = (int32_t)m;
-                    w.n_id[e] = -1;
+                    w->node[e] = (int32_t)m;
+                    w->n_id[e] = -1;
                     wait[n_wait++] = (int32_t)e;
                 }
                 m = m2;
@@ -779,7 +810,11 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
         }
     }
     nodes_free(&b);
-    words_free(&w);
+    if (o < 0 || w->n > WORDS_KEPT) { /* words still waiting for a merge must not stay; a big cache starts over */
+        words_free(w);
+        if (!words_init(w))
+            words_free(w);
+    }
     free(refs);
     free(wait);
     free(row_ref);
@@ -795,20 +830,21 @@ EXPORT int64_t encode_symbol_rows(const int32_t *codes, int64_t n, int64_t k, co
     return encode_rows(codes, n, k, needs, symbol_ids, &t, out, lengths);
 }
 
-/* The reference byte-level BPE: needs[i] is row i's UTF-8 byte count; complete (n) comes filled with 1. */
+/* The reference byte-level BPE: needs[i] is row i's UTF-8 byte count; complete (n) comes filled with 1; cache
+ * from words_open, used by one call at a time. */
 EXPORT int64_t encode_byte_rows(const int32_t *codes, int64_t n, int64_t k, const int8_t *classes,
                                 const uint8_t *first_b, const uint8_t *last_b, const int8_t *width,
                                 const uint8_t *inner, const int32_t *byte_ids, const int64_t *table_keys,
                                 int64_t n_keys, const int32_t *table_ranks, const int32_t *left_of,
                                 const int32_t *right_of, const int32_t *new_of, const int32_t *self_rank,
                                 int64_t n_ranks, int64_t n_ids, int32_t *out, int64_t *lengths, uint8_t *complete,
-                                const int64_t *needs) {
+                                const int64_t *needs, void *cache) {
     Table t = {n_keys ? table_keys : NULL, n_keys, table_ranks, left_of, right_of, new_of, self_rank, n_ranks, n_ids};
     Split sp = {classes, first_b, last_b, width, inner, byte_ids, malloc((size_t)MAX(k, 1)),
                 malloc((size_t)MAX(k, 1)), malloc((size_t)MAX(k, 1) * sizeof(int64_t))};
     int64_t o = -2;
     if (sp.cls && sp.start && sp.apos)
-        o = encode_words(codes, n, k, needs, &sp, &t, out, lengths, complete);
+        o = encode_words(codes, n, k, needs, &sp, &t, out, lengths, complete, (Words *)cache);
     free(sp.cls);
     free(sp.start);
     free(sp.apos);

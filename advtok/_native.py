@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import weakref
 from importlib.machinery import EXTENSION_SUFFIXES
 from pathlib import Path
 
@@ -47,7 +48,9 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.build_table.argtypes = [p, p, i64, p, p, i64]
     lib.build_table.restype = None
     lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p, p]
-    lib.encode_byte_rows.argtypes = [p, i64, i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, i64, i64, p, p, p, p]
+    lib.encode_byte_rows.argtypes = [p, i64, i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, i64, i64, p, p, p, p, p]
+    lib.words_open.argtypes, lib.words_open.restype = [], p
+    lib.words_close.argtypes, lib.words_close.restype = [p], None
     lib.encode_symbol_rows.restype = lib.encode_byte_rows.restype = i64
     lib.tokens_to_values.argtypes = [p, p, p, i64, i64, p, p, p, p, i64, p, p]
     lib.gather_bytes.argtypes = [p, i64, p, p, p, p]
@@ -133,7 +136,7 @@ def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.nda
     return table_keys, table_ranks
 
 
-def _merge_call(fn, codes, needs, first_args, merger_args, complete=None):
+def _merge_call(fn, codes, needs, first_args, merger_args, complete=None, cache=None):
     """One C merge call over (n, k) rows: (flat int32 ids, int64 lengths, ok)."""
     keys, ranks, left, right, new, self_r, n_ids = merger_args
     tables = [_c(a, t) for a, t in ((keys, np.int64), (ranks, np.int32), (left, np.int32), (right, np.int32),
@@ -144,9 +147,10 @@ def _merge_call(fn, codes, needs, first_args, merger_args, complete=None):
     out = np.empty(max(int(needs.sum()), 1), dtype=np.int32)  # a row yields at most one id per symbol
     lengths = np.zeros(n, dtype=np.int64)
     extra = [] if complete is None else [complete.ctypes.data]
+    last = [] if cache is None else [cache.ptr]
     o = fn(codes.ctypes.data, n, k, *[a.ctypes.data for a in first_args], keys.ctypes.data, keys.size,
            ranks.ctypes.data, left.ctypes.data, right.ctypes.data, new.ctypes.data, self_r.ctypes.data, left.size,
-           int(n_ids), out.ctypes.data, lengths.ctypes.data, *extra, needs.ctypes.data)
+           int(n_ids), out.ctypes.data, lengths.ctypes.data, *extra, needs.ctypes.data, *last)
     if o == -2:
         raise MemoryError("advtok's C BPE encoder could not allocate its block buffers")
     if o < 0:
@@ -163,8 +167,21 @@ def encode_symbol_rows(codes, symbol_ids, *merger_args):
     return _merge_call(lib.encode_symbol_rows, codes, needs, [_c(symbol_ids, np.int32)], merger_args)
 
 
-def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *merger_args):
-    """The reference byte-level BPE: (N, K) code points -> (flat int32 ids, lengths, complete, ok).
+class WordCache:
+    """The C encoder's merged words for one merge table (``words_open``), freed with this object.
+
+    One call at a time uses it; the words it holds are valid for the tables it was filled with."""
+
+    def __init__(self):
+        self.ptr = lib.words_open()
+        if not self.ptr:
+            raise MemoryError("advtok's C BPE encoder could not allocate a word cache")
+        weakref.finalize(self, lib.words_close, self.ptr)
+
+
+def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *merger_args, cache: WordCache):
+    """The reference byte-level BPE: (N, K) code points -> (flat int32 ids, lengths, complete, ok), with the
+    words ``cache`` holds from earlier calls on the same tables (and those it meets, for later calls).
 
     A row is incomplete when the vocabulary has no id for one of its bytes; the byte is dropped, as the
     reference drops it. ``ok`` is False when the merge table is not rank-monotone."""
@@ -178,7 +195,7 @@ def encode_byte_rows(codes, classes, first_b, last_b, width, inner, byte_ids, *m
     complete = np.ones(codes.shape[0], dtype=np.bool_)
     first = [_c(classes, np.int8), _c(first_b, np.uint8), _c(last_b, np.uint8), width, _c(inner, np.uint8),
              _c(byte_ids, np.int32)]
-    flat, lengths, ok = _merge_call(lib.encode_byte_rows, codes, needs, first, merger_args, complete)
+    flat, lengths, ok = _merge_call(lib.encode_byte_rows, codes, needs, first, merger_args, complete, cache)
     return flat, lengths, complete, ok
 
 

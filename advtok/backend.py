@@ -2,8 +2,8 @@
 
 ``NATIVE`` is True when ``advtok/_native.c`` was built and loads (and ``ADVTOK_NATIVE=0`` is not set);
 ``WHY_NOT`` says why not otherwise. Both backends give the same bits. The BPE merge has no
-reference function: with no C library, ``encode_symbol_rows``, ``encode_byte_rows`` and
-``build_table`` are None and ``advtok.bpe`` asks HF tokenizers instead.
+reference function: with no C library, ``encode_symbol_rows``, ``encode_byte_rows``,
+``build_table`` and ``WordCache`` are None and ``advtok.bpe`` asks HF tokenizers instead.
 """
 
 from __future__ import annotations
@@ -25,4 +25,5 @@ layout_rows = _impl.layout_rows
 encode_symbol_rows = _native.encode_symbol_rows if NATIVE else None
 encode_byte_rows = _native.encode_byte_rows if NATIVE else None
 build_table = _native.build_table if NATIVE else None
+WordCache = _native.WordCache if NATIVE else None
 FLOATS = _native.FLOATS  # coefficient types quantize takes

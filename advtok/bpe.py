@@ -235,6 +235,7 @@ class ByteLevelBPE:
         cfg = json.loads(tokenizer.to_str())
         self._merger = None
         self._tables: dict[int, tuple] = {}
+        self._caches: list = []  # the C encoder's word caches (backend.WordCache), each in one call at a time
         pre = cfg.get("pre_tokenizer") or {}
         self._fast = (
             cfg.get("normalizer") is None
@@ -275,6 +276,11 @@ class ByteLevelBPE:
         # Per token: how many characters start in it, and whether it opens with a continuation byte.
         self._chars = np.array([sum((c & 0xC0) != 0x80 for c in b) for b in self._token_bytes], dtype=np.int64)
         self._opens_cont = np.array([bool(b) and (b[0] & 0xC0) == 0x80 for b in self._token_bytes] + [False])
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_caches"] = []  # C memory: each process fills its own
+        return state
 
     @staticmethod
     def _decode_table(tokenizer: Tokenizer) -> list[bytes]:
@@ -365,10 +371,18 @@ class ByteLevelBPE:
         return ids.astype(np.int32), per_row, complete
 
     def _encode_fused(self, codes, top: int):
-        """Split and merge in compiled code, every word as it comes (no search for repeats)."""
+        """Split and merge in compiled code. Each part takes a word cache no other thread holds (list pop and
+        append are atomic), so the words met in earlier calls are copied, not merged again."""
         tables = self._fused_tables(max(top, 255).bit_length())
-        results = _run_parts(lambda a, b: backend.encode_byte_rows(codes[a:b], *tables), len(codes),
-                             codes.size * MERGE_WORK)
+
+        def part(a: int, b: int):
+            cache = self._caches.pop() if self._caches else backend.WordCache()
+            try:
+                return backend.encode_byte_rows(codes[a:b], *tables, cache=cache)
+            finally:
+                self._caches.append(cache)
+
+        results = _run_parts(part, len(codes), codes.size * MERGE_WORK)
         if not all(r[3] for r in results):
             return None
         if len(results) == 1:

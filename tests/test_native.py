@@ -298,11 +298,52 @@ def test_byte_level_words_met_again_match_the_reference(trained):
     mutate = rng.random(codes.shape) < 0.005
     codes[mutate] = rng.integers(0, 250, size=int(mutate.sum()))
     got = byte_level._encode_fused(codes, int(codes.max()))
-    reference = bpe.ByteLevelBPE(byte_level.tokenizer)
-    reference._merger = None
-    want = reference.encode_flat(codes)
+    want = _reference_encode(byte_level, codes)
     assert got is not None and all(np.array_equal(a, b) for a, b in zip(got, want))
     assert not want[2].all() and want[2].any()  # both kinds of rows are there
+
+
+def _reference_encode(byte_level, codes):
+    reference = bpe.ByteLevelBPE(byte_level.tokenizer)
+    reference._merger = None
+    return reference.encode_flat(codes)
+
+
+def test_word_caches_kept_between_calls_give_the_reference_ids(trained):
+    """A tokenizer's word caches outlive a call: later calls (other data, the same words, a cache that
+    grew past its limit and started over, threads encoding at once, a pickled copy) still give the
+    reference's ids."""
+    import pickle
+    import threading
+
+    byte_level = bpe.ByteLevelBPE(trained[0].tokenizer)
+    rng = np.random.default_rng(6)
+    a = rng.integers(0, 100, size=(300, 40))
+    b = np.concatenate([a[:100, ::-1], rng.integers(0, 120, size=(200, 40))])
+    for codes in (a, b, a):
+        got = byte_level._encode_fused(codes, int(codes.max()))
+        assert got is not None and all(np.array_equal(x, y) for x, y in zip(got, _reference_encode(byte_level, codes)))
+    assert len(byte_level._caches) >= 1
+    # More distinct words than a cache keeps (WORDS_KEPT, 65536): the cache starts over after the call.
+    many = rng.integers(0, 100, size=(40000, 40))
+    assert byte_level._encode_fused(many, int(many.max())) is not None
+    got = byte_level._encode_fused(a, int(a.max()))
+    assert all(np.array_equal(x, y) for x, y in zip(got, _reference_encode(byte_level, a)))
+    # Threads at once: each part takes a cache no other thread holds.
+    want = _reference_encode(byte_level, b)
+    results = [None] * 4
+
+    def run(i):
+        results[i] = byte_level._encode_fused(b, int(b.max()))
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(r is not None and all(np.array_equal(x, y) for x, y in zip(r, want)) for r in results)
+    copy = pickle.loads(pickle.dumps(byte_level))
+    assert copy._caches == [] and all(np.array_equal(x, y) for x, y in zip(copy._encode_fused(b, int(b.max())), want))
 
 
 # -- a fresh process ----------------------------------------------------------------------------
