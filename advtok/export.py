@@ -5,8 +5,8 @@
 - the reference FAST processor's flat layout: ``processor_config.json`` (action_dim,
   min_token, scale, time_horizon, vocab_size) beside ``tokenizer.json``
   (``export_reference``); ``advtok.load`` reads it back (``advtok.pifast``);
-- what makes it load with transformers' ``AutoProcessor`` as it is
-  (``add_processor_files``): ``processing_advtok_fast.py``, advtok's own processor module
+- what makes it load with transformers' ``AutoProcessor`` as it is:
+  ``processing_advtok_fast.py``, advtok's own processor module
   (it needs only numpy, scipy, tokenizers and transformers), and the ``auto_map`` entry in
   ``processor_config.json`` that names it (without them ``AutoProcessor`` quietly returns a
   bare tokenizer); ``bpe_tokenizer/`` holding the tokenizer, the layout transformers 5.x loads
@@ -45,23 +45,6 @@ _TOKENIZER_CONFIG = {
 }
 
 
-def add_processor_files(folder: Path) -> None:
-    """Make a reference-layout folder (config + tokenizer.json) loadable by ``AutoProcessor``."""
-    folder = Path(folder)
-    config_path = folder / CONFIG
-    cfg = json.loads(config_path.read_text(encoding="utf-8"))
-    cfg["auto_map"] = {"AutoProcessor": f"{MODULE}.{CLASS}"}
-    cfg["processor_class"] = CLASS
-    config_path.write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    shutil.copyfile(Path(__file__).with_name(f"{MODULE}.py"), folder / f"{MODULE}.py")
-    text = json.dumps(_TOKENIZER_CONFIG, indent=2) + "\n"
-    sub = folder / SUBFOLDER
-    sub.mkdir(exist_ok=True)
-    for where in (folder, sub):
-        (where / "tokenizer_config.json").write_text(text, encoding="utf-8")
-    shutil.copyfile(folder / "tokenizer.json", sub / "tokenizer.json")
-
-
 def export(tokdir, out, fmt: str = "pi-fast", overwrite: bool = False) -> dict:
     """Write the tokenizer folder ``tokdir`` to ``out`` in the layout ``fmt``; returns what was written
     (format, out, files, processor_config, normalization, and notes for whoever loads it)."""
@@ -82,7 +65,8 @@ def export(tokdir, out, fmt: str = "pi-fast", overwrite: bool = False) -> dict:
 
 
 def export_reference(tok, out, overwrite: bool = False, *, sources=(), where: str = "") -> Path:
-    """Write a compat FAST tokenizer in the reference flat layout (processor_config.json + tokenizer.json).
+    """Write a compat FAST tokenizer in the reference flat layout (processor_config.json + tokenizer.json), with
+    the files that make ``AutoProcessor`` load it (see the module's docstring).
 
     The reference processor has no normalization step: whoever loads the
     folder must feed it chunks normalized as this tokenizer normalizes them.
@@ -105,6 +89,7 @@ def export_reference(tok, out, overwrite: bool = False, *, sources=(), where: st
     with new_directory(out, overwrite, kind="pi-fast", sources=sources) as tmp:
         cfg = {
             "action_dim": tok.action_dim,
+            "auto_map": {"AutoProcessor": f"{MODULE}.{CLASS}"},  # the module below: AutoProcessor loads it
             "min_token": code.min_token,
             "processor_class": CLASS,
             "scale": code.scale,
@@ -113,7 +98,13 @@ def export_reference(tok, out, overwrite: bool = False, *, sources=(), where: st
         }
         (tmp / CONFIG).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         (tmp / "tokenizer.json").write_text(code.bpe.to_str(), encoding="utf-8")
-        add_processor_files(tmp)  # the module, auto_map and bpe_tokenizer/ that AutoProcessor needs
+        shutil.copyfile(Path(__file__).with_name(f"{MODULE}.py"), tmp / f"{MODULE}.py")
+        sub = tmp / SUBFOLDER  # where transformers 5.x loads the tokenizer from; 4.x loads the root's
+        sub.mkdir()
+        text = json.dumps(_TOKENIZER_CONFIG, indent=2) + "\n"
+        for folder in (tmp, sub):
+            (folder / "tokenizer_config.json").write_text(text, encoding="utf-8")
+        shutil.copyfile(tmp / "tokenizer.json", sub / "tokenizer.json")
         if tok.normalizer is not None:
             # Not read by the reference; kept so that a person knows how to normalize.
             (tmp / "advtok_normalization.json").write_text(json.dumps(tok.normalizer.to_json(), indent=1) + "\n")

@@ -12,7 +12,7 @@ from pathlib import Path
 from tokenizers import Tokenizer as HFTokenizer
 
 from advtok.bpe import ByteLevelBPE, SymbolBPE
-from advtok.errors import AdvtokError, ArtifactError, shown
+from advtok.errors import AdvtokError, ArtifactError, first_line, shown
 
 
 def read_json(p: Path):
@@ -76,8 +76,8 @@ def read_bpe(file: Path, compat, alphabet_size: int, source: str = "alphabet_siz
     except (KeyboardInterrupt, SystemExit):
         raise
     except BaseException as exc:  # tokenizers raises a bare Exception, or a Rust panic (a BaseException), for bad files
-        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        raise ArtifactError(f"{file} is not a readable tokenizers JSON file ({why}); {DAMAGED}") from exc
+        raise ArtifactError(f"{file} is not a readable tokenizers JSON file ({first_line(exc, 200)}); {DAMAGED}"
+                            ) from exc
     cfg = json.loads(hf.to_str())
     model = cfg.get("model") or {}
 
