@@ -109,8 +109,3 @@ def full_window_starts(episodes: Iterable[tuple[int, int]], horizon: int, stride
         raise DatasetError(f"--stride must be at least 1; got {stride}.")
     out = [np.arange(s, e - horizon + 1, stride, dtype=np.int64) for s, e in episodes if e - s >= horizon]
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
-
-
-def gather(actions: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Chunks (n, H, D) from actions (F, D) and row indices (n, H)."""
-    return actions[idx]
