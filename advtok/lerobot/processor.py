@@ -50,6 +50,10 @@ TOKEN_VALID = "action.token_valid"
 _STATE_PREFIX = "advtok_tokenizer/"
 
 
+def _numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
 def batch_to_transition(batch: dict) -> EnvTransition:
     """lerobot's ``batch_to_transition``, keeping an encoded dataset's stored token columns.
 
@@ -156,7 +160,7 @@ class AdvtokActionTokenizerStep(ProcessorStep):
 
     def tokenize(self, action) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Actions (B, H, D) or (H, D) -> (tokens (B, W) int64, mask (B, W) bool, valid (B,) bool)."""
-        x = action.detach().cpu().numpy() if isinstance(action, torch.Tensor) else np.asarray(action)
+        x = _numpy(action)
         single = x.ndim == 2
         ids, lengths, valid = self._tokenizer().encode_padded(x[None] if single else x, pad_id=self._pad(),
                                                               on_error="mask")
@@ -164,8 +168,7 @@ class AdvtokActionTokenizerStep(ProcessorStep):
         return tuple(a[0] for a in out) if single else out
 
     def _from_stored(self, tokens, token_len):
-        t = tokens.detach().cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
-        n = token_len.detach().cpu().numpy() if isinstance(token_len, torch.Tensor) else np.asarray(token_len)
+        t, n = _numpy(tokens), _numpy(token_len)
         single = t.ndim == 1
         t = t[None] if single else t
         n = n.reshape(len(t), -1)[:, 0].astype(np.int64)
