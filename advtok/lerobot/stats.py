@@ -36,7 +36,7 @@ from collections.abc import Callable
 import numpy as np
 
 from advtok.codes import code_class
-from advtok.stages import exact_mean, exact_sums
+from advtok.stages import MEANSTD_SIGMAS, Normalizer, exact_mean, exact_sums
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
 QUANTILES = (0.01, 0.99)  # the ranks advtok's "quantile" normalization maps to -1 and +1
@@ -54,9 +54,7 @@ def statistics_normalizer(mode: str | None, stats, names=None):
     """The ``advtok.Normalizer`` for ``(low, high)`` from ``dataset_statistics``, or None for ``mode=None``."""
     if mode is None:
         return None
-    import advtok
-
-    return advtok.Normalizer(mode, stats[0], stats[1], tuple(names) if names is not None else None)
+    return Normalizer(mode, stats[0], stats[1], tuple(names) if names is not None else None)
 
 
 def file_summary(actions: np.ndarray, mode: str | None = None) -> dict:
@@ -111,8 +109,6 @@ def dataset_statistics(map_files: MapFiles, mode: str | None, summaries: list[di
     if mode == "minmax":
         return total["min"], total["max"]
     if mode == "meanstd":
-        from advtok.stages import MEANSTD_SIGMAS
-
         n = total["count"]
         mean = exact_mean(total["sum"], n)
         deviations = map_files(squared_deviation_sums, mean, _add_sums)
