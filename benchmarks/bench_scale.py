@@ -13,6 +13,13 @@ In one run, on generated LeRobot v3.0 datasets (6-dim smooth actions, FAST, H=10
 - ``fit-bpe`` (bins, quantile statistics: the passes over the files dominate) on the large
   dataset, local against Ray on the running cluster (wall seconds of the command).
 
+CPUs are compared like with like: a row of C CPUs runs every process it starts on the same C cores
+(``os.sched_setaffinity``, which child processes inherit): the local command, and for Ray the
+command, the cluster's (or its own instance's) daemons and its workers alike. Without that, "local,
+1 worker" would still use both cores (its threads over files and the compiled loops' threads),
+while a 1-CPU Ray cluster runs one single-threaded task at a time. With all the machine's cores
+(the 2-CPU rows here) nothing is pinned.
+
 Every encode number is the command's own ``seconds`` (``--json``), the median of ``--repeats`` runs:
 imports and the interpreter start are left out, a local Ray instance's start and stop are in.
 The video runs are the median of ``--video-repeats``. Ratios are taken within this one run, and
@@ -32,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +61,19 @@ print(cluster.address, flush=True)
 sys.stdin.readline()
 cluster.shutdown()
 """
+
+
+ALL_CPUS = sorted(os.sched_getaffinity(0))
+
+
+@contextmanager
+def on_cpus(cpus: int):
+    """This process, and every process it starts meanwhile (they inherit it), on the first ``cpus`` cores."""
+    os.sched_setaffinity(0, ALL_CPUS[:cpus])
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, ALL_CPUS)
 
 
 def with_videos(base: Path, root: Path, total_bytes: int) -> Path:
@@ -111,8 +132,9 @@ class OneNodeCluster:
     """A running one-node Ray cluster of ``cpus`` CPUs on 127.0.0.1, in a helper process."""
 
     def __init__(self, cpus: int):
-        self.proc = subprocess.Popen([sys.executable, "-c", CLUSTER, str(cpus)], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        with on_cpus(cpus):  # its daemons and workers run on the cores of the rows that use it
+                self.proc = subprocess.Popen([sys.executable, "-c", CLUSTER, str(cpus)], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         self.address = self.proc.stdout.readline().strip()
         if not self.address:
             raise SystemExit("the Ray cluster did not start")
@@ -136,7 +158,8 @@ def configs(clusters: dict[int, OneNodeCluster]) -> list[tuple[str, int, tuple]]
 def timed(dataset: Path, tok: Path, out: Path, cpus: int, extra: tuple, repeats: int) -> float:
     runs = []
     for _ in range(repeats):
-        seconds, _, _ = run_encode_cli(dataset, tok, out, cpus, extra)
+        with on_cpus(cpus):
+            seconds, _, _ = run_encode_cli(dataset, tok, out, cpus, extra)
         runs.append(seconds)
     shutil.rmtree(out, ignore_errors=True)
     return float(np.median(runs))
@@ -200,17 +223,19 @@ def main() -> None:
 
 
 def fit_rows(big: Path, scratch: Path, clusters: dict, repeats: int) -> list[tuple[str, int, float]]:
-    """Median wall seconds of ``advtok fit-bpe`` (bins, quantile) on ``big``: local, and Ray on the running
-    clusters. Wall time, so each includes the interpreter start and imports (about 2 s) alike."""
+    """Median wall seconds of ``advtok fit-bpe`` (bins, quantile) on ``big``: local (one process and its threads),
+    and Ray on the running cluster, on 1 and 2 CPUs (``on_cpus``). Wall time, so each includes the interpreter start
+    and imports (about 2 s) alike."""
     out = []
-    for label, cpus, extra in [("local", 1, ())] + [("ray, running cluster", c, ("--engine", "ray", "--ray-address",
-                                                                                 clusters[c].address)) for c in (1, 2)]:
+    for label, cpus, extra in [row for c in (1, 2) for row in (("local", c, ()), ("ray, running cluster", c, (
+            "--engine", "ray", "--ray-address", clusters[c].address)))]:
         runs = []
         for _ in range(repeats):
             cmd = [sys.executable, "-m", "advtok.cli.app", "fit-bpe", str(big), "--out", str(scratch / "fit-out"),
                    "--scheme", "bins", "--horizon", "10", "--max-chunks", "50000", "--overwrite", "--json", *extra]
             t0 = time.perf_counter()
-            proc = subprocess.run(cmd, capture_output=True, text=True)
+            with on_cpus(cpus):
+                proc = subprocess.run(cmd, capture_output=True, text=True)
             runs.append(time.perf_counter() - t0)
             if proc.returncode:
                 raise SystemExit(f"advtok fit-bpe failed: {proc.stderr[-2000:]}")
@@ -247,8 +272,9 @@ def report(rows, args, place: dict[str, float], fits=()) -> None:
         print("fit-bpe (bins, quantile, --max-chunks 50000) on the large dataset, wall seconds of the command:")
         print("| engine | CPUs | s | vs local | load |")
         print("|---|---:|---:|---:|---:|")
+        local_fit = {cpus: secs for label, cpus, secs, _ in fits if label == "local"}
         for label, cpus, secs, load in fits:
-            print(f"| {label} | {cpus} | {secs:.2f} | {secs / fits[0][2]:.2f}x | {load:.1f} |")
+            print(f"| {label} | {cpus} | {secs:.2f} | {secs / local_fit[cpus]:.2f}x | {load:.1f} |")
     # Costs from the three datasets: t = c + a * files + b * frames (c: a one-file, 300-frame dataset).
     print()
     print("Costs from the three datasets (t = c + a * files + b * frames), per engine and CPUs:")

@@ -89,20 +89,24 @@ def test_ray_writes_the_bytes_local_writes(root, scheme, ray_local, tmp_path):
 def test_tasks_carry_groups_of_files_and_progress_reaches_the_driver(ray_local, tmp_path):
     """50 small files make a few tasks (each a batch of chunk values), not 50; each finished task moves a bar."""
     calls, seen = [], {}
-    real = engines.RayPool.submit
+    real, real_split = engines.RayPool.submit, engines.RayPool.submit_split
 
-    def counting(self, fn, item):
-        calls.append(len(item))
+    def counting(self, fn, item):  # a write task: (the tokenize task's kept arrays, its group)
+        calls.append(len(item[1] if isinstance(item, tuple) else item))
         return real(self, fn, item)
+
+    def counting_split(self, fn, item):  # a tokenize task: its group; the arrays stay in the object store
+        calls.append(len(item))
+        return real_split(self, fn, item)
 
     def progress(stage, done, total):
         seen.setdefault(stage, []).append((done, total))
 
-    engines.RayPool.submit = counting
+    engines.RayPool.submit, engines.RayPool.submit_split = counting, counting_split
     try:
         _encode(LINGZU, "fast", tmp_path / "ray", engine="ray", progress=progress)
     finally:
-        engines.RayPool.submit = real
+        engines.RayPool.submit, engines.RayPool.submit_split = real, real_split
     # two stages (tokenize, write) of the same groups; 2 CPUs give at least 4 of them
     assert sum(calls) == 2 * 50 and 2 * 4 <= len(calls) < 2 * 50, calls
     for stage in ("tokenize", "write"):
@@ -362,7 +366,7 @@ def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_pa
     deadline, partial = time.monotonic() + 120, None
     while time.monotonic() < deadline and proc.poll() is None:
         found = [p for p in tmp_path.iterdir() if p.name.startswith(".enc.advtok-partial-")]
-        if found and any(found[0].rglob("*.npy")):  # the Ray tasks have started writing
+        if found and any((found[0] / "data").rglob("*.parquet")):  # the Ray tasks have started writing
             partial = found[0]
             break
         time.sleep(0.02)

@@ -8,14 +8,16 @@ environment only; its tasks must read and write the store with them.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-pytest.importorskip("ray", reason="ray is not installed (pip install 'advtok[ray]')")
+# Not imported here: a process that imports ray without advtok's loopback switch puts its Ray on another address.
+if importlib.util.find_spec("ray") is None:
+    pytest.skip("ray is not installed (pip install 'advtok[ray]')", allow_module_level=True)
 pytest.importorskip("moto.server", reason="moto's server is in the test extra: pip install 'moto[server]'")
 
 from _lerobot_common import REPO, tree_hash  # noqa: E402
@@ -61,7 +63,7 @@ def test_tasks_on_a_cluster_started_without_aws_variables_use_the_drivers(scheme
     fit_dataset(FIXTURE, tok, scheme=scheme, horizon=5, max_chunks=500)
     bucket = s3.bucket(f"env-{scheme}")
     s3.upload(FIXTURE, f"{bucket}/ds")
-    s3.upload(Path(tok), f"{bucket}/tok")
+    s3.upload(tok, f"{bucket}/tok")
     run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
         "--engine", "ray", "--ray-address", bare_cluster, env=s3.env(), timeout=240)
     run("encode", FIXTURE, "--tokenizer", tok, "--out", tmp_path / "local", env=s3.env())

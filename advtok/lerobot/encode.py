@@ -50,7 +50,7 @@ from advtok.errors import AdvtokError, ClipWarning, DatasetError
 from advtok.lerobot import engines, filework, unchanged as unchanged_files
 from advtok.lerobot.chunks import delta_timestamps
 from advtok.lerobot.filework import (FileJob, TokenStore, encode_files, encode_job, keep_tokenizer, tokenize_files,
-                                     tokenizer_at, write_files)
+                                     tokenize_kept, tokenizer_at, write_files, write_kept)
 from advtok.lerobot.layouts import ADVTOK_META, INFO_PATH, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN
 from advtok.lerobot.reader import DatasetWarning, LeRobotSource, open_dataset, walk
 
@@ -221,15 +221,25 @@ def encode_dataset(
                     summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
             else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                 store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
+                # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
+                # local worker processes pass them through token files.
+                kept = engines.keeps(pool)
                 groups = _groups(jobs, parts=1 if pool is None else 2 * getattr(pool, "slots", workers))  # even shares
-                summaries = [s for group in engines.run(store.tokenize if store else tokenize_files, groups, pool, "tokenize",
-                                                 progress, size=len) for s in group]
+                tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
+                                        pool, "tokenize", progress, size=len, split=kept)
+                summaries = [s for group in tokenized for s in (group[0] if kept else group)]
                 L = max(1, max((s.max_len for s in summaries), default=1))
-                writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
                 if store:  # threads over files
+                    writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
                     with _threads(len(jobs)) as threads:
-                        rewritten = engines.run(store.write, [w for g in writes for w in g], threads, "write", progress)
-                else:  # a task per group, as in the first stage
+                        rewritten = engines.run(store.write, writes, threads, "write", progress)
+                elif kept:  # a task per group, as in the first stage, with that task's arrays
+                    writes = [(k, [(j.src, str(tmp / j.rel), L, pad_id) for j in g]) for (_, k), g in zip(tokenized, groups)]
+                    del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
+                    rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress,
+                                                        size=lambda w: len(w[1])) for r in g]
+                else:
+                    writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
                     rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
                 for s, case in zip(summaries, rewritten):  # both in file order
                     s.rewritten = case

@@ -128,6 +128,13 @@ def _unit(fn, item):
         return False, exc
 
 
+def _split_unit(fn, item):
+    """``_unit`` for a unit whose result is (small, kept): two task returns, so only the small part reaches the
+    driver and ``kept`` stays in the object store for a later task (``Kept``)."""
+    ok, value = _unit(fn, item)
+    return ((True, value[0]), value[1]) if ok else ((False, value), None)
+
+
 _PREPARED = False
 
 
@@ -153,11 +160,13 @@ def describe(item) -> str:
 
 
 def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], None],
-        size: Callable = lambda item: 1, merge: Callable | None = None):
+        size: Callable = lambda item: 1, merge: Callable | None = None, split: bool = False):
     """Map ``fn`` over ``items`` in ``pool`` (None = this process); progress counts ``size(item)``.
 
     Returns the results in order; with ``merge``, their fold ``merge(merge(r0, r1), ...)`` instead,
     taken as results arrive (``merge`` must be exact and commutative), so only a few are held at once.
+    With ``split``, ``fn`` returns (small, kept) and each result is (small, ``Kept``): a later unit
+    gets ``kept`` with ``Kept.get()``, and only ``small`` passes through the driver (``keeps``).
 
     >>> run(abs, [-1, 2], None, "demo", lambda *a: None)
     [1, 2]
@@ -181,9 +190,10 @@ def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], N
 
     if pool is None:
         for i, item in enumerate(items):
-            take(i, fn(item))
+            value = fn(item)
+            take(i, (value[0], Kept(value=value[1])) if split else value)
         return results if merge is None else acc
-    futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+    futures = {(pool.submit_split(fn, item) if split else pool.submit(fn, item)): i for i, item in enumerate(items)}
     try:
         for fut in cf.as_completed(list(futures)):
             take(futures.pop(fut), fut.result())  # the future is dropped with its result
@@ -241,6 +251,28 @@ class Shared:
         return {"key": self.key, "_value": None if self._ref is not None else self._value, "_ref": self._ref}
 
 
+class Kept:
+    """The kept part of a ``run(..., split=True)`` result, for a later work unit: the value itself, or (Ray) a
+    reference to it in the object store, which the unit that calls ``get()`` reads from there (on one node
+    without a copy; Ray spills it to disk when the store is full, and runs its task again if it is lost)."""
+
+    def __init__(self, value=None, ref=None):
+        self._value, self._ref = value, ref
+
+    def get(self):
+        if self._ref is None:
+            return self._value
+        import ray
+
+        return ray.get(self._ref)
+
+
+def keeps(pool) -> bool:
+    """Whether ``pool`` keeps a unit's large results for later units itself (``run(..., split=True)``): Ray does,
+    in its object store; local worker processes pass such data through files (and this process holds it)."""
+    return isinstance(pool, RayPool)
+
+
 def share(pool, value) -> Shared:
     """``value`` for the work units of ``pool``: in the object store once for a Ray pool, as is otherwise."""
     key = f"{os.getpid()}-{next(_KEYS)}"
@@ -255,11 +287,20 @@ class RayPool:
     def __init__(self, ray, slots: int):
         self.ray, self.slots = ray, slots
         self._task = ray.remote(_unit).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=True)
+        self._split_task = ray.remote(_split_unit).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=True,
+                                                           num_returns=2)
         self._refs: dict = {}  # the tasks not finished yet (a finished one's result is not kept alive here)
         self._numbers = itertools.count()
 
     def submit(self, fn, item) -> cf.Future:
-        ref = self._task.remote(fn, item)
+        return self._follow(self._task.remote(fn, item), item)
+
+    def submit_split(self, fn, item) -> cf.Future:
+        """``submit`` for a unit returning (small, kept): the future gives (small, ``Kept``); ``kept`` stays in the store."""
+        ref, kept = self._split_task.remote(fn, item)
+        return self._follow(ref, item, Kept(ref=kept))
+
+    def _follow(self, ref, item, kept: Kept | None = None) -> cf.Future:
         number = next(self._numbers)
         self._refs[number] = ref
         out: cf.Future = cf.Future()
@@ -278,7 +319,7 @@ class RayPool:
                     f"({type(cause or exc).__name__}: {_first_line(cause or exc)})."))
                 return
             if ok:
-                _settle(out.set_result, value)
+                _settle(out.set_result, value if kept is None else (value, kept))
             else:
                 _settle(out.set_exception, value)
 

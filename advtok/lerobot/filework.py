@@ -294,20 +294,40 @@ def tokenize_files(jobs: list[FileJob]) -> list[FileSummary]:
     return summaries
 
 
+def _pack(tokens: _Tokens, rows: int) -> np.ndarray:
+    """One file's token columns as one int32 array (what a token file holds): rows, lengths, padded steps, ids."""
+    return np.concatenate([[rows], tokens.lengths, tokens.pad_steps, tokens.flat]).astype(np.int32)
+
+
+def _unpack(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_pack``'s array back as (flat ids, lengths, padded steps), views of it."""
+    rows = int(data[0])
+    return data[1 + 2 * rows :], data[1 : 1 + rows], data[1 + rows : 1 + 2 * rows]
+
+
 def _save_scratch(scratch: str, tokens: _Tokens, rows: int) -> None:
     # Through advtok.fs: with an object store's --out the token file lies in the store, under the unfinished
     # output, so the task that writes the data file may run on another machine than the one that tokenized it.
     path = fs.resolve(scratch)
     path.parent.mkdir(parents=True, exist_ok=True)
     with fs.open_output(path) as fh:
-        np.save(fh, np.concatenate([[rows], tokens.lengths, tokens.pad_steps, tokens.flat]).astype(np.int32))
+        np.save(fh, _pack(tokens, rows))
 
 
 def _load_scratch(scratch: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # Read whole (one request to a store; np.load on a store's file would make one per header field).
-    data = np.load(io.BytesIO(fs.resolve(scratch).read_bytes()))
-    rows = int(data[0])
-    return data[1 + 2 * rows :], data[1 : 1 + rows], data[1 + rows : 1 + 2 * rows]
+    return _unpack(np.load(io.BytesIO(fs.resolve(scratch).read_bytes())))
+
+
+def tokenize_kept(jobs: list[FileJob]) -> tuple[list[FileSummary], list[np.ndarray]]:
+    """``tokenize_files`` for an engine that keeps results for later tasks itself (Ray's object store,
+    ``engines.keeps``): the summaries, and each file's token columns as one array (``_pack``), no token file."""
+    t0 = time.perf_counter()
+    summaries, packed = [], []
+    for job, tokens in zip(jobs, _tokenize(jobs)):
+        packed.append(_pack(tokens, job.rows))
+        summaries.append(tokens.summary(job, t0))
+    return summaries, packed
 
 
 class TokenStore:
@@ -555,6 +575,14 @@ def _int32(values: np.ndarray):
 
 def write_files(group: list[tuple]) -> list[str | None]:
     return [write_file(*args) for args in group]
+
+
+def write_kept(args: tuple) -> list[str | None]:
+    """``write_file`` for a group that ``tokenize_kept`` tokenized: (its ``engines.Kept`` arrays, the group's
+    (src, dst, length, pad_id) in the same order)."""
+    kept, group = args
+    return [_write_rows(_open(src), src, dst, *_unpack(data), length, pad_id)
+            for (src, dst, length, pad_id), data in zip(group, kept.get(), strict=True)]
 
 
 def encode_job(args) -> FileSummary:
