@@ -192,13 +192,29 @@ def to_numpy(arr) -> np.ndarray:
     return np.frombuffer(arr.buffers()[1], dtype=dtype)[arr.offset : arr.offset + len(arr)]
 
 
-def _episode_runs(ids: np.ndarray, path: Path) -> list[tuple[int, int, int]]:
+_EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
+
+
+def episode_runs(ids: np.ndarray) -> list[tuple[int, int, int]]:
+    """(episode, first row, one past its last row) of each run of equal ``episode_index`` values."""
     if len(ids) == 0:
         return []
     cut = np.flatnonzero(ids[1:] != ids[:-1]) + 1
     starts = np.concatenate([[0], cut])
     stops = np.concatenate([cut, [len(ids)]])
-    runs = [(int(ids[s]), int(s), int(e)) for s, e in zip(starts, stops)]
+    return [(int(ids[s]), int(s), int(e)) for s, e in zip(starts, stops)]
+
+
+def file_episode_runs(path, number: int, rows: int) -> list[tuple[int, int, int]]:
+    """The runs of a data file without an ``episode_index`` column: one episode, numbered as in the file's name
+    (``episode_000012.parquet``), else by the file's position ``number``."""
+    match = _EPISODE_IN_NAME.search(path.name)
+    return [(int(match.group(1)) if match else number, 0, rows)] if rows else []
+
+
+def _episode_runs(ids: np.ndarray, path: Path) -> list[tuple[int, int, int]]:
+    """``episode_runs``, refusing an episode whose rows are not contiguous."""
+    runs = episode_runs(ids)
     seen: set[int] = set()
     for ep, _, _ in runs:
         if ep in seen:
@@ -208,9 +224,6 @@ def _episode_runs(ids: np.ndarray, path: Path) -> list[tuple[int, int, int]]:
             )
         seen.add(ep)
     return runs
-
-
-_EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
 
 
 def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSource:
@@ -282,9 +295,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
                 raise DatasetError(f"{path}: episode_index could not be read ({first_line(exc, 200)}); restore this file.") from None
             runs = _episode_runs(np.asarray(ids), path)
         else:
-            match = _EPISODE_IN_NAME.search(path.name)
-            ep = int(match.group(1)) if match else number
-            runs = [(ep, 0, rows)] if rows else []
+            runs = file_episode_runs(path, number, rows)
             if number == 0:
                 src.warn(f"{path}: no episode_index column; treating each data file as one episode.")
         for ep, _, _ in runs:

@@ -16,7 +16,6 @@ the data files itself and reuses :mod:`advtok.lerobot` for everything else.
 from __future__ import annotations
 
 import json
-import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,11 +29,10 @@ from advtok.errors import ClipWarning, DatasetError, DecodeError, require
 from advtok.lerobot import engines
 from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN,
                             chunk_index)
-from advtok.lerobot.reader import actions_from_column, parquet_file, walk
+from advtok.lerobot.reader import actions_from_column, episode_runs, file_episode_runs, parquet_file, walk
 from advtok.report.dataset import DatasetChunks, action_names, episode_bounds
 from advtok.report.metrics import chunk_bound_excess, round_trip_bound
 
-_EPISODE_IN_NAME = re.compile(r"episode_(\d+)")
 MAX_LISTED = 200  # failures listed in full; the count is always exact
 
 
@@ -128,13 +126,9 @@ class EncodedDataset:
             have_pad &= pad_col in names
             pads.append(np.asarray(t.column(pad_col).to_numpy(), dtype=np.int64) if pad_col in names else None)
             if "episode_index" in names:
-                ids = np.asarray(t.column("episode_index").to_numpy())
-                cut = np.flatnonzero(ids[1:] != ids[:-1]) + 1
-                bounds = np.concatenate([[0], cut, [n]])
-                runs = [(int(ids[a]), int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+                runs = episode_runs(np.asarray(t.column("episode_index").to_numpy()))
             else:
-                m = _EPISODE_IN_NAME.search(path.name)
-                runs = [(int(m.group(1)) if m else number, 0, n)] if n else []
+                runs = file_episode_runs(path, number, n)
             s, e, ep = episode_bounds(n, runs, offset)
             starts.append(s)
             stops.append(e)
