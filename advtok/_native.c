@@ -444,10 +444,11 @@ static void word_starts(const int32_t *row, int64_t k, const Split *sp) {
             start[j] = 1;
 }
 
-/* Append the run nodes of one word's UTF-8 bytes (code points cps[0 .. len)); returns the new node count.
- * A byte without an id is dropped, as the reference drops it, and *whole cleared. The first node starts
- * the word (the first byte that has an id). */
-static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Split *sp, Nodes *b, uint8_t *whole) {
+/* Append the run nodes of one word's UTF-8 bytes (code points cps[0 .. len)); returns the new node count
+ * and adds the bytes kept to *kept. A byte without an id is dropped, as the reference drops it, and
+ * *whole cleared. The first node starts the word (the first byte that has an id). */
+static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Split *sp, Nodes *b, uint8_t *whole,
+                          int64_t *kept) {
     int64_t first = m;
     for (int64_t j = 0; j < len; j++) {
         int32_t cp = cps[j];
@@ -465,6 +466,7 @@ static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Spli
                 *whole = 0;
                 continue;
             }
+            *kept += 1;
             if (m > first && b->sym[m - 1] == s) {
                 b->cnt[m - 1] += 1; /* the run goes on */
                 continue;
@@ -771,14 +773,15 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
     int32_t *refs = malloc((size_t)wcap * sizeof(int32_t)), *wait = malloc((size_t)cap * sizeof(int32_t));
     int64_t *row_ref = malloc((size_t)(wcap + 1) * sizeof(int64_t));
     int ok = nodes_alloc(&b, cap, t->n_ranks) && refs && wait && row_ref;
-    int64_t o = ok ? 0 : -2, m = 0, n_refs = 0, nb_rows = 0, n_wait = 0, row0 = 0;
+    /* filled: the bytes of the block's new words; the node buffers are sized by bytes (merges), not nodes */
+    int64_t o = ok ? 0 : -2, m = 0, filled = 0, n_refs = 0, nb_rows = 0, n_wait = 0, row0 = 0;
     for (int64_t i = 0; ok && i <= n; i++) {
-        if (i == n || m + needs[i] > cap || n_refs + k > wcap) {
+        if (i == n || filled + needs[i] > cap || n_refs + k > wcap) {
             row_ref[nb_rows] = n_refs;
             o = flush_words(&b, m, w, wait, n_wait, refs, row_ref, nb_rows, row0, out, o, lengths, complete, t);
             if (o < 0 || i == n)
                 break;
-            m = n_refs = nb_rows = n_wait = 0;
+            m = filled = n_refs = nb_rows = n_wait = 0;
             row0 = i;
         }
         const int32_t *row = codes + i * k;
@@ -796,7 +799,7 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
             }
             if (is_new) {
                 w->whole[e] = 1;
-                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w->whole[e]);
+                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w->whole[e], &filled);
                 w->n_id[e] = 0; /* a word whose every byte was dropped has no ids */
                 w->id_at[e] = 0;
                 if (m2 > m) {

@@ -309,6 +309,24 @@ def _reference_encode(byte_level, codes):
     return reference.encode_flat(codes)
 
 
+def test_blocks_of_long_run_words_match_the_reference(trained_on_runs):
+    """Words of long runs, nearly all distinct: few run nodes hold many bytes. A block is bounded by the
+    bytes it merges (what sizes the merge's buffers), not by its nodes; the sanitizer run checks the
+    bounds."""
+    byte_level, _ = trained_on_runs
+    rng = np.random.default_rng(7)
+    rows = []
+    for _ in range(1500):
+        row = []
+        while len(row) < 1000:  # a word of digit runs, then a word of letter runs
+            row += [48] * int(rng.integers(20, 60)) + [49] * int(rng.integers(20, 60)) + [55] * int(rng.integers(1, 9))
+            row += [97] * int(rng.integers(20, 60)) + [115] * int(rng.integers(20, 60))
+        rows.append(row[:1000])
+    codes = np.array(rows, dtype=np.int64)
+    got = byte_level._encode_fused(codes, int(codes.max()))
+    assert got is not None and all(np.array_equal(x, y) for x, y in zip(got, _reference_encode(byte_level, codes)))
+
+
 def test_word_caches_kept_between_calls_give_the_reference_ids(trained):
     """A tokenizer's word caches outlive a call: later calls (other data, the same words, a cache that
     grew past its limit and started over, threads encoding at once, a pickled copy) still give the
