@@ -143,10 +143,8 @@ def owned(path, kind: str) -> bool:
         if not k.folder:
             if not path.is_file():
                 return False
-            if not fs.is_local(path):
-                return k.text in path.read_bytes()[: 1 << 16].decode("utf-8", "replace")
-            with open(path, encoding="utf-8", errors="replace") as fh:
-                return k.text in fh.read(1 << 16)
+            with fs.open_input(path) as fh:  # the marker is near the start: 64 KiB are enough
+                return k.text in fh.read(1 << 16).decode("utf-8", "replace")
         if not path.is_dir():
             return False
         doc = json.loads((path / k.marker).read_text(encoding="utf-8"))
