@@ -7,14 +7,11 @@ id="advtok-report">``), which browsers never execute.
 
 from __future__ import annotations
 
-import json
 from html import escape
 from typing import Any
 
-import numpy as np
-
 from advtok.report import svg
-from advtok.report.compare import write_report
+from advtok.report.compare import to_json, write_report
 from advtok.report.rows import num, summary_rows
 
 CSS = """
@@ -249,7 +246,7 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
                  "over the bound. vla0 normalizes by min/max, the others by quantiles, so compare schemes on the "
                  "scaled error instead.")
     parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{escape(n)}</li>" for n in notes) + "</ul>")
-    data = json.dumps(result, allow_nan=False, default=_json_default).replace("</", "<\\/")
+    data = to_json(result, indent=None).replace("</", "<\\/")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"generator\" content=\"advtok report\">"  # lets a later run know it may replace the file
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>{escape(title)}</title>"
@@ -260,11 +257,3 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
 def write_html(result: dict[str, Any], path, *, title: str | None = None) -> None:
     """Write ``render_html(result)`` to ``path`` atomically (see ``advtok.atomic.write_file``)."""
     write_report(path, render_html(result, title=title), result, kind="report-html", option="--html")
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
