@@ -376,7 +376,10 @@ class ByteLevelBPE:
         tables = self._fused_tables(max(top, 255).bit_length())
 
         def part(a: int, b: int):
-            cache = self._caches.pop() if self._caches else backend.WordCache()
+            try:
+                cache = self._caches.pop()
+            except IndexError:  # every cache is in use (or none made yet)
+                cache = backend.WordCache()
             try:
                 return backend.encode_byte_rows(codes[a:b], *tables, cache=cache)
             finally:
