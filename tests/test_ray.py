@@ -426,18 +426,18 @@ def test_fit_groups_files_into_tasks_and_progress_reaches_the_driver(ray_local, 
     from advtok.lerobot import fit_dataset
 
     calls, seen = [], {}
-    real = engines.RayPool.submit
+    real = engines.RayPool._follow  # every task, the first pass's (which keeps the actions in the store) too
 
-    def counting(self, fn, item):
+    def counting(self, ref, item, kept=None):
         calls.append(len(item.units))
-        return real(self, fn, item)
+        return real(self, ref, item, kept)
 
-    engines.RayPool.submit = counting
+    engines.RayPool._follow = counting
     try:
         fit_dataset(LINGZU, tmp_path / "tok", scheme="bins", horizon=5, action_key=action_key(LINGZU), engine="ray",
                     progress=lambda stage, done, total: seen.setdefault(stage, []).append((done, total)))
     finally:
-        engines.RayPool.submit = real
+        engines.RayPool._follow = real
     passes = len(calls) // len(seen["read"][1:])  # the first pass, then each statistics pass, over the same groups
     assert sum(calls) == 50 * passes and passes >= 2 and len(calls) < 50 * passes, calls
     assert seen["read"][0] == (0, 50) and seen["read"][-1] == (50, 50)

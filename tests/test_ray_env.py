@@ -1,4 +1,5 @@
-"""Ray tasks on a running cluster reach the object store the driver was told about.
+"""What the tasks of a job on a running Ray cluster get: the driver's object-store settings, and the data
+that earlier tasks kept in Ray's own object store.
 
 The cluster (one node, 1 CPU, on 127.0.0.1) starts in a helper process whose environment has no
 AWS variable at all, as a cluster started before, or by someone else, would. The console script
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import shutil
 import subprocess
 import sys
 
@@ -71,3 +73,42 @@ def test_tasks_on_a_cluster_started_without_aws_variables_use_the_drivers(scheme
     assert got.keys() == want.keys()
     data = [k for k in want if k.startswith("data/")]
     assert data and all(got[k] == want[k] for k in data)  # the tasks wrote these, in the store
+
+
+def test_encode_hands_the_tokens_to_the_write_tasks_through_rays_store(bare_cluster, tmp_path):
+    """FAST's two stages: no token file under the output being built when the writes start; the local bytes."""
+    from advtok.lerobot import encode_dataset, fit_dataset
+
+    tok = tmp_path / "tok"
+    fit_dataset(FIXTURE, tok, scheme="fast", horizon=5, max_chunks=500)
+    out, looked = tmp_path / "out", []
+
+    def progress(stage, done, total):
+        if stage == "write" and done == 0:
+            partial = list(tmp_path.glob(".out.advtok-partial-*"))
+            looked.append((partial, [p for d in partial for p in d.rglob("*") if ".advtok-scratch" in p.parts]))
+
+    encode_dataset(FIXTURE, tok, out, engine="ray", ray_address=bare_cluster, progress=progress)
+    [(partial, scratch)] = looked
+    assert partial and scratch == []
+    encode_dataset(FIXTURE, tok, tmp_path / "local")
+    assert tree_hash(out) == tree_hash(tmp_path / "local")
+
+
+def test_fit_passes_after_the_first_take_the_actions_from_rays_store(bare_cluster, tmp_path):
+    """Quantiles take several passes: once the first is over, the data files are moved away, and the fit
+    still saves what the local fit saves (the further passes did not read the files again)."""
+    from advtok.lerobot import fit_dataset
+
+    ds, hidden = tmp_path / "ds", tmp_path / "hidden"
+    shutil.copytree(FIXTURE, ds)
+    args = dict(scheme="bins", horizon=5, normalization="quantile", max_chunks=500)
+    fit_dataset(ds, tmp_path / "local", **args)
+
+    def progress(stage, done, total):
+        if stage == "statistics" and not hidden.exists():  # the first pass is over
+            (ds / "data").rename(hidden)
+
+    fit_dataset(ds, tmp_path / "ray", engine="ray", ray_address=bare_cluster, progress=progress, **args)
+    assert hidden.is_dir() and not (ds / "data").exists()
+    assert tree_hash(tmp_path / "ray") == tree_hash(tmp_path / "local")

@@ -93,6 +93,7 @@ class _Task:
     fn: Callable
     arg: object
     merge: Callable | None = None
+    kept: engines.Kept | None = None  # the group's action columns, kept by the engine since the first pass (Ray)
 
     @property
     def src(self) -> str:
@@ -100,9 +101,17 @@ class _Task:
 
 
 def _run_task(task: _Task):
-    """A work unit: read each file of the group and apply the task's function, in file order."""
-    results = (task.fn(u, read_actions(u, u.file), task.arg) for u in task.units)
+    """A work unit: read each file of the group (or take its kept actions) and apply the task's function, in file order."""
+    actions = task.kept.get() if task.kept is not None else (read_actions(u, u.file) for u in task.units)
+    results = (task.fn(u, a, task.arg) for u, a in zip(task.units, actions))
     return list(results) if task.merge is None else functools.reduce(task.merge, results)
+
+
+def _first_pass_keeping(task: _Task):
+    """``_run_task`` for an engine that keeps results for later tasks (``engines.keeps``): the results, and the
+    files' action columns, which the further passes then take from the engine instead of reading the files again."""
+    actions = [read_actions(u, u.file) for u in task.units]
+    return [task.fn(u, a, task.arg) for u, a in zip(task.units, actions)], actions
 
 
 def _sample(unit: FitFile, actions: np.ndarray, mode: str | None):
@@ -195,7 +204,8 @@ def fit_dataset(
         units = [replace(u, picks=keep[a:b] - o) for u, a, b, o in zip(units, cuts[:-1], cuts[1:], offsets)]
 
     # The first pass reads each file once: its mergeable summary, and the sampled windows (at most max_chunks).
-    # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded.
+    # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded
+    # (with Ray they take it from its object store instead).
     with engines.pool(engine, lambda: nullcontext(None), ray_address=ray_address) as pool:
         if pool is None:  # a unit per file: the bars move file by file
             grouped = [[u] for u in units]
@@ -203,11 +213,17 @@ def fit_dataset(
             grouped = engines.groups(units, [u.file.rows * u.action_dim for u in units], parts=2 * pool.slots,
                                      batch=VALUES_PER_TASK)
 
-        def tasks(fn, arg, merge=None) -> list:
-            return [_Task(tuple(g), fn, arg, merge) for g in grouped]
+        def tasks(fn, arg, merge=None, kept=None) -> list:
+            return [_Task(tuple(g), fn, arg, merge, k) for g, k in zip(grouped, kept or [None] * len(grouped))]
 
-        first = [r for part in engines.run(_run_task, tasks(_sample, normalization), pool, "read", progress,
-                                           size=lambda t: len(t.units)) for r in part]
+        # Ray keeps each group's action columns in its object store for the further passes (spilled to disk when it
+        # fills); this process reads them again each pass, so its memory stays bounded.
+        keeping = engines.keeps(pool)
+        parts = engines.run(_first_pass_keeping if keeping else _run_task, tasks(_sample, normalization), pool, "read",
+                            progress, size=lambda t: len(t.units), split=keeping)
+        held = [k for _, k in parts] if keeping else None
+        first = [r for part in parts for r in (part[0] if keeping else part)]
+        del parts
         summaries = [summary for summary, _ in first]
         chunks = np.concatenate([c for _, c in first if len(c)])
         del first
@@ -215,10 +231,11 @@ def fit_dataset(
         grouped = [[replace(u, picks=None) for u in g] for g in grouped]
 
         def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
-            return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
+            return engines.run(_run_task, tasks(_apply, (fn, arg), merge, held), pool, "statistics", progress,
                                size=lambda t: len(t.units), merge=merge)
 
         stats = dataset_statistics(map_files, normalization, summaries)
+        del held  # the kept actions leave Ray's store
 
     names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
     names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
