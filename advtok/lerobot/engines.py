@@ -6,7 +6,10 @@ it; a pool has ``submit(fn, item) -> concurrent.futures.Future``, so the same
 drives this process, a process pool and Ray alike. ``groups`` cuts the files
 into tasks that each carry enough work to pay for a task's overhead, and
 ``share`` sends a large object (a tokenizer) to the workers once rather than
-with every task. A Ray pool runs every unit as a Ray task:
+with every task. With ``run(..., split=True)`` a unit returns (small, kept): on
+Ray ``kept`` (encode's token arrays, fit's action columns) stays in the object
+store, only ``small`` reaches the driver, and a later unit reads ``kept`` from
+the store (``Kept``) instead of a file. A Ray pool runs every unit as a Ray task:
 
 - ``address=None`` starts a local Ray instance for the command (``num_cpus``,
   no dashboard, every server on 127.0.0.1) and stops it at the end; an address
