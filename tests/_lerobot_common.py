@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import atexit
+import contextlib
 import hashlib
+import io
 import json
 import shutil
 import tempfile
@@ -18,6 +20,22 @@ FIXTURE = REPO / "fixtures" / "tiny-lerobot"
 SCHEMES = ("fast", "textual-fast", "bins", "vla0")
 HORIZON = 5  # ADV's shortest chunk; keeps the vla0 text (H*D numbers per frame) cheap to decode
 FIT_CHUNKS = 3000  # keeps the whole suite fast; fitting quality is not what these tests check
+
+
+def run_here(*args, check=None) -> tuple[int, str, str]:
+    """A command through the console script's own ``main`` in this process: (exit code, stdout, stderr).
+
+    For further variants of a case that a test already runs through the installed script (each start of
+    it costs about 0.7 s of imports); ``main`` is the whole command, only the process is not new.
+    """
+    from advtok.cli.app import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    if check is not None:
+        assert code == check, (code, out.getvalue(), err.getvalue())
+    return code, out.getvalue(), err.getvalue()
 
 
 def shared_datasets() -> list[Path]:

@@ -178,6 +178,7 @@ def test_a_cut_escape_is_a_decode_error():
 
 # -- the claim on real data: default fit-bpe + encode through the installed command ------------
 
+from _lerobot_common import action_key, run_here  # noqa: E402
 from conftest import needs_shared, shared_datasets  # noqa: E402
 
 ADVTOK = Path(sys.executable).parent / "advtok"
@@ -187,15 +188,15 @@ ADVTOK = Path(sys.executable).parent / "advtok"
 FIT_SAMPLE = {"fast": (), "textual-fast": ("--max-chunks", 3000)}
 
 
-def _action_key(root: Path) -> str:
-    prov = root / "PROVENANCE.json"
-    return json.loads(prov.read_text()).get("action_key", "action") if prov.is_file() else "action"
-
-
-def _cli(*args) -> dict:
-    proc = subprocess.run([str(ADVTOK), *map(str, args), "--json"], capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return json.loads(proc.stdout)
+def _cli(script: bool, *args) -> dict:
+    """The command's --json summary, through the installed script or (``script`` false) its ``main`` here."""
+    if script:
+        proc = subprocess.run([str(ADVTOK), *map(str, args), "--json"], capture_output=True, text=True, timeout=900)
+        code, stdout, stderr = proc.returncode, proc.stdout, proc.stderr
+    else:
+        code, stdout, stderr = run_here(*args, "--json")
+    assert code == 0, stderr[-2000:]
+    return json.loads(stdout)
 
 
 @needs_shared
@@ -204,14 +205,17 @@ def _cli(*args) -> dict:
 def test_default_fit_and_encode_keep_every_frame_within_the_bound(root, scheme, tmp_path):
     from advtok.report.check import check_encoded
 
-    key = _action_key(root)
-    fit = _cli("fit-bpe", root, "--out", tmp_path / "tok", "--scheme", scheme, "--action-key", key,
+    # The first dataset goes through the installed command; the others run the same main in this process,
+    # which skips a start-up's imports (about 0.7 s each) and nothing of the commands.
+    script = root == shared_datasets()[0]
+    key = action_key(root)
+    fit = _cli(script, "fit-bpe", root, "--out", tmp_path / "tok", "--scheme", scheme, "--action-key", key,
                *FIT_SAMPLE[scheme])
     assert fit["clipped"]["normalization_total"] == 0 and fit["clipped"]["code_range"] == 0, fit["clipped"]
     assert fit["roundtrip"]["evaluated_chunks"] == fit["chunks_fitted"]
     assert fit["roundtrip"]["max_error_normalized"] <= fit["bound"]["value"] + 1e-9
 
-    enc = _cli("encode", root, "--tokenizer", tmp_path / "tok", "--out", tmp_path / "enc")
+    enc = _cli(script, "encode", root, "--tokenizer", tmp_path / "tok", "--out", tmp_path / "enc")
     assert enc["clipped"]["normalization_total"] == 0 and enc["clipped"]["code_range"] == 0, enc["clipped"]
     meta = json.loads((tmp_path / "enc" / "meta" / "advtok.json").read_text())
     assert meta["stats"]["clipped_share"] == 0.0 and not any("clipped" in w for w in meta["warnings"])

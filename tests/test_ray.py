@@ -1,8 +1,8 @@
 """``encode --engine ray``: a real Ray runs the per-file work units and writes what ``--engine local`` writes.
 
 A local Ray instance of 2 CPUs lives for the module (started on 127.0.0.1 and
-shut down at the end); a two-node ``ray.cluster_utils.Cluster`` (1 CPU each, on
-127.0.0.1) runs in a helper process that the tests start and stop.
+shut down at the end); the console-script cases start and stop their own. The
+two-node ``ray.cluster_utils.Cluster`` is tests/test_ray_cluster.py's.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ if importlib.util.find_spec("ray") is None:
 
 import pyarrow.parquet as pq  # noqa: E402
 
-from _lerobot_common import DATA, REPO, SCHEMES, action_key, encoded, fitted, needs_shared, shared_datasets, tree_hash  # noqa: E402
+from _lerobot_common import (DATA, REPO, SCHEMES, action_key, encoded, fitted, needs_shared, run_here,  # noqa: E402
+                             shared_datasets, tree_hash)
 from advtok.errors import AdvtokError, DatasetError, MissingExtraError  # noqa: E402
 from advtok.lerobot import DatasetWarning, encode_dataset, engines  # noqa: E402
 
@@ -225,30 +226,36 @@ def test_unreachable_ray_address_is_one_line_exit_1(tmp_path):
 
 
 def test_without_ray_the_error_names_the_extra(tmp_path):
-    """A process where ``import ray`` fails: one line naming advtok[ray], exit 1."""
-    code = ("import sys; sys.modules['ray'] = None\n"
+    """A process where ``import ray`` fails: one line naming advtok[ray], exit 1, from each command."""
+    from advtok.lerobot import fit_dataset
+
+    assert issubclass(MissingExtraError, AdvtokError)
+    fixture = str(REPO / "fixtures" / "tiny-lerobot")
+    fit_dataset(fixture, tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
+    out = str(tmp_path / "out")
+    commands = [["encode", fixture, "-t", str(tmp_path / "tok"), "--out", out], ["fit-bpe", fixture, "--out", out],
+                ["report", fixture, "--schemes", "bins", "--json-out", out]]
+    # One process: the library's import of ray, then each command's main in turn; each prints what it gave.
+    code = ("import contextlib, io, json, sys; sys.modules['ray'] = None\n"
             "from advtok.lerobot import engines\n"
             "try:\n"
             "    engines._import_ray(True)\n"
             "except Exception as exc:\n"
-            "    print(type(exc).__name__, exc)\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.stdout.startswith("MissingExtraError ") and "pip install 'advtok[ray]'" in r.stdout, r.stdout + r.stderr
-    assert issubclass(MissingExtraError, AdvtokError)
-    from advtok.lerobot import fit_dataset
-
-    fixture = str(REPO / "fixtures" / "tiny-lerobot")
-    fit_dataset(fixture, tmp_path / "tok", horizon=5, vocab_size=128, max_chunks=500)
-    out = str(tmp_path / "out")
-    for args in (["encode", fixture, "-t", str(tmp_path / "tok"), "--out", out], ["fit-bpe", fixture, "--out", out],
-                 ["report", fixture, "--schemes", "bins", "--json-out", out]):
-        cli = ("import sys; sys.modules['ray'] = None\n"
-               "from advtok.cli.app import main\n"
-               f"sys.exit(main({args + ['--engine', 'ray']!r}))\n")
-        r = subprocess.run([sys.executable, "-c", cli], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, (args[0], r.stderr)
-        assert "pip install 'advtok[ray]'" in r.stderr, (args[0], r.stderr)
-        _nothing_at(tmp_path / "out")
+            "    print(json.dumps([type(exc).__name__, str(exc)]), flush=True)\n"
+            "from advtok.cli.app import main\n"
+            f"for args in {[args + ['--engine', 'ray'] for args in commands]!r}:\n"
+            "    err = io.StringIO()\n"
+            "    with contextlib.redirect_stderr(err):\n"
+            "        rc = main(args)\n"
+            "    print(json.dumps([args[0], rc, err.getvalue()]), flush=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    results = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [c[0] for c in results] == ["MissingExtraError", "encode", "fit-bpe", "report"], r.stdout + r.stderr
+    assert "pip install 'advtok[ray]'" in results[0][1], results[0]
+    for command, rc, err in results[1:]:
+        assert rc == 1 and len(err.strip().splitlines()) == 1, (command, err)
+        assert "pip install 'advtok[ray]'" in err, (command, err)
+    _nothing_at(tmp_path / "out")  # the commands' --out (and report's --json-out)
 
 
 def _sessions() -> set[str]:
@@ -289,70 +296,6 @@ def test_console_script_starts_and_stops_its_own_ray(tmp_path):
     assert not _processes_of(session), "the command's Ray processes outlived it"  # ...and stopped with it
 
 
-CLUSTER = r"""
-import sys
-from advtok.lerobot import engines
-ray = engines._import_ray(loopback=True)
-from ray.cluster_utils import Cluster
-cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-cluster.add_node(num_cpus=1)
-cluster.wait_for_nodes()
-print(cluster.address, flush=True)
-sys.stdin.readline()  # until the test is done
-cluster.shutdown()
-print("stopped", flush=True)
-"""
-
-
-@pytest.fixture(scope="module")
-def two_nodes():
-    """A two-node Ray cluster (1 CPU each, on 127.0.0.1) in a helper process; yields its address."""
-    proc = subprocess.Popen([sys.executable, "-c", CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    try:
-        address = proc.stdout.readline().strip()
-        if not address:
-            pytest.skip("a two-node ray.cluster_utils.Cluster did not start on this machine")
-        assert address.startswith("127.0.0.1:"), address
-        assert set(_listening(int(address.rsplit(":", 1)[1]))) <= LOOPBACK
-        yield address
-    finally:
-        if proc.poll() is None:
-            proc.stdin.write("\n")
-            proc.stdin.flush()
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-
-@needs_shared()
-@pytest.mark.parametrize("name,scheme", [("dobot-cr5-81", "fast"), ("lingzu-humanoid-50", "bins")])
-def test_two_node_cluster_through_the_console_script(name, scheme, two_nodes, tmp_path):
-    root = DATA / name
-    out = tmp_path / "ray"
-    r = _run_cli("encode", root, "-t", fitted(root, scheme), "--out", out, "--engine", "ray",
-                 "--ray-address", two_nodes, "--json")
-    assert r.returncode == 0, r.stderr
-    assert tree_hash(out) == tree_hash(encoded(root, scheme))
-
-
-@needs_shared()
-@pytest.mark.parametrize("command", ["encode", "fit-bpe"])
-def test_two_node_cluster_failing_file_is_one_line_and_leaves_nothing(command, two_nodes, tmp_path):
-    ds = tmp_path / "ds"
-    shutil.copytree(LINGZU, ds)
-    bad = _corrupt_actions(ds, "data/chunk-000/file-033.parquet", action_key(LINGZU))
-    out = tmp_path / "out"
-    args = ["-t", fitted(LINGZU, "fast")] if command == "encode" else ["--action-key", action_key(LINGZU), "--scheme", "bins"]
-    r = _run_cli(command, ds, *args, "--out", out, "--engine", "ray", "--ray-address", two_nodes)
-    assert r.returncode == 1
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"error: {bad}: "), r.stderr
-    _nothing_at(out)
-
-
 @needs_shared()
 def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_path):
     import signal
@@ -383,42 +326,6 @@ def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_pa
     r = _run_cli("encode", src, "-t", tok, "--out", out)
     assert r.returncode == 0, r.stderr
     assert not partial.exists() and (out / "meta" / "info.json").is_file()
-
-
-# fit-bpe --engine ray: the passes over the files run as tasks on the two-node cluster, and the saved
-# tokenizer is the local one byte for byte. (Both runs go through the console script.)
-FIT_CASES = [("dobot-cr5-81", "fast", "auto"), ("dobot-cr5-81", "bins", "meanstd"), ("lingzu-humanoid-50", "bins", "auto"),
-             ("gr1-sim-picknplace", "vla0", "auto"), ("so101-bimanual-cloth", "textual-fast", "auto")]
-
-
-def _fit_cli(root: Path, out: Path, scheme: str, normalization: str, *extra):
-    key = action_key(root) if root.parent == DATA else "action"
-    args = ["fit-bpe", root, "--out", out, "--scheme", scheme, "--horizon", "5", "--action-key", key,
-            "--normalization", normalization, "--max-chunks", "3000", "--json", *extra]
-    if scheme in ("fast", "textual-fast"):
-        args += ["--vocab-size", "256"]
-    r = _run_cli(*args)
-    assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout)
-    summary.pop("tokenizer_dir")
-    return summary
-
-
-def _fit_both(root: Path, scheme: str, normalization: str, address: str, tmp_path: Path) -> None:
-    local = _fit_cli(root, tmp_path / "local", scheme, normalization)
-    ray = _fit_cli(root, tmp_path / "ray", scheme, normalization, "--engine", "ray", "--ray-address", address)
-    assert tree_hash(tmp_path / "ray") == tree_hash(tmp_path / "local")
-    assert ray == local
-
-
-@needs_shared()
-@pytest.mark.parametrize("name,scheme,normalization", FIT_CASES, ids=["-".join(c) for c in FIT_CASES])
-def test_fit_bpe_ray_saves_the_bytes_local_saves(name, scheme, normalization, two_nodes, tmp_path):
-    _fit_both(DATA / name, scheme, normalization, two_nodes, tmp_path)
-
-
-def test_fit_bpe_ray_on_the_fixture(two_nodes, tmp_path):
-    _fit_both(REPO / "fixtures" / "tiny-lerobot", "fast", "auto", two_nodes, tmp_path)
 
 
 @needs_shared()
@@ -456,66 +363,5 @@ def test_unreachable_ray_address_fit_and_report(command, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: --ray-address 127.0.0.1:") and "no Ray cluster answers" in lines[0], r.stderr
     assert time.monotonic() - t0 < 30
     _nothing_at(out)
-    r = _run_cli(command, fixture, *args, "--ray-address", "127.0.0.1:1")  # without --engine ray
-    assert r.returncode == 1 and r.stderr.strip() == "error: --ray-address needs --engine ray; add it, or drop --ray-address.", r.stderr
-
-
-# report --engine ray: the round trips and the stored-token check run as tasks; every number equals local's.
-REPORT_CASES = [("lingzu-humanoid-50", ["--schemes", "bins,fast", "--sweep", "bins=16,64", "--stride", "3"]),
-                ("gr1-sim-picknplace", ["--schemes", "vla0,textual-fast", "--holdout", "0.2"])]
-
-
-def _report_cli(root: Path, *args) -> tuple[int, dict]:
-    r = _run_cli("report", root, "--json", *args)
-    assert r.returncode in (0, 1) and r.stdout, r.stderr
-    report = json.loads(r.stdout)
-    for m in report["schemes"]:
-        m.pop("throughput")  # measured seconds: the one field that differs from run to run
-    return r.returncode, report
-
-
-def _report_both(root: Path, address: str, *args) -> dict:
-    rc, local = _report_cli(root, *args)
-    rc_ray, ray = _report_cli(root, *args, "--engine", "ray", "--ray-address", address)
-    assert (rc_ray, ray) == (rc, local)
-    return local
-
-
-@needs_shared()
-@pytest.mark.parametrize("name,args", REPORT_CASES, ids=[c[0] for c in REPORT_CASES])
-def test_report_ray_equals_local(name, args, two_nodes):
-    report = _report_both(DATA / name, two_nodes, "--action-key", action_key(DATA / name), "--horizon", "5", *args)
-    assert report["schemes"] and all(m["n_chunks"] > 0 for m in report["schemes"])
-
-
-def test_report_ray_on_the_fixture_and_an_npy(two_nodes, tmp_path):
-    import numpy as np
-
-    _report_both(REPO / "fixtures" / "tiny-lerobot", two_nodes, "--schemes", "fast,bins")
-    x = np.cumsum(np.random.default_rng(0).normal(size=(900, 8, 3)), axis=1)
-    np.save(tmp_path / "chunks.npy", x)
-    _report_both(tmp_path / "chunks.npy", two_nodes, "--schemes", "bins")
-
-
-@needs_shared()
-def test_report_ray_checks_stored_tokens_as_local_does(two_nodes, tmp_path):
-    """Every 50th frame of an encoded copy gets a token_len past the token width: more failures than the
-    report lists, in every range the check is cut into. Ray's merged ranges list the same first ones."""
-    import numpy as np
-    import pyarrow as pa
-
-    root = tmp_path / "enc"
-    shutil.copytree(encoded(LINGZU, "bins"), root)
-    row = 0
-    for path in sorted((root / "data").rglob("*.parquet")):
-        t = pq.read_table(path)
-        lens = t.column("action.token_len").to_numpy().copy()
-        bad = (np.arange(len(lens)) + row) % 50 == 0
-        lens[bad] = 10_000
-        row += len(lens)
-        i = t.schema.get_field_index("action.token_len")
-        pq.write_table(t.set_column(i, t.schema.field(i), pa.array(lens, pa.int32())), path)
-    report = _report_both(root, two_nodes)
-    check = report["check"]
-    assert not check["ok"] and check["counts"]["bad_length"] == check["frames_failed"] == len(range(0, row, 50))
-    assert [f["row"] for f in check["failures"]] == list(range(0, row, 50))[:200]
+    code, _, err = run_here(command, fixture, *args, "--ray-address", "127.0.0.1:1")  # without --engine ray
+    assert code == 1 and err.strip() == "error: --ray-address needs --engine ray; add it, or drop --ray-address.", err

@@ -8,6 +8,7 @@ shared datasets and to download what the commands wrote.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import random
@@ -114,6 +115,26 @@ def s3():
         server.stop()
 
 
+_IN_STORE: dict = {}  # (server port, dataset) -> (bucket, seconds its encode took), for the module's server
+
+
+def encoded_in_store(s3, name: str) -> tuple[str, float]:
+    """A bucket holding ``ds`` (the shared dataset ``name``), ``tok`` (its fast tokenizer) and ``out``, encoded
+    store to store through the console script, once per server; with the seconds that encode took."""
+    from _lerobot_common import fitted
+
+    key = (s3.port, name)
+    if key not in _IN_STORE:
+        bucket = s3.bucket(f"enc-{name}")
+        s3.upload(DATA / name, f"{bucket}/ds")
+        s3.upload(fitted(DATA / name, "fast"), f"{bucket}/tok")
+        t0 = time.monotonic()
+        run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
+            "--workers", "2", env=s3.env())
+        _IN_STORE[key] = bucket, time.monotonic() - t0
+    return _IN_STORE[key]
+
+
 def run(*args, env, timeout=300, check=True):
     proc = subprocess.run([str(ADVTOK), *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout)
     if check:
@@ -172,13 +193,9 @@ def test_local_paths_stay_paths_and_uris_name_their_filesystem():
 @needs_shared()
 @pytest.mark.parametrize("name", ["so101-record-test", "dobot-cr5-81"])  # v3.0 (one data file), v2.1 (81 files)
 def test_encode_s3_to_s3_gives_the_local_encode_byte_for_byte(s3, tmp_path, name):
-    from _lerobot_common import encoded, fitted
+    from _lerobot_common import encoded
 
-    bucket = s3.bucket(f"enc-{name}")
-    s3.upload(DATA / name, f"{bucket}/ds")
-    s3.upload(fitted(DATA / name, "fast"), f"{bucket}/tok")
-    run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
-        env=s3.env())
+    bucket, _ = encoded_in_store(s3, name)
     assert ".advtok-partial" not in s3.keys(f"{bucket}/out")
     got = s3.download(f"{bucket}/out", tmp_path / "out")
     _same_output(got, encoded(DATA / name, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
@@ -191,14 +208,8 @@ def test_encode_s3_to_s3_gives_the_local_encode_byte_for_byte(s3, tmp_path, name
 
 @needs_shared()
 def test_lerobot_loads_the_output_encoded_in_s3(s3, tmp_path):
-    from _lerobot_common import fitted
-
     loader = pytest.importorskip("test_lerobot_loader")  # skips where lerobot cannot be imported
-    bucket = s3.bucket("loader")
-    s3.upload(DATASET, f"{bucket}/ds")
-    s3.upload(fitted(DATASET, "fast"), f"{bucket}/tok")
-    run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
-        env=s3.env())
+    bucket, _ = encoded_in_store(s3, DATASET.name)  # the output the byte-for-byte test checked
     got = s3.download(f"{bucket}/out", tmp_path / "out")
     root, repo_id, dst = loader._loadable_copy(got, "s3-so101")
     fps = json.loads((DATASET / "meta" / "info.json").read_text())["fps"]
@@ -235,18 +246,13 @@ def test_fit_bpe_from_s3_to_s3_equals_the_local_fit_and_encode_takes_it(s3, tmp_
 
 @needs_shared()
 def test_a_killed_encode_leaves_nothing_finished_looking_and_a_rerun_succeeds(s3, tmp_path):
-    from _lerobot_common import encoded, fitted
+    from _lerobot_common import encoded
 
     name = "dobot-cr5-81"  # 81 data files and 86 in all: a kill lands among the writes
-    bucket = s3.bucket("kill")
-    s3.upload(DATA / name, f"{bucket}/ds")
-    s3.upload(fitted(DATA / name, "fast"), f"{bucket}/tok")
+    # The byte-for-byte test's output (and how long its encode took); each kill round starts without it.
+    bucket, took = encoded_in_store(s3, name)
     cmd = [str(ADVTOK), "encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out",
            f"s3://{bucket}/out", "--workers", "2"]
-    run(*cmd[1:], env=s3.env())
-    t0 = time.monotonic()
-    run(*cmd[1:], "--overwrite", env=s3.env())  # timed warm; and a replaced output is whole too
-    took = time.monotonic() - t0
 
     def kill_at(seconds: float) -> tuple[int, list[str]]:
         for key in s3.keys(f"{bucket}/out"):  # each round starts with nothing at --out
@@ -265,14 +271,20 @@ def test_a_killed_encode_leaves_nothing_finished_looking_and_a_rerun_succeeds(s3
             return sorted(set(keys) - {".advtok-partial"}) == whole and (code == -signal.SIGKILL or keys == whole)
         return code == -signal.SIGKILL
 
-    rng = random.Random(11)
-    for _ in range(2):
-        code, keys = kill_at(rng.uniform(0.2, 1.0) * took)
-        assert looks_right(code, keys), (code, keys)
-    for moment in (0.6, 0.4, 0.25, 0.15):  # leave the rerun a dead run's partial output
+    code, keys = kill_at(random.Random(11).uniform(0.6, 1.0) * took)  # late: near (or past) the commit
+    assert looks_right(code, keys), (code, keys)
+    # Then a kill that leaves the rerun a dead run's partial output: halve the window between a moment that
+    # was too early (nothing written yet) and one too late (finished), whatever the machine's load.
+    early, late = 0.0, 1.5
+    for _ in range(8):
+        moment = (early + late) / 2
         code, keys = kill_at(moment * took)
         assert looks_right(code, keys), (code, keys)
-        if "meta/info.json" not in keys and len(keys) > 1:
+        if "meta/info.json" in keys:
+            late = moment
+        elif len(keys) <= 1:
+            early = moment
+        else:
             break
     assert ".advtok-partial" in keys and "meta/info.json" not in keys, (code, keys)
     run(*cmd[1:], env=s3.env())  # the rerun takes over the dead run's leftovers, without --overwrite
@@ -292,7 +304,8 @@ def _scratch_left(s3, prefix: str) -> list[str]:
 def test_ray_encode_s3_to_s3_keeps_its_token_files_in_the_store(s3, tmp_path):
     """The token files between encode's two stages lie under the unfinished output in the store, where every node
     of a cluster reaches them, not in the driver's temporary folder; the finished output holds none of them."""
-    pytest.importorskip("ray", reason="ray is not installed (pip install 'advtok[ray]')")
+    if importlib.util.find_spec("ray") is None:  # not imported here: this process may join a Ray in another file
+        pytest.skip("ray is not installed (pip install 'advtok[ray]')")
     from _lerobot_common import encoded, fitted
 
     bucket = s3.bucket("ray-enc")

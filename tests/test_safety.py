@@ -8,9 +8,7 @@ process (``run_here``); kills, stops and the Ctrl-C always use a real process.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import io
 import json
 import os
 import random
@@ -29,8 +27,8 @@ import pyarrow.compute as pc  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 import advtok  # noqa: E402
+from _lerobot_common import run_here  # noqa: E402
 from advtok import atomic  # noqa: E402
-from advtok.cli.app import main  # noqa: E402
 from advtok.errors import OutputError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,16 +43,6 @@ def run(*args, cwd=None, check=None):
     if check is not None:
         assert proc.returncode == check, (proc.returncode, proc.stdout, proc.stderr)
     return proc.returncode, proc.stdout, proc.stderr
-
-
-def run_here(*args, check=None):
-    """``run`` through the console script's own ``main`` in this process: (exit code, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main([str(a) for a in args])
-    if check is not None:
-        assert code == check, (code, out.getvalue(), err.getvalue())
-    return code, out.getvalue(), err.getvalue()
 
 
 def refused(proc, *needles):
