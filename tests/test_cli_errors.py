@@ -3,6 +3,10 @@
 Usage errors print click's usage line and message and exit 2; data, library and OS errors print
 one red line and exit 1; options that do not apply to the chosen scheme are refused; every
 command's --help shows its defaults. None of it ever prints a traceback.
+
+Usage errors run the installed script (click names the program after it). Of the other tests,
+the first case runs the script and the further ones (the same rendering of another mistake) the
+script's own ``main`` in this process, which skips only a start-up's imports (about 0.5 s each).
 """
 
 from __future__ import annotations
@@ -18,16 +22,39 @@ import pytest
 
 pytest.importorskip("pyarrow", reason="the lerobot extra (pyarrow) is not installed")
 
-from _lerobot_common import FIXTURE, tree_hash  # noqa: E402
+from _lerobot_common import FIXTURE, run_here, tree_hash  # noqa: E402
 
 ADVTOK = Path(sys.executable).parent / "advtok"
 COMMANDS = ("fit-bpe", "encode", "report", "export")
 
 
-def run(*args, cwd=None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, COLUMNS="200", NO_COLOR="1")
-    return subprocess.run([str(ADVTOK), *map(str, args)], capture_output=True, text=True, timeout=300,
-                          cwd=cwd, env=env)
+ENV = {"COLUMNS": "200", "NO_COLOR": "1"}
+
+
+def run(*args, cwd=None, here=False) -> subprocess.CompletedProcess:
+    """The console script in ``cwd``; with ``here``, its ``main`` in this process (same environment and folder)."""
+    if not here:
+        return subprocess.run([str(ADVTOK), *map(str, args)], capture_output=True, text=True, timeout=300,
+                              cwd=cwd, env=dict(os.environ, **ENV))
+    old_env, old_cwd = {k: os.environ.get(k) for k in ENV}, os.getcwd()
+    os.environ.update(ENV)
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        code, out, err = run_here(*args)
+    finally:
+        os.chdir(old_cwd)
+        for k, v in old_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def later_case(request) -> bool:
+    """Whether this is not the first case of its parametrized test (those run ``here``)."""
+    return any(i for i in request.node.callspec.indices.values())
 
 
 def assert_usage_error(res, *needles):
@@ -82,7 +109,7 @@ def test_the_console_script_is_installed():
     (["report", FIXTURE, "--json", "{tmp}/r.json"], "use --json-out FILE"),
 ])
 def test_usage_errors_print_the_usage_line_and_exit_2(tmp_path, args, needle):
-    res = run(*[str(a).format(tmp=tmp_path) for a in args], cwd=tmp_path)
+    res = run(*[str(a).format(tmp=tmp_path) for a in args], cwd=tmp_path)  # the script: click names the program
     assert_usage_error(res, needle)
     assert not (tmp_path / "o").exists() and not (tmp_path / "r.json").exists()
 
@@ -97,9 +124,9 @@ def test_usage_errors_print_the_usage_line_and_exit_2(tmp_path, args, needle):
     (["--scheme", "fast", "--vlm-tokenizer", "qwen2.5"], ["--vlm-tokenizer='qwen2.5'", "fast scheme"]),
     (["--scheme", "bins", "--compat", "pi-fast"], ["--compat='pi-fast'", "'bins'"]),
 ])
-def test_options_that_do_not_apply_to_the_scheme_are_refused(tmp_path, fixture_hash, args, needles):
+def test_options_that_do_not_apply_to_the_scheme_are_refused(tmp_path, fixture_hash, args, needles, request):
     out = tmp_path / "tok"
-    res = run("fit-bpe", FIXTURE, "--out", out, "--horizon", "5", *args, cwd=tmp_path)
+    res = run("fit-bpe", FIXTURE, "--out", out, "--horizon", "5", *args, cwd=tmp_path, here=later_case(request))
     assert_one_error_line(res, *needles)
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name != "tok"]
     assert tree_hash(FIXTURE) == fixture_hash
@@ -141,9 +168,10 @@ def test_the_cli_offers_the_registry_s_schemes():
 
 
 @pytest.mark.parametrize("workers", ["0", "-1"])
-def test_encode_refuses_fewer_than_one_worker(tmp_path, bins_tok, workers):
+def test_encode_refuses_fewer_than_one_worker(tmp_path, bins_tok, workers, request):
     out = tmp_path / "out"
-    res = run("encode", FIXTURE, "--tokenizer", bins_tok, "--out", out, "--workers", workers, cwd=tmp_path)
+    res = run("encode", FIXTURE, "--tokenizer", bins_tok, "--out", out, "--workers", workers, cwd=tmp_path,
+              here=later_case(request))
     assert_one_error_line(res, "--workers", workers)
     assert not out.exists()
 
@@ -151,11 +179,11 @@ def test_encode_refuses_fewer_than_one_worker(tmp_path, bins_tok, workers):
 def test_a_path_under_a_regular_file_is_one_line(tmp_path, bins_tok, fixture_hash):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder\n")
-    for args in (["fit-bpe", FIXTURE, "--out", blocker / "tok", "--scheme", "bins"],
-                 ["encode", FIXTURE, "--tokenizer", bins_tok, "--out", blocker / "out"],
-                 ["report", FIXTURE, "--tokenizer", bins_tok, "--html", blocker / "r.html"],
-                 ["report", FIXTURE, "--tokenizer", bins_tok, "--json-out", blocker / "r.json"]):
-        res = run(*args, cwd=tmp_path)
+    for i, args in enumerate((["fit-bpe", FIXTURE, "--out", blocker / "tok", "--scheme", "bins"],
+                              ["encode", FIXTURE, "--tokenizer", bins_tok, "--out", blocker / "out"],
+                              ["report", FIXTURE, "--tokenizer", bins_tok, "--html", blocker / "r.html"],
+                              ["report", FIXTURE, "--tokenizer", bins_tok, "--json-out", blocker / "r.json"])):
+        res = run(*args, cwd=tmp_path, here=i > 0)
         # Whether the library names the problem itself or the OS does, the user gets one line with the path.
         assert_one_error_line(res, str(blocker))
     assert blocker.read_text() == "not a folder\n"
@@ -203,12 +231,12 @@ OFF_WHEN_ABSENT = {"--horizon-seconds", "--tokenizer", "--schemes", "--json-out"
 
 
 @pytest.mark.parametrize("command", COMMANDS)
-def test_help_shows_every_default(command):
+def test_help_shows_every_default(command, request):
     import typer
 
     from advtok.cli.app import app
 
-    res = run(command, "--help")
+    res = run(command, "--help", here=later_case(request))
     assert res.returncode == 0, res.stderr
     blocks = _help_blocks(res.stdout)
     click_command = typer.main.get_command(app).commands[command]

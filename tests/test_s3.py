@@ -27,7 +27,7 @@ import pytest
 pafs = pytest.importorskip("pyarrow.fs")
 pytest.importorskip("moto.server", reason="moto's server is in the test extra: pip install 'moto[server]'")
 
-from _lerobot_common import DATA, action_key, needs_shared, tree_hash  # noqa: E402
+from _lerobot_common import DATA, action_key, needs_shared, run_here, tree_hash  # noqa: E402
 
 ADVTOK = Path(sys.executable).parent / "advtok"
 DATASET = DATA / "so101-record-test"  # v3.0, so lerobot 0.4.4 loads the output as it is
@@ -135,8 +135,22 @@ def encoded_in_store(s3, name: str) -> tuple[str, float]:
     return _IN_STORE[key]
 
 
-def run(*args, env, timeout=300, check=True):
-    proc = subprocess.run([str(ADVTOK), *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout)
+def run(*args, env, timeout=300, check=True, here=False):
+    """The console script with environment ``env``; with ``here``, its ``main`` in this process, with env's AWS
+    variables in place of this process's own for the call (for further variants of a case the script ran)."""
+    if here:
+        saved = {k: v for k, v in os.environ.items() if k.startswith("AWS_")}
+        for k in saved:
+            del os.environ[k]
+        os.environ.update({k: v for k, v in env.items() if k.startswith("AWS_")})
+        try:
+            proc = subprocess.CompletedProcess(args, *run_here(*args))
+        finally:
+            for k in [k for k in os.environ if k.startswith("AWS_")]:
+                del os.environ[k]
+            os.environ.update(saved)
+    else:
+        proc = subprocess.run([str(ADVTOK), *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout)
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
@@ -367,26 +381,29 @@ def test_bad_requests_are_one_line_errors(s3, tmp_path):
     s3.upload(DATASET, f"{bucket}/ds")
     s3.upload(fitted(DATASET, "fast"), f"{bucket}/tok")
     tok, env = f"s3://{bucket}/tok", s3.env()
-    encode = lambda src, out, *more: run("encode", src, "--tokenizer", tok, "--out", out, *more, env=env,  # noqa: E731
-                                         check=False)
-    one_line_error(encode("s3://no-such-bucket/ds", tmp_path / "o"), "no-such-bucket", "does not exist")
+    # One kind of mistake per start of the console script; the further cases of a kind run its main here.
+    encode = lambda src, out, *more, here=True: run("encode", src, "--tokenizer", tok, "--out", out, *more,  # noqa: E731
+                                                    env=env, check=False, here=here)
+    one_line_error(encode("s3://no-such-bucket/ds", tmp_path / "o", here=False), "no-such-bucket", "does not exist")
     one_line_error(encode(f"s3://{bucket}/ds", "s3://no-such-bucket/out"), "no-such-bucket", "does not exist")
     one_line_error(encode(f"s3://{bucket}/nothing-here", tmp_path / "o"), "nothing-here", "no such folder")
     # Never into the source: the same bucket and a prefix inside it, or the source itself.
-    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/ds/out"), "lies inside the input", f"s3://{bucket}/ds")
+    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/ds/out", here=False), "lies inside the input",
+                   f"s3://{bucket}/ds")
     one_line_error(run("fit-bpe", f"s3://{bucket}/ds", "--out", f"s3://{bucket}/ds", "--horizon", "5", env=env,
-                       check=False), "is the input")
-    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/out", "--unchanged", "hardlink"), "has no links",
-                   "--unchanged copy")
+                       check=False, here=True), "is the input")
+    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/out", "--unchanged", "hardlink", here=False),
+                   "has no links", "--unchanged copy")
     # --overwrite replaces only advtok's own output.
     s3.fs.open_output_stream(f"{bucket}/theirs/notes.txt").close()
-    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/theirs"), "already exists", "--overwrite")
+    one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/theirs", here=False), "already exists", "--overwrite")
     one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/theirs", "--overwrite"),
                    "is not a dataset written by advtok encode")
     assert s3.keys(f"{bucket}/theirs") == ["notes.txt"]
-    run("encode", f"s3://{bucket}/ds", "--tokenizer", tok, "--out", f"s3://{bucket}/mine", env=env)
+    run("encode", f"s3://{bucket}/ds", "--tokenizer", tok, "--out", f"s3://{bucket}/mine", env=env, here=True)
     one_line_error(encode(f"s3://{bucket}/ds", f"s3://{bucket}/mine"), "already exists", "--overwrite")
-    run("encode", f"s3://{bucket}/ds", "--tokenizer", tok, "--out", f"s3://{bucket}/mine", "--overwrite", env=env)
+    run("encode", f"s3://{bucket}/ds", "--tokenizer", tok, "--out", f"s3://{bucket}/mine", "--overwrite", env=env,
+        here=True)
     assert "meta/info.json" in s3.keys(f"{bucket}/mine") and ".advtok-partial" not in s3.keys(f"{bucket}/mine")
     # report files may go to the store; an export (a folder for transformers) is refused there, and reads from it.
     run("report", f"s3://{bucket}/ds", "--tokenizer", tok, "--json-out", f"s3://{bucket}/reports/r.json", env=env)
@@ -400,11 +417,11 @@ def test_bad_requests_are_one_line_errors(s3, tmp_path):
               f"{bucket}/compat")
     one_line_error(run("export", "--format", "pi-fast", f"s3://{bucket}/compat", f"s3://{bucket}/exp", env=env,
                        check=False), f"s3://{bucket}/exp", "object store")
-    run("export", "--format", "pi-fast", f"s3://{bucket}/compat", tmp_path / "exp", env=env)
+    run("export", "--format", "pi-fast", f"s3://{bucket}/compat", tmp_path / "exp", env=env, here=True)
     assert (tmp_path / "exp" / "tokenizer.json").is_file() and not s3.keys(f"{bucket}/exp")
     # A scheme whose filesystem is not installed names the package.
     if not __import__("importlib").util.find_spec("gcsfs"):
-        one_line_error(encode("gs://some-bucket/ds", tmp_path / "o"), "gs://", "pip install gcsfs")
+        one_line_error(encode("gs://some-bucket/ds", tmp_path / "o", here=False), "gs://", "pip install gcsfs")
     assert not (tmp_path / "o").exists()
 
 
