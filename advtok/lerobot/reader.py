@@ -35,20 +35,13 @@ class DatasetWarning(UserWarning):
 
 
 try:  # imported with the package where installed, like any dependency; without it, the first read says what to install
-    import pyarrow.parquet  # noqa: F401
+    import pyarrow.parquet as pq
 except ImportError:  # pragma: no cover - depends on the environment
-    pass
+    pq = None
 
 
 def _pa():
     return require("pyarrow", "lerobot", "Reading LeRobot datasets")
-
-
-def _pq():
-    _pa()
-    import pyarrow.parquet as pq
-
-    return pq
 
 
 @dataclass(frozen=True)
@@ -151,8 +144,9 @@ def parquet_file(path):
 
     ``path`` may be a URI: in an object store, the coalesced reads of ``pre_buffer`` save round trips.
     """
+    _pa()  # the lerobot extra (pyarrow), or an error that names it
     path = fs.resolve(path)
-    return _pq().ParquetFile(fs.arrow_file(path), pre_buffer=not fs.is_local(path))
+    return pq.ParquetFile(fs.arrow_file(path), pre_buffer=not fs.is_local(path))
 
 
 def _parquet_file(path: Path):
