@@ -90,24 +90,20 @@ def test_ray_writes_the_bytes_local_writes(root, scheme, ray_local, tmp_path):
 def test_tasks_carry_groups_of_files_and_progress_reaches_the_driver(ray_local, tmp_path):
     """50 small files make a few tasks (each a batch of chunk values), not 50; each finished task moves a bar."""
     calls, seen = [], {}
-    real, real_split = engines.RayPool.submit, engines.RayPool.submit_split
+    real = engines.RayPool._follow  # every task, the tokenize tasks (which keep their arrays in the store) too
 
-    def counting(self, fn, item):  # a write task: (the tokenize task's kept arrays, its group)
-        calls.append(len(item[1] if isinstance(item, tuple) else item))
-        return real(self, fn, item)
-
-    def counting_split(self, fn, item):  # a tokenize task: its group; the arrays stay in the object store
+    def counting(self, ref, item, kept=None):
         calls.append(len(item))
-        return real_split(self, fn, item)
+        return real(self, ref, item, kept)
 
     def progress(stage, done, total):
         seen.setdefault(stage, []).append((done, total))
 
-    engines.RayPool.submit, engines.RayPool.submit_split = counting, counting_split
+    engines.RayPool._follow = counting
     try:
         _encode(LINGZU, "fast", tmp_path / "ray", engine="ray", progress=progress)
     finally:
-        engines.RayPool.submit, engines.RayPool.submit_split = real, real_split
+        engines.RayPool._follow = real
     # two stages (tokenize, write) of the same groups; 2 CPUs give at least 4 of them
     assert sum(calls) == 2 * 50 and 2 * 4 <= len(calls) < 2 * 50, calls
     for stage in ("tokenize", "write"):

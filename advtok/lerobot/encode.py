@@ -234,10 +234,11 @@ def encode_dataset(
                     with _threads(len(jobs)) as threads:
                         rewritten = engines.run(store.write, writes, threads, "write", progress)
                 elif kept:  # a task per group, as in the first stage, with that task's arrays
-                    writes = [(k, [(j.src, str(tmp / j.rel), L, pad_id) for j in g]) for (_, k), g in zip(tokenized, groups)]
+                    writes = [[(j.src, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
+                    arrays = [k for _, k in tokenized]
                     del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
-                    rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress,
-                                                        size=lambda w: len(w[1])) for r in g]
+                    rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress, size=len,
+                                                        kept=arrays) for r in g]
                 else:
                     writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
                     rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]

@@ -8,8 +8,9 @@ into tasks that each carry enough work to pay for a task's overhead, and
 ``share`` sends a large object (a tokenizer) to the workers once rather than
 with every task. With ``run(..., split=True)`` a unit returns (small, kept): on
 Ray ``kept`` (encode's token arrays, fit's action columns) stays in the object
-store, only ``small`` reaches the driver, and a later unit reads ``kept`` from
-the store (``Kept``) instead of a file. A Ray pool runs every unit as a Ray task:
+store, only ``small`` reaches the driver, and a later ``run(..., kept=...)``
+gives it to its units from the store (``Kept``) instead of through a file. A
+Ray pool runs every unit as a Ray task:
 
 - ``address=None`` starts a local Ray instance for the command (``num_cpus``,
   no dashboard, every server on 127.0.0.1) and stops it at the end; an address
@@ -122,19 +123,23 @@ def _check_reachable(address: str) -> None:
                            "a local Ray instance.") from None
 
 
-def _unit(fn, item):
-    """One work unit inside a Ray task: an ``AdvtokError`` comes back as a value, so Ray does not retry it."""
+def _unit(fn, item, *kept):
+    """One work unit inside a Ray task: an ``AdvtokError`` comes back as a value, so Ray does not retry it.
+
+    ``kept`` is a task argument, not inside ``item``: Ray hands it over before the task starts, where a
+    ``ray.get`` inside the task would give up the task's CPU and wait to get it back.
+    """
     _prepare_worker()
     try:
-        return True, fn(item)
+        return True, fn(item, *kept)
     except AdvtokError as exc:
         return False, exc
 
 
-def _split_unit(fn, item):
+def _split_unit(fn, item, *kept):
     """``_unit`` for a unit whose result is (small, kept): two task returns, so only the small part reaches the
     driver and ``kept`` stays in the object store for a later task (``Kept``)."""
-    ok, value = _unit(fn, item)
+    ok, value = _unit(fn, item, *kept)
     return ((True, value[0]), value[1]) if ok else ((False, value), None)
 
 
@@ -163,13 +168,15 @@ def describe(item) -> str:
 
 
 def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], None],
-        size: Callable = lambda item: 1, merge: Callable | None = None, split: bool = False):
+        size: Callable = lambda item: 1, merge: Callable | None = None, split: bool = False,
+        kept: list | None = None):
     """Map ``fn`` over ``items`` in ``pool`` (None = this process); progress counts ``size(item)``.
 
     Returns the results in order; with ``merge``, their fold ``merge(merge(r0, r1), ...)`` instead,
     taken as results arrive (``merge`` must be exact and commutative), so only a few are held at once.
-    With ``split``, ``fn`` returns (small, kept) and each result is (small, ``Kept``): a later unit
-    gets ``kept`` with ``Kept.get()``, and only ``small`` passes through the driver (``keeps``).
+    With ``split``, ``fn`` returns (small, kept) and each result is (small, ``Kept``), and only
+    ``small`` passes through the driver (``keeps``). With ``kept`` (a ``Kept`` per item), unit i is
+    ``fn(items[i], kept[i]'s value)``.
 
     >>> run(abs, [-1, 2], None, "demo", lambda *a: None)
     [1, 2]
@@ -191,12 +198,13 @@ def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], N
         done += sizes[i]
         progress(stage, done, total)
 
+    given = [() if kept is None else (kept[i],) for i in range(len(items))]
     if pool is None:
         for i, item in enumerate(items):
-            value = fn(item)
+            value = fn(item, *(k.get() for k in given[i]))
             take(i, (value[0], Kept(value=value[1])) if split else value)
         return results if merge is None else acc
-    futures = {(pool.submit_split(fn, item) if split else pool.submit(fn, item)): i for i, item in enumerate(items)}
+    futures = {(pool.submit_split if split else pool.submit)(fn, item, *given[i]): i for i, item in enumerate(items)}
     try:
         for fut in cf.as_completed(list(futures)):
             take(futures.pop(fut), fut.result())  # the future is dropped with its result
@@ -255,9 +263,9 @@ class Shared:
 
 
 class Kept:
-    """The kept part of a ``run(..., split=True)`` result, for a later work unit: the value itself, or (Ray) a
-    reference to it in the object store, which the unit that calls ``get()`` reads from there (on one node
-    without a copy; Ray spills it to disk when the store is full, and runs its task again if it is lost)."""
+    """The kept part of a ``run(..., split=True)`` result, for later work units (``run(..., kept=...)``): the
+    value itself, or (Ray) a reference to it in the object store, from which Ray hands it to the task (on one
+    node without a copy; Ray spills it to disk when the store is full, and runs its task again if it is lost)."""
 
     def __init__(self, value=None, ref=None):
         self._value, self._ref = value, ref
@@ -268,6 +276,10 @@ class Kept:
         import ray
 
         return ray.get(self._ref)
+
+    def argument(self):
+        """What a Ray task takes as an argument for it: the reference itself, which Ray resolves before the task."""
+        return self._value if self._ref is None else self._ref
 
 
 def keeps(pool) -> bool:
@@ -295,13 +307,14 @@ class RayPool:
         self._refs: dict = {}  # the tasks not finished yet (a finished one's result is not kept alive here)
         self._numbers = itertools.count()
 
-    def submit(self, fn, item) -> cf.Future:
-        return self._follow(self._task.remote(fn, item), item)
+    def submit(self, fn, item, *kept: Kept) -> cf.Future:
+        """``fn(item, *kept values)`` as a task; its future."""
+        return self._follow(self._task.remote(fn, item, *(k.argument() for k in kept)), item)
 
-    def submit_split(self, fn, item) -> cf.Future:
+    def submit_split(self, fn, item, *kept: Kept) -> cf.Future:
         """``submit`` for a unit returning (small, kept): the future gives (small, ``Kept``); ``kept`` stays in the store."""
-        ref, kept = self._split_task.remote(fn, item)
-        return self._follow(ref, item, Kept(ref=kept))
+        ref, result = self._split_task.remote(fn, item, *(k.argument() for k in kept))
+        return self._follow(ref, item, Kept(ref=result))
 
     def _follow(self, ref, item, kept: Kept | None = None) -> cf.Future:
         number = next(self._numbers)

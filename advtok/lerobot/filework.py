@@ -577,12 +577,10 @@ def write_files(group: list[tuple]) -> list[str | None]:
     return [write_file(*args) for args in group]
 
 
-def write_kept(args: tuple) -> list[str | None]:
-    """``write_file`` for a group that ``tokenize_kept`` tokenized: (its ``engines.Kept`` arrays, the group's
-    (src, dst, length, pad_id) in the same order)."""
-    kept, group = args
+def write_kept(group: list[tuple], packed: list[np.ndarray]) -> list[str | None]:
+    """``write_file`` for a group of (src, dst, length, pad_id) that ``tokenize_kept`` tokenized into ``packed``."""
     return [_write_rows(_open(src), src, dst, *_unpack(data), length, pad_id)
-            for (src, dst, length, pad_id), data in zip(group, kept.get(), strict=True)]
+            for (src, dst, length, pad_id), data in zip(group, packed, strict=True)]
 
 
 def encode_job(args) -> FileSummary:

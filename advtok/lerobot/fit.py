@@ -93,16 +93,16 @@ class _Task:
     fn: Callable
     arg: object
     merge: Callable | None = None
-    kept: engines.Kept | None = None  # the group's action columns, kept by the engine since the first pass (Ray)
 
     @property
     def src(self) -> str:
         return engines.describe(list(self.units))
 
 
-def _run_task(task: _Task):
-    """A work unit: read each file of the group (or take its kept actions) and apply the task's function, in file order."""
-    actions = task.kept.get() if task.kept is not None else (read_actions(u, u.file) for u in task.units)
+def _run_task(task: _Task, actions: list | None = None):
+    """A work unit: read each file of the group (or take its ``actions``, kept by the engine since the first pass)
+    and apply the task's function, in file order."""
+    actions = actions if actions is not None else (read_actions(u, u.file) for u in task.units)
     results = (task.fn(u, a, task.arg) for u, a in zip(task.units, actions))
     return list(results) if task.merge is None else functools.reduce(task.merge, results)
 
@@ -213,8 +213,8 @@ def fit_dataset(
             grouped = engines.groups(units, [u.file.rows * u.action_dim for u in units], parts=2 * pool.slots,
                                      batch=VALUES_PER_TASK)
 
-        def tasks(fn, arg, merge=None, kept=None) -> list:
-            return [_Task(tuple(g), fn, arg, merge, k) for g, k in zip(grouped, kept or [None] * len(grouped))]
+        def tasks(fn, arg, merge=None) -> list:
+            return [_Task(tuple(g), fn, arg, merge) for g in grouped]
 
         # Ray keeps each group's action columns in its object store for the further passes (spilled to disk when it
         # fills); this process reads them again each pass, so its memory stays bounded.
@@ -231,8 +231,8 @@ def fit_dataset(
         grouped = [[replace(u, picks=None) for u in g] for g in grouped]
 
         def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
-            return engines.run(_run_task, tasks(_apply, (fn, arg), merge, held), pool, "statistics", progress,
-                               size=lambda t: len(t.units), merge=merge)
+            return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
+                               size=lambda t: len(t.units), merge=merge, kept=held)
 
         stats = dataset_statistics(map_files, normalization, summaries)
         del held  # the kept actions leave Ray's store
