@@ -203,6 +203,7 @@ def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], N
         for i, item in enumerate(items):
             value = fn(item, *(k.get() for k in given[i]))
             take(i, (value[0], Kept(value=value[1])) if split else value)
+            del value  # else it stays alive through the next unit, and a merge then holds two results at once
         return results if merge is None else acc
     futures = {(pool.submit_split if split else pool.submit)(fn, item, *given[i]): i for i, item in enumerate(items)}
     try:
