@@ -585,9 +585,11 @@ static int64_t encode_rows(const int32_t *codes, int64_t n, int64_t k, const int
  * distinct, and the next batch of the same data mostly the same ones. A cache (one per thread of a
  * tokenizer, kept between calls, as HF tokenizers keeps its word cache) holds the words met so far in
  * a hash table; a word met before is copied from there, and only the new words of a block go through
- * the merge. Past WORDS_KEPT words a cache starts over after the call, so it stays small. */
+ * the merge. A cache holds the first words it meets (the common ones come early), up to WORDS_KEPT
+ * words and CPS_KEPT code points (some 20 MB at most); words past that are merged where they stand. */
 
 #define WORDS_KEPT (1 << 16)
+#define CPS_KEPT (1 << 22)
 
 typedef struct {
     int64_t *slot; /* size (a power of two): entry + 1, 0 while empty */
@@ -606,7 +608,10 @@ typedef struct {
 
 static inline uint64_t hash_cps(const int32_t *c, int64_t len) {
     uint64_t h = (uint64_t)len * UINT64_C(0x9E3779B97F4A7C15);
-    for (int64_t j = 0; j < len; j++)
+    int64_t j = 0;
+    for (; j + 2 <= len; j += 2) /* two code points a step: half the multiplies in the chain */
+        h = (h ^ ((uint64_t)(uint32_t)c[j] | (uint64_t)(uint32_t)c[j + 1] << 32)) * UINT64_C(0x100000001B3);
+    if (j < len)
         h = (h ^ (uint32_t)c[j]) * UINT64_C(0x100000001B3);
     return h ^ (h >> 31);
 }
@@ -644,9 +649,10 @@ static int words_entries(Words *w, int64_t cap) {
     return ok;
 }
 
-/* A table of `size` slots (a power of two) holding every entry. */
+/* A table of `size` slots (a power of two) holding every entry (the same table, cleared, at the same size). */
 static int words_slots(Words *w, int64_t size) {
-    int64_t *slot = calloc((size_t)size, sizeof(int64_t));
+    int64_t *slot = size == w->size ? memset(w->slot, 0, (size_t)size * sizeof(int64_t))
+                                    : calloc((size_t)size, sizeof(int64_t));
     if (!slot)
         return 0;
     for (int64_t e = 0; e < w->n; e++) {
@@ -655,7 +661,8 @@ static int words_slots(Words *w, int64_t size) {
             s = (s + 1) & (size - 1);
         slot[s] = e + 1;
     }
-    free(w->slot);
+    if (slot != w->slot)
+        free(w->slot);
     w->slot = slot;
     w->size = size;
     return 1;
@@ -696,8 +703,8 @@ EXPORT void words_close(void *w) {
     free(w);
 }
 
-/* The entry of the word cps[0 .. len), or a new one (its code points copied); -1 when memory runs out.
- * *is_new says which. */
+/* The entry of the word cps[0 .. len), or a new one (its code points copied) while the cache has room;
+ * -1 when memory runs out, -2 for a word not kept. *is_new says which. */
 static int64_t words_get(Words *w, const int32_t *cps, int64_t len, int *is_new) {
     uint64_t h = hash_cps(cps, len);
     int64_t mask = w->size - 1, s = (int64_t)(h & (uint64_t)mask);
@@ -708,6 +715,8 @@ static int64_t words_get(Words *w, const int32_t *cps, int64_t len, int *is_new)
             return e;
         }
     }
+    if (w->n >= WORDS_KEPT || w->n_cps + len > CPS_KEPT)
+        return -2;
     if ((w->n == w->cap && !words_entries(w, 2 * w->cap)) || !reserve(&w->cps, w->n_cps, &w->cap_cps, len))
         return -1;
     int64_t e = w->n++;
@@ -723,7 +732,22 @@ static int64_t words_get(Words *w, const int32_t *cps, int64_t len, int *is_new)
     return e;
 }
 
-/* Merge the waiting words' nodes, store their ids, then append every row's words to out. Returns the
+/* The ids of the merged word whose first node is i, into dst; their count. A word's first node starts
+ * it and is never unlinked; the next word's first node (or -1) ends it. */
+static int64_t word_ids(const Nodes *b, int64_t i, int32_t *dst) {
+    int64_t n = 0;
+    while (i >= 0) {
+        for (int32_t c = 0; c < b->cnt[i]; c++)
+            dst[n++] = b->sym[i];
+        i = b->nxt[i];
+        if (i >= 0 && b->wstart[i])
+            break;
+    }
+    return n;
+}
+
+/* Merge the waiting words' nodes, store their ids, then append every row's words to out (a reference
+ * below 0 is a word not kept, -1 - its first node). Returns the
  * new write position, -1 when the table is not rank-monotone, -2 when memory runs out. */
 static int64_t flush_words(Nodes *b, int64_t m, Words *w, const int32_t *wait, int64_t n_wait, const int32_t *refs,
                            const int64_t *row_ref, int64_t nb_rows, int64_t row0, int32_t *out, int64_t o,
@@ -731,22 +755,22 @@ static int64_t flush_words(Nodes *b, int64_t m, Words *w, const int32_t *wait, i
     if (merge_block(b, m, t) < 0)
         return -1;
     for (int64_t q = 0; q < n_wait; q++) {
-        int64_t e = wait[q], start = w->n_ids, i = w->node[e];
+        int64_t e = wait[q];
         if (!reserve(&w->ids, w->n_ids, &w->cap_ids, 4 * (int64_t)w->len[e])) /* one id per UTF-8 byte at most */
             return -2;
-        /* A word's first node starts it and is never unlinked; the next word's first node (or -1) ends it. */
-        do {
-            for (int32_t c = 0; c < b->cnt[i]; c++)
-                w->ids[w->n_ids++] = b->sym[i];
-            i = b->nxt[i];
-        } while (i >= 0 && !b->wstart[i]);
-        w->id_at[e] = start;
-        w->n_id[e] = (int32_t)(w->n_ids - start);
+        int64_t got = w->node[e] >= 0 ? word_ids(b, w->node[e], w->ids + w->n_ids) : 0;
+        w->id_at[e] = w->n_ids;
+        w->n_id[e] = (int32_t)got;
+        w->n_ids += got;
     }
     for (int64_t r = 0; r < nb_rows; r++) {
         int64_t count = 0;
         for (int64_t q = row_ref[r]; q < row_ref[r + 1]; q++) {
             int64_t e = refs[q];
+            if (e < 0) {
+                count += word_ids(b, -1 - e, out + o + count);
+                continue;
+            }
             memcpy(out + o + count, w->ids + w->id_at[e], (size_t)w->n_id[e] * sizeof(int32_t));
             count += w->n_id[e];
             if (!w->whole[e])
@@ -768,15 +792,15 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
     if (!w->slot && !words_init(w)) /* a cache that ran out of memory before */
         return -2;
     int64_t cap = block_cap(needs, n);
-    int64_t wcap = cap + k; /* word references per block; a row has at most k words, and every row one */
+    int64_t wcap = cap + k; /* word references (and rows) per block; a row has at most k words */
     Nodes b;
-    int32_t *refs = malloc((size_t)wcap * sizeof(int32_t)), *wait = malloc((size_t)cap * sizeof(int32_t));
+    int32_t *refs = malloc((size_t)wcap * sizeof(int32_t)), *wait = malloc((size_t)wcap * sizeof(int32_t));
     int64_t *row_ref = malloc((size_t)(wcap + 1) * sizeof(int64_t));
     int ok = nodes_alloc(&b, cap, t->n_ranks) && refs && wait && row_ref;
     /* filled: the bytes of the block's new words; the node buffers are sized by bytes (merges), not nodes */
     int64_t o = ok ? 0 : -2, m = 0, filled = 0, n_refs = 0, nb_rows = 0, n_wait = 0, row0 = 0;
     for (int64_t i = 0; ok && i <= n; i++) {
-        if (i == n || filled + needs[i] > cap || n_refs + k > wcap) {
+        if (i == n || filled + needs[i] > cap || n_refs + k > wcap || nb_rows == wcap) {
             row_ref[nb_rows] = n_refs;
             o = flush_words(&b, m, w, wait, n_wait, refs, row_ref, nb_rows, row0, out, o, lengths, complete, t);
             if (o < 0 || i == n)
@@ -792,6 +816,16 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
             }
             int is_new;
             int64_t e = words_get(w, row + j0, j1 - j0, &is_new);
+            if (e == -2) { /* not kept: merged in this block, its ids read straight from the nodes */
+                uint8_t whole = 1;
+                int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &whole, &filled);
+                if (!whole)
+                    complete[i] = 0;
+                if (m2 > m)
+                    refs[n_refs++] = (int32_t)(-1 - m);
+                m = m2;
+                continue;
+            }
             if (e < 0) {
                 o = -2;
                 ok = 0;
@@ -800,20 +834,16 @@ static int64_t encode_words(const int32_t *codes, int64_t n, int64_t k, const in
             if (is_new) {
                 w->whole[e] = 1;
                 int64_t m2 = word_nodes(row + j0, j1 - j0, m, sp, &b, &w->whole[e], &filled);
-                w->n_id[e] = 0; /* a word whose every byte was dropped has no ids */
-                w->id_at[e] = 0;
-                if (m2 > m) {
-                    w->node[e] = (int32_t)m;
-                    w->n_id[e] = -1;
-                    wait[n_wait++] = (int32_t)e;
-                }
+                w->node[e] = m2 > m ? (int32_t)m : -1; /* -1: every byte was dropped, no ids */
+                w->n_id[e] = -1;
+                wait[n_wait++] = (int32_t)e; /* every new word: ids are stored in entry order */
                 m = m2;
             }
             refs[n_refs++] = (int32_t)e;
         }
     }
     nodes_free(&b);
-    if (o < 0 || w->n > WORDS_KEPT) { /* words still waiting for a merge must not stay; a big cache starts over */
+    if (o < 0) { /* words still waiting for a merge must not stay */
         words_free(w);
         if (!words_init(w))
             words_free(w);

@@ -342,7 +342,7 @@ def test_word_caches_kept_between_calls_give_the_reference_ids(trained):
         got = byte_level._encode_fused(codes, int(codes.max()))
         assert got is not None and all(np.array_equal(x, y) for x, y in zip(got, _reference_encode(byte_level, codes)))
     assert len(byte_level._caches) >= 1
-    # More distinct words than a cache keeps (WORDS_KEPT, 65536): the cache starts over after the call.
+    # More distinct words than a cache keeps (WORDS_KEPT, 65536): those past it are merged where they stand.
     many = rng.integers(0, 100, size=(40000, 40))
     assert byte_level._encode_fused(many, int(many.max())) is not None
     got = byte_level._encode_fused(a, int(a.max()))
