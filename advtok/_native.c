@@ -7,7 +7,8 @@
  *   quantize_f32 / quantize_f64   rint(coef * scale) - offset, clipped and counted
  *   dct_f64, dct_quantize_f64     advtok/stages.py::DCT.sums, then quantize (advtok's own FAST)
  *   build_table, encode_rows      the BPE merge: advtok's symbol BPE and the reference byte-level BPE
- *                                 (GPT-2 split and UTF-8 bytes included), HF tokenizers' ids
+ *   encode_words, words_open      (GPT-2 split and UTF-8 bytes included, each distinct word merged once
+ *                                 through a word cache kept between calls), HF tokenizers' ids
  *   tokens_to_values              decode: ids -> each token's (dequantized) values
  *   gather_bytes                  decode: ids -> the bytes of their tokens
  *   text_ids                      integers -> VLM ids through a per-integer table (vla0, textual-fast)

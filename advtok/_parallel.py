@@ -18,6 +18,7 @@ import numpy as np
 
 PARALLEL_WORK = 1 << 18  # scalars; below this, one thread is quicker than handing parts to others
 MERGE_WORK = 8  # a symbol through the BPE merge costs about as much as eight scalars of array work
+CACHED_MERGE_WORK = 1  # the byte-level merge, whose words mostly come from its cache: about one scalar's work
 # Per process, over the cores it may run on (a cpuset or taskset may allow fewer than the machine has);
 # worker processes that share the cores set it lower.
 THREADS = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 4)

@@ -31,7 +31,7 @@ import numpy as np
 from tokenizers import Tokenizer, models, pre_tokenizers, trainers
 
 from advtok import backend, ragged
-from advtok._parallel import MERGE_WORK, run_parts as _run_parts
+from advtok._parallel import CACHED_MERGE_WORK, MERGE_WORK, run_parts as _run_parts
 from advtok.errors import AdvtokError
 
 SURROGATES = (0xD800, 0xDFFF)
@@ -385,7 +385,7 @@ class ByteLevelBPE:
             finally:
                 self._caches.append(cache)
 
-        results = _run_parts(part, len(codes), codes.size * MERGE_WORK)
+        results = _run_parts(part, len(codes), codes.size * CACHED_MERGE_WORK)
         if not all(r[3] for r in results):
             return None
         if len(results) == 1:
