@@ -22,6 +22,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 transformers = pytest.importorskip("transformers", reason="transformers is not installed (tests/install-heavy.sh)")
 
 import advtok  # noqa: E402
+from _lerobot_common import run_here  # noqa: E402
 from conftest import golden_cases  # noqa: E402
 
 CASES = golden_cases()
@@ -38,15 +39,20 @@ def _golden(case: Path):
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """Each golden reference folder, read by advtok, saved, and exported through the console script."""
+    """Each golden reference folder, read by advtok, saved, and exported: the first through the console script,
+    the others through its main in this process (the same command without a start-up's imports)."""
     root = tmp_path_factory.mktemp("export")
     out = {}
-    for case in CASES:
+    for i, case in enumerate(CASES):
         tokdir = advtok.load(case / "tokenizer").save(root / f"tok-{case.name}")
         dst = root / case.name
-        res = subprocess.run([str(ADVTOK), "export", "--format", "pi-fast", str(tokdir), str(dst)],
-                             capture_output=True, text=True, timeout=120)
-        assert res.returncode == 0, res.stderr
+        args = ["export", "--format", "pi-fast", str(tokdir), str(dst)]
+        if i == 0:
+            res = subprocess.run([str(ADVTOK), *args], capture_output=True, text=True, timeout=120)
+            code, err = res.returncode, res.stderr
+        else:
+            code, _, err = run_here(*args)
+        assert code == 0, err
         out[case.name] = dst
     return out
 
