@@ -236,7 +236,8 @@ def test_fit_bpe_from_s3_to_s3_equals_the_local_fit_and_encode_takes_it(s3, tmp_
     bucket = s3.bucket("fit")
     s3.upload(DATASET, f"{bucket}/ds")
     args = ["--horizon", "5", "--vocab-size", "256", "--max-chunks", "3000"]
-    run("fit-bpe", DATASET, "--out", tmp_path / "local-tok", *args, env=s3.env())
+    # The local side of each comparison runs the command's main here; the store side, the console script.
+    run("fit-bpe", DATASET, "--out", tmp_path / "local-tok", *args, env=s3.env(), here=True)
     run("fit-bpe", f"s3://{bucket}/ds", "--out", f"s3://{bucket}/tok", *args, env=s3.env())
     assert s3.keys(f"{bucket}/tok") == ["advtok_dataset_fit.json", "bpe.json", "manifest.json"]
     got = s3.download(f"{bucket}/tok", tmp_path / "s3-tok")
@@ -249,12 +250,14 @@ def test_fit_bpe_from_s3_to_s3_equals_the_local_fit_and_encode_takes_it(s3, tmp_
     assert fit_info == local_info
     # --tokenizer s3:// round trip: the tokenizer read back from the store encodes as the local one does.
     run("encode", DATASET, "--tokenizer", f"s3://{bucket}/tok", "--out", tmp_path / "enc-s3-tok", env=s3.env())
-    run("encode", DATASET, "--tokenizer", tmp_path / "local-tok", "--out", tmp_path / "enc-local-tok", env=s3.env())
+    run("encode", DATASET, "--tokenizer", tmp_path / "local-tok", "--out", tmp_path / "enc-local-tok", env=s3.env(),
+        here=True)
     a, b = tree_hash(tmp_path / "enc-s3-tok"), tree_hash(tmp_path / "enc-local-tok")
     assert {k for k in a if a[k] != b.get(k)} == {"meta/advtok.json", "meta/advtok_tokenizer/advtok_dataset_fit.json"}
     # report scores the tokenizer in the store on the dataset in the store as it does locally.
-    scored = [json.loads(run("report", ds, "--tokenizer", tok, "--json", env=s3.env()).stdout)["schemes"][0]
-              for ds, tok in ((f"s3://{bucket}/ds", f"s3://{bucket}/tok"), (DATASET, tmp_path / "local-tok"))]
+    scored = [json.loads(run("report", ds, "--tokenizer", tok, "--json", env=s3.env(), here=here).stdout)["schemes"][0]
+              for ds, tok, here in ((f"s3://{bucket}/ds", f"s3://{bucket}/tok", False),
+                                    (DATASET, tmp_path / "local-tok", True))]
     assert [s["tokens"] for s in scored[:1]] == [s["tokens"] for s in scored[1:]] and scored[0]["tokens"]
 
 
