@@ -10,7 +10,9 @@ array with lengths.
 
     python benchmarks/bench_fast.py [--repeats 5] [--shared ../shared]
 
-Prints medians (chunks/s) and the advtok/baseline ratios.
+Prints medians (chunks/s) and the advtok/baseline ratios. Encode is timed twice: repeated calls on
+one loaded tokenizer, and "cold" calls, each on a freshly loaded one (no word cache from earlier calls
+on either side).
 
 A second table times, in fresh processes, the first encode and the first decode
 (256 chunks) of every scheme after ``advtok.load``, and ``advtok --help``.
@@ -93,6 +95,18 @@ def median_rate(fn, n, repeats):
     return n / statistics.median(times)
 
 
+def median_cold_rate(make, arg, n, repeats):
+    """``median_rate`` of ``make()(arg)`` with ``make`` untimed: each call on a freshly loaded tokenizer, whose word
+    cache (advtok's, and HF tokenizers' in the baseline) holds nothing from earlier calls."""
+    times = []
+    for _ in range(repeats):
+        fn = make()
+        t = time.perf_counter()
+        fn(arg)
+        times.append(time.perf_counter() - t)
+    return n / statistics.median(times)
+
+
 # One fresh process: the first encode and the first decode of 256 chunks after advtok.load.
 FRESH = """
 import json, sys, time, warnings
@@ -171,21 +185,23 @@ def main(argv=None) -> int:
             same_decode = all(np.abs(f() - want).max() < 1e-9 for f in forms.values())
             enc_base = median_rate(lambda: naive.encode(chunks), n, args.repeats)
             enc_ours = median_rate(lambda: tok.encode(chunks), n, args.repeats)
+            cold = (median_cold_rate(lambda: NaiveFast(folder, h, d).encode, chunks, n, args.repeats),
+                    median_cold_rate(lambda: advtok.load(folder).encode, chunks, n, args.repeats))
             dec_base = median_rate(lambda: naive.decode(base_ids), n, args.repeats)
             dec_ours = {form: median_rate(f, n, args.repeats) for form, f in forms.items()}
             if name == "dobot-cr5-81":
                 fresh = fresh_runs(chunks, Path(tmp), args.repeats)
         tpc = np.mean([len(s) for s in base_ids])
-        rows.append((f"{name} H{h} D{d}", n, tpc, enc_base, enc_ours, dec_base, dec_ours, identical and same_decode))
+        rows.append((f"{name} H{h} D{d}", n, tpc, enc_base, enc_ours, cold, dec_base, dec_ours, identical and same_decode))
     print(f"FAST through a pi-FAST folder loaded with advtok.load; medians of {args.repeats} runs, chunks/s "
           f"(load average {os.getloadavg()[0]:.1f})")
-    print("| data | chunks | tokens/chunk | encode naive | advtok | ratio | decode naive | advtok: encode output "
-          "| ratio | Python ints | ratio | padded | ratio | identical |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for label, n, tpc, eb, eo, db, do, same in rows:
+    print("| data | chunks | tokens/chunk | encode naive | advtok | ratio | cold: naive | advtok | ratio "
+          "| decode naive | advtok: encode output | ratio | Python ints | ratio | padded | ratio | identical |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, n, tpc, eb, eo, (cb, co), db, do, same in rows:
         dec = " | ".join(f"{do[f]:,.0f} | {do[f] / db:.1f}x" for f in ("encode output", "Python ints", "padded"))
-        print(f"| {label} | {n} | {tpc:.1f} | {eb:,.0f} | {eo:,.0f} | {eo / eb:.1f}x | {db:,.0f} | {dec} | "
-              f"{'yes' if same else 'NO'} |")
+        print(f"| {label} | {n} | {tpc:.1f} | {eb:,.0f} | {eo:,.0f} | {eo / eb:.1f}x | {cb:,.0f} | {co:,.0f} | "
+              f"{co / cb:.1f}x | {db:,.0f} | {dec} | {'yes' if same else 'NO'} |")
     print()
     print(f"Fresh processes (dobot-cr5-81, 256 chunks), medians of {args.repeats}: the first call after advtok.load")
     print("| scheme | first encode | first decode |")

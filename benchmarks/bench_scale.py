@@ -22,8 +22,10 @@ while a 1-CPU Ray cluster runs one single-threaded task at a time. With all the 
 
 Every encode number is the command's own ``seconds`` (``--json``), the median of ``--repeats`` runs:
 imports and the interpreter start are left out, a local Ray instance's start and stop are in.
-The video runs are the median of ``--video-repeats``. Ratios are taken within this one run, and
-the load average is printed with each row (the machine may be shared).
+The video runs are the median of ``--video-repeats``. The settings take turns run by run, after
+every dataset has been read once and every setting has run once untimed, so a cold page cache or
+a cluster still starting its workers falls on none of them. Ratios are taken within this one run,
+and the load average is printed with each dataset (the machine may be shared).
 
     python benchmarks/bench_scale.py                      # the full size (slow on 2 cores)
     python benchmarks/bench_scale.py --frames 1000000 --files 100 --video-gb 0.5
@@ -155,14 +157,27 @@ def configs(clusters: dict[int, OneNodeCluster]) -> list[tuple[str, int, tuple]]
     return out
 
 
-def timed(dataset: Path, tok: Path, out: Path, cpus: int, extra: tuple, repeats: int) -> float:
-    runs = []
+def interleaved(dataset: Path, tok: Path, out: Path, settings: list, extra: tuple, repeats: int) -> list[float]:
+    """The median encode seconds of ``dataset`` per setting, the settings taking turns run by run (round r runs
+    every setting once), so that a drift of the machine (a cold page cache, a neighbour, Ray's workers still
+    starting) falls on all of them alike rather than on whichever setting came first."""
+    runs: list[list[float]] = [[] for _ in settings]
     for _ in range(repeats):
-        with on_cpus(cpus):
-            seconds, _, _ = run_encode_cli(dataset, tok, out, cpus, extra)
-        runs.append(seconds)
+        for i, (_, cpus, more) in enumerate(settings):
+            with on_cpus(cpus):
+                seconds, _, _ = run_encode_cli(dataset, tok, out, cpus, more + extra)
+            runs[i].append(seconds)
     shutil.rmtree(out, ignore_errors=True)
-    return float(np.median(runs))
+    return [float(np.median(r)) for r in runs]
+
+
+def read_through(root: Path) -> None:
+    """Every file under ``root`` read once, so that no setting pays for reading it from disk first."""
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            with open(p, "rb") as fh:
+                while fh.read(1 << 24):
+                    pass
 
 
 def main() -> None:
@@ -202,19 +217,23 @@ def main() -> None:
     rows = []
     try:
         out = scratch / "out"
-        for label, cpus, extra in configs(clusters):
-            s_tiny = timed(tiny, tok, out, cpus, extra, args.repeats)
-            s_big = timed(big, tok, out, cpus, extra, args.repeats)
-            s_half = timed(half, tok, out, cpus, extra, args.repeats)
-            s_small = timed(small, tok, out, cpus, extra, args.repeats)
-            modes = {}
-            for mode in ("copy", "hardlink", "symlink"):
-                modes[mode] = timed(video, tok, out, cpus, extra + ("--unchanged", mode), args.video_repeats)
-            load = os.getloadavg()[0]
-            rows.append((label, cpus, s_big, s_small, modes, s_tiny, s_half, load))
-            print(f"{label:22} cpus={cpus}: fixed {s_tiny:5.2f} s, {s_big:7.2f} s, half {s_half:7.2f} s, small files "
-                  f"{s_small:6.2f} s, video " + ", ".join(f"{m} {s:6.2f} s" for m, s in modes.items())
-                  + f"; load {load:.1f}", flush=True)
+        for root in (big, small, half, tiny, video):
+            read_through(root)
+        settings = configs(clusters)
+        interleaved(tiny, tok, out, settings, (), 1)  # untimed: every cluster's workers up, advtok imported once
+        cases = {"tiny": (tiny, (), args.repeats), "big": (big, (), args.repeats), "half": (half, (), args.repeats),
+                 "small": (small, (), args.repeats)}
+        cases.update({mode: (video, ("--unchanged", mode), args.video_repeats) for mode in ("copy", "hardlink", "symlink")})
+        seconds, loads = {}, {}
+        for name, (dataset, extra, repeats) in cases.items():
+            seconds[name] = interleaved(dataset, tok, out, settings, extra, repeats)
+            loads[name] = os.getloadavg()[0]
+            print(f"{name:8}: " + ", ".join(f"{label} ({cpus}) {t:.2f} s" for (label, cpus, _), t in
+                                           zip(settings, seconds[name])) + f"; load {loads[name]:.1f}", flush=True)
+        for i, (label, cpus, _) in enumerate(settings):
+            modes = {m: seconds[m][i] for m in ("copy", "hardlink", "symlink")}
+            rows.append((label, cpus, seconds["big"][i], seconds["small"][i], modes, seconds["tiny"][i],
+                         seconds["half"][i], loads["big"]))
         fits = fit_rows(big, scratch, clusters, args.repeats)
     finally:
         for c in clusters.values():
@@ -226,21 +245,23 @@ def fit_rows(big: Path, scratch: Path, clusters: dict, repeats: int) -> list[tup
     """Median wall seconds of ``advtok fit-bpe`` (bins, quantile) on ``big``: local (one process and its threads),
     and Ray on the running cluster, on 1 and 2 CPUs (``on_cpus``). Wall time, so each includes the interpreter start
     and imports (about 2 s) alike."""
-    out = []
-    for label, cpus, extra in [row for c in (1, 2) for row in (("local", c, ()), ("ray, running cluster", c, (
-            "--engine", "ray", "--ray-address", clusters[c].address)))]:
-        runs = []
-        for _ in range(repeats):
+    settings = [row for c in (1, 2) for row in (("local", c, ()), ("ray, running cluster", c, (
+        "--engine", "ray", "--ray-address", clusters[c].address)))]
+    runs: list[list[float]] = [[] for _ in settings]
+    for _ in range(repeats):  # the settings take turns, as in ``interleaved``
+        for i, (label, cpus, extra) in enumerate(settings):
             cmd = [sys.executable, "-m", "advtok.cli.app", "fit-bpe", str(big), "--out", str(scratch / "fit-out"),
                    "--scheme", "bins", "--horizon", "10", "--max-chunks", "50000", "--overwrite", "--json", *extra]
             t0 = time.perf_counter()
             with on_cpus(cpus):
                 proc = subprocess.run(cmd, capture_output=True, text=True)
-            runs.append(time.perf_counter() - t0)
+            runs[i].append(time.perf_counter() - t0)
             if proc.returncode:
                 raise SystemExit(f"advtok fit-bpe failed: {proc.stderr[-2000:]}")
-        out.append((label, cpus, float(np.median(runs)), os.getloadavg()[0]))
-        print(f"fit-bpe {label:22} cpus={cpus}: {out[-1][2]:.2f} s; load {out[-1][3]:.1f}", flush=True)
+    load = os.getloadavg()[0]
+    out = [(label, cpus, float(np.median(r)), load) for (label, cpus, _), r in zip(settings, runs)]
+    for label, cpus, t, _ in out:
+        print(f"fit-bpe {label:22} cpus={cpus}: {t:.2f} s; load {load:.1f}", flush=True)
     return out
 
 
