@@ -38,6 +38,16 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
         lib = ctypes.CDLL(str(found[0]))
     except OSError as exc:  # pragma: no cover - a library built for another platform
         return None, f"{found[0]} does not load: {exc}"
+    try:
+        _declare(lib)
+    except AttributeError as exc:  # an older build of _native.c (an editable install not rebuilt since a pull)
+        return None, (f"{found[0]} is not a build of this advtok/_native.c ({exc}); rebuild it: "
+                      "pip install --no-deps -e . (or reinstall advtok)")
+    return lib, None
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    """The C functions' argument and return types (an AttributeError names a function ``lib`` lacks)."""
     p, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.quantize_f32.argtypes = [p, i64, ctypes.c_float, i64, i64, p, p]
     lib.quantize_f64.argtypes = [p, i64, ctypes.c_double, i64, i64, p, p]
@@ -61,7 +71,6 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     lib.parse_digits.restype = i64
     lib.layout_rows.argtypes = [p, i64, p, p, i64, p, i64, ctypes.c_int, i64, i64, i64, p, p, p, p, p, p, p]
     lib.layout_rows.restype = None
-    return lib, None
 
 
 lib, why_not = _load()

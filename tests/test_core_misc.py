@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import ctypes.util
 import doctest
 import importlib
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -199,3 +203,21 @@ def test_encode_normalized_is_encode_flat_after_normalize_counted(scheme, qwen):
         tok.encode_normalized(z[..., :2])
     with pytest.raises(advtok.AdvtokError, match=r"shape \(N, H, D=3\)"):
         tok.encode_normalized(z[0])
+
+
+def test_a_stale_c_library_falls_back_to_the_reference_and_says_why():
+    # An editable install whose _native_lib predates a change to _native.c lacks the new functions; loading
+    # it used to raise an AttributeError at `import advtok`. Any shared library without advtok's functions
+    # (here the C maths library) stands in for such a build.
+    other = ctypes.util.find_library("m")
+    if other is None:
+        pytest.skip("no C maths library to stand in for a stale build")
+    script = ("import numpy as np, advtok; from advtok import backend; print(backend.NATIVE); print(backend.WHY_NOT); "
+              "tok = advtok.fit(np.linspace(-1, 1, 300).reshape(10, 10, 3), scheme='fast'); "
+              "print(len(tok.decode(tok.encode(np.zeros((2, 10, 3))))))")
+    env = {**os.environ, "ADVTOK_NATIVE_LIB": other}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    native, why, decoded = done.stdout.strip().splitlines()
+    assert native == "False" and decoded == "2"
+    assert "is not a build of this advtok/_native.c" in why and "pip install" in why and other in why
