@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import warnings
 import weakref
 from importlib.machinery import EXTENSION_SUFFIXES
 from pathlib import Path
@@ -41,8 +42,10 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     try:
         _declare(lib)
     except AttributeError as exc:  # an older build of _native.c (an editable install not rebuilt since a pull)
-        return None, (f"{found[0]} is not a build of this advtok/_native.c ({exc}); rebuild it: "
-                      "pip install --no-deps -e . (or reinstall advtok)")
+        why = (f"{found[0]} is not a build of this advtok/_native.c ({exc}); rebuild it: "
+               "pip install --no-deps -e . (or reinstall advtok)")
+        warnings.warn(f"advtok runs its slower reference backend: {why}", RuntimeWarning, stacklevel=2)
+        return None, why
     return lib, None
 
 

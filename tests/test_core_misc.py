@@ -221,3 +221,4 @@ def test_a_stale_c_library_falls_back_to_the_reference_and_says_why():
     native, why, decoded = done.stdout.strip().splitlines()
     assert native == "False" and decoded == "2"
     assert "is not a build of this advtok/_native.c" in why and "pip install" in why and other in why
+    assert "RuntimeWarning: advtok runs its slower reference backend" in done.stderr
