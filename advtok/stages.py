@@ -200,6 +200,13 @@ class Normalizer:
             raise AdvtokError(f"names must be a list of {x.shape[-1]} strings, one per action dim; got {names!r:.60}")
         return cls(mode, low, high, tuple(names) if names is not None else None, bool(clip))
 
+    @property
+    def tail_share(self) -> float:
+        """The most of each dim's values, of the very data it was fitted on, that fall outside [-1, 1]:
+        2% for quantile (past q01 and q99), none for minmax, 1/9 for meanstd (past mean +- 3 std, by
+        Chebyshev's inequality). Clipping that much is the fit working as made, not a misfit."""
+        return {"quantile": 0.02, "minmax": 0.0, "meanstd": 1.0 / MEANSTD_SIGMAS**2}[self.mode]
+
     def with_clip(self, clip: bool) -> "Normalizer":
         """The same statistics, clipping or not."""
         return self if bool(clip) == self.clip else replace(self, clip=bool(clip))

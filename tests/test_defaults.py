@@ -228,6 +228,23 @@ def test_default_fit_and_encode_keep_every_frame_within_the_bound(root, scheme, 
     assert check["bound"]["value"] == pytest.approx(0.5 * math.sqrt(h * d) / 10.0)
 
 
+@needs_shared
+@pytest.mark.parametrize("root", shared_datasets(), ids=lambda p: p.name)
+def test_encoding_the_data_a_grid_was_fitted_on_does_not_warn_of_a_misfit(root, tmp_path):
+    """bins (and vla0) clip the tails their normalization leaves outside [-1, 1] by design: up to 2% of the
+    fit's own values for quantile normalization (q01/q99), up to 1/9 for meanstd. Encoding the very data the
+    tokenizer was fitted on must record that share, not warn that the tokenizer was fitted on another
+    dataset (it warned on every shared dataset: 0.6% to 1.9% clipped, over a flat 0.1%)."""
+    for norm in ("quantile", "meanstd"):
+        fit = _cli(False, "fit-bpe", root, "--out", tmp_path / norm, "--scheme", "bins", "--action-key",
+                   action_key(root), "--normalization", norm)
+        enc = _cli(False, "encode", root, "--tokenizer", tmp_path / norm, "--out", tmp_path / f"enc-{norm}")
+        meta = json.loads((tmp_path / f"enc-{norm}" / "meta" / "advtok.json").read_text())
+        assert not any("clipped" in w for w in meta["warnings"]), meta["warnings"]
+        assert meta["stats"]["clipped_share"] == enc["clipped"]["share"] <= (0.02 if norm == "quantile" else 1 / 9)
+        assert fit["normalization"] == norm
+
+
 def test_encode_warns_and_records_when_many_values_clip(tmp_path):
     """A tokenizer whose range does not fit the data (here: fitted on half its amplitude) clips far more
     than 0.1% of the values: encode still exits 0, but says so and writes it to meta/advtok.json."""

@@ -304,30 +304,35 @@ def encode_dataset(
     )
 
 
-CLIP_WARN_SHARE = 0.001  # encode warns when more than this share of the chunk values clipped
+CLIP_WARN_SHARE = 0.001  # encode warns when this much more of the chunk values clipped than the fit explains
 
 
 class ClipShareWarning(DatasetWarning, ClipWarning):
-    """Encoding a dataset clipped more than ``CLIP_WARN_SHARE`` of its values (shown by the CLI, recorded
-    in ``meta/advtok.json``)."""
+    """Encoding a dataset clipped more than ``CLIP_WARN_SHARE`` of its values beyond what the tokenizer's
+    own fit explains (shown by the CLI, recorded in ``meta/advtok.json``)."""
 
 
 def clip_report(clipped_norm: list[int], clipped_code: int, values: int, tok) -> tuple[float, list[str]]:
     """The share of the chunk values encoding clipped, and the warnings to record (issued here too).
 
-    A few clipped values are the tails of a dataset a bins or vla0 grid was fitted on; more than
-    0.1% means the tokenizer's range does not fit this data (fitted on another dataset, say).
+    A bins or vla0 grid clips what its normalization leaves outside [-1, 1], and on the data it was
+    fitted on that is up to ``Normalizer.tail_share`` (2% for quantile normalization): no warning for
+    that. More than ``CLIP_WARN_SHARE`` past it means the tokenizer's range does not fit this data
+    (fitted on another dataset, say).
     """
-    total = int(sum(clipped_norm)) + int(clipped_code)
-    share = total / values if values else 0.0
-    if share <= CLIP_WARN_SHARE:
+    norm, code = int(sum(clipped_norm)), int(clipped_code)
+    share = (norm + code) / values if values else 0.0
+    normalizer = tok.normalizer
+    tail = normalizer.tail_share if normalizer is not None and normalizer.clip else 0.0
+    if share <= tail + CLIP_WARN_SHARE:
         return share, []
     dims = [f"dim {j}: {c}" for j, c in enumerate(clipped_norm) if c]
-    msg = (f"encoding clipped {total:,} of {values:,} chunk values ({share:.2%}, more than {CLIP_WARN_SHARE:.1%}): "
-           f"{int(sum(clipped_norm)):,} at the normalization range" + (f" ({', '.join(dims[:8])}"
-           + (", ..." if len(dims) > 8 else "") + ")" if dims else "") + f", {int(clipped_code):,} beyond the code range. "
-           "The tokenizer's fitted range does not cover this data (was it fitted on another dataset?); "
-           "refit it on this dataset with 'advtok fit-bpe', or check the data")
+    fit = f"its {normalizer.mode} fit leaves up to {tail:.1%} of its own data outside" if tail else "none is expected"
+    msg = (f"encoding clipped {norm + code:,} of {values:,} chunk values ({share:.2%}; {fit}, and more than "
+           f"{CLIP_WARN_SHARE:.1%} past that means a misfit): {norm:,} at the normalization range"
+           + (f" ({', '.join(dims[:8])}" + (", ..." if len(dims) > 8 else "") + ")" if dims else "")
+           + f", {code:,} beyond the code range. The tokenizer's fitted range does not cover this data (was it "
+           "fitted on another dataset?); refit it on this dataset with 'advtok fit-bpe', or check the data")
     warnings.warn(ClipShareWarning(msg), stacklevel=3)
     return share, [msg]
 
