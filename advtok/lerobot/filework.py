@@ -295,8 +295,16 @@ def tokenize_files(jobs: list[FileJob]) -> list[FileSummary]:
 
 
 def _pack(tokens: _Tokens, rows: int) -> np.ndarray:
-    """One file's token columns as one int32 array (what a token file holds): rows, lengths, padded steps, ids."""
-    return np.concatenate([[rows], tokens.lengths, tokens.pad_steps, tokens.flat]).astype(np.int32)
+    """One file's token columns as one array (what a token file holds): rows, lengths, padded steps, ids.
+
+    uint16 where every number fits (FAST's ids, lengths and a file's rows mostly do), else int32: half the
+    bytes to copy into Ray's object store (or a token file) and back. The writer widens them to int32.
+    """
+    parts = [np.asarray([rows]), tokens.lengths, tokens.pad_steps, tokens.flat]
+    small = all(p.size == 0 or (int(p.min()) >= 0 and int(p.max()) <= 0xFFFF) for p in parts)
+    out = np.empty(sum(p.size for p in parts), dtype=np.uint16 if small else np.int32)
+    np.concatenate(parts, out=out, casting="unsafe")  # in range: checked above, or int32 as before
+    return out
 
 
 def _unpack(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
