@@ -56,6 +56,9 @@ from advtok.lerobot.reader import DatasetWarning, LeRobotSource, open_dataset, w
 
 Progress = Callable[[str, int, int], None]
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
+# A Ray task waits a round trip to the driver before its worker gets the next one (about 3 ms a task on two
+# busy cores, which a process pool's queue hides), so Ray's tasks carry more: about 8 encode batches each.
+RAY_BATCHES_PER_TASK = 8
 
 
 @dataclass
@@ -90,11 +93,16 @@ def _noop(stage: str, done: int, total: int) -> None:
     pass
 
 
-def _groups(jobs: list[FileJob], parts: int = 1) -> list[list[FileJob]]:
+def _groups(jobs: list[FileJob], pool=None, workers: int = 1) -> list[list[FileJob]]:
     """Consecutive files in groups of about one encode batch of chunk values, so small files share a call
-    (at least ``parts`` groups, about equal; ``filework._tokens`` still encodes a group in batches)."""
+    (``filework._tokens`` still encodes a group in batches); for a pool, at least two groups per worker, about
+    equal, and for Ray ``RAY_BATCHES_PER_TASK`` batches a group."""
+    if pool is None:
+        parts, batches = 1, 1
+    else:
+        parts, batches = 2 * getattr(pool, "slots", workers), RAY_BATCHES_PER_TASK if engines.keeps(pool) else 1
     return engines.groups(jobs, [job.rows * job.horizon * job.action_dim for job in jobs], parts=parts,
-                          batch=filework.FLOATS_PER_BATCH)
+                          batch=filework.FLOATS_PER_BATCH * batches)
 
 
 # --------------------------------------------------------------------------- the whole dataset
@@ -217,14 +225,14 @@ def encode_dataset(
                                          "encode", progress)
                 else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
                     groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
-                              for g in _groups(jobs, parts=2 * getattr(pool, "slots", workers))]
+                              for g in _groups(jobs, pool, workers)]
                     summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
             else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                 store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
                 # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
                 # local worker processes pass them through token files.
                 kept = engines.keeps(pool)
-                groups = _groups(jobs, parts=1 if pool is None else 2 * getattr(pool, "slots", workers))  # even shares
+                groups = _groups(jobs, pool, workers)  # even shares
                 tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
                                         pool, "tokenize", progress, size=len, split=kept)
                 summaries = [s for group in tokenized for s in (group[0] if kept else group)]
