@@ -168,134 +168,136 @@ def encode_dataset(
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
         raise DatasetError(f"--workers must be a whole number of processes, at least 1; got {workers!r}. "
                            "Leave it out for one per core.")
-    out = fs.resolve(out).expanduser().resolve()  # a local Path, or an object store's path (advtok.fs)
-    tok_dir = fs.resolve(tokenizer).expanduser().resolve()
-    if not tok_dir.is_dir():
-        raise DatasetError(f"{tok_dir}: no such tokenizer folder; pass the --out folder of advtok fit-bpe.")
-    if action_key is None:
-        action_key = "action"
-        fit_info = tok_dir / "advtok_dataset_fit.json"
-        if fit_info.is_file():
-            action_key = json.loads(fit_info.read_text()).get("action_key", "action")
-    src = open_dataset(dataset, action_key=action_key)
-    out = _check_out(src, tok_dir, out, overwrite)
-    engines.check_engine(engine)
-    unchanged_files.check_target(unchanged, src.root, out)
-    tok, changed = _resolve_tokenizer(tok_dir, scheme, vlm_tokenizer)
-    if tok.action_dim is not None and int(tok.action_dim) != src.action_dim:
-        raise DatasetError(
-            f"{tok_dir}: the tokenizer encodes {tok.action_dim}-dim actions but {src.root} has "
-            f"{src.action_dim}-dim {action_key!r}; fit a tokenizer on this dataset with advtok fit-bpe."
-        )
-    if horizon and tok.horizon and int(horizon) != int(tok.horizon):
-        raise DatasetError(
-            f"{tok_dir}: the tokenizer was fitted on H={tok.horizon} but --horizon {horizon} was given; "
-            "drop --horizon, or fit a tokenizer for that horizon."
-        )
-    H = int(horizon or tok.horizon or 0)
-    if H < 1:
-        raise DatasetError(f"{tok_dir}: the tokenizer records no horizon; pass --horizon.")
-    pad_id = int(tok.pad_id)
+    # With --engine ray the connection starts now, in the background: importing Ray, joining the cluster and
+    # starting its workers overlap the reading of the dataset's footers and the tokenizer (engines.Session).
+    with engines.session(engine, ray_address=ray_address, cpus=workers) as session:
+        out = fs.resolve(out).expanduser().resolve()  # a local Path, or an object store's path (advtok.fs)
+        tok_dir = fs.resolve(tokenizer).expanduser().resolve()
+        if not tok_dir.is_dir():
+            raise DatasetError(f"{tok_dir}: no such tokenizer folder; pass the --out folder of advtok fit-bpe.")
+        if action_key is None:
+            action_key = "action"
+            fit_info = tok_dir / "advtok_dataset_fit.json"
+            if fit_info.is_file():
+                action_key = json.loads(fit_info.read_text()).get("action_key", "action")
+        src = open_dataset(dataset, action_key=action_key)
+        out = _check_out(src, tok_dir, out, overwrite)
+        unchanged_files.check_target(unchanged, src.root, out)
+        tok, changed = _resolve_tokenizer(tok_dir, scheme, vlm_tokenizer)
+        if tok.action_dim is not None and int(tok.action_dim) != src.action_dim:
+            raise DatasetError(
+                f"{tok_dir}: the tokenizer encodes {tok.action_dim}-dim actions but {src.root} has "
+                f"{src.action_dim}-dim {action_key!r}; fit a tokenizer on this dataset with advtok fit-bpe."
+            )
+        if horizon and tok.horizon and int(horizon) != int(tok.horizon):
+            raise DatasetError(
+                f"{tok_dir}: the tokenizer was fitted on H={tok.horizon} but --horizon {horizon} was given; "
+                "drop --horizon, or fit a tokenizer for that horizon."
+            )
+        H = int(horizon or tok.horizon or 0)
+        if H < 1:
+            raise DatasetError(f"{tok_dir}: the tokenizer records no horizon; pass --horizon.")
+        pad_id = int(tok.pad_id)
 
-    # Built in a hidden folder beside --out and put in place whole; see advtok.atomic.
-    with new_directory(out, overwrite, kind="dataset", sources=[*src.inputs, tok_dir], option="--out") as tmp:
-        # Token files between the two stages, inside the output being built: the local partial folder, or in an
-        # object store the unfinished output, where every node of a cluster reaches them (and a takeover of a
-        # killed run's output removes them with the rest).
-        scratch = tmp / ".advtok-scratch"
-        (tmp / "meta").mkdir(parents=True)
-        tok_copy = tmp / TOKENIZER_DIR
-        if changed:
-            tok_copy.mkdir()
-            tok.write_into(tok_copy)
-        else:
-            fs.copy_tree(tok_dir, tok_copy)
-        jobs = file_jobs(src, H, tok_copy, scratch)
-        keep_tokenizer(str(tok_copy), tok)  # this process has it loaded already (and forked workers inherit it)
-        fixed = tok.fixed_length(H, src.action_dim)
-        if workers is None:
-            workers = (os.cpu_count() or 1) if tok.vlm is None else 1
-        local = lambda: _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None)  # noqa: E731
-        with engines.pool(engine, local, ray_address=ray_address, cpus=workers) as pool:
-            if fixed:  # L is known before any file is read: one pass, each file read once
-                L = fixed
-                if pool is None:  # threads over files
-                    with _threads(len(jobs)) as threads:
-                        summaries = engines.run(encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
-                                         "encode", progress)
-                else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
-                    groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
-                              for g in _groups(jobs, pool, workers)]
-                    summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
-            else:  # L is the longest sequence: tokenize every file (small files in groups), then write
-                store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
-                # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
-                # local worker processes pass them through token files.
-                kept = engines.keeps(pool)
-                groups = _groups(jobs, pool, workers)  # even shares
-                tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
-                                        pool, "tokenize", progress, size=len, split=kept)
-                summaries = [s for group in tokenized for s in (group[0] if kept else group)]
-                L = max(1, max((s.max_len for s in summaries), default=1))
-                if store:  # threads over files
-                    writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                    with _threads(len(jobs)) as threads:
-                        rewritten = engines.run(store.write, writes, threads, "write", progress)
-                elif kept:  # a task per group, as in the first stage, with that task's arrays
-                    writes = [[(j.src, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
-                    arrays = [k for _, k in tokenized]
-                    del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
-                    rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress, size=len,
-                                                        kept=arrays) for r in g]
-                else:
-                    writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
-                    rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
-                for s, case in zip(summaries, rewritten):  # both in file order
-                    s.rewritten = case
-        fs.remove_tree(scratch)  # before meta/info.json: a finished output holds no token files
-        _copy_other_files(src, tmp, progress, unchanged)
-        frames = src.total_frames
-        total_tokens = sum(s.total_tokens for s in summaries)
-        clipped_norm = np.sum([s.clipped_normalization for s in summaries], axis=0).astype(int).tolist()
-        clipped_code = int(sum(s.clipped_code_range for s in summaries))
-        padded = int(sum(s.padded_frames for s in summaries))
-        rewritten_cases = dict(Counter(s.rewritten for s in summaries if s.rewritten))
-        clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
-        meta = {
-            "format_version": 1,
-            "advtok_version": _version(),
-            "scheme": tok.scheme,
-            "horizon": H,
-            "action_key": action_key,
-            "action_dim": src.action_dim,
-            "token_length": L,
-            "pad_id": pad_id,
-            "vocab_size": int(tok.vocab_size),
-            "vlm_tokenizer": getattr(tok.vlm, "name", None),
-            "vlm_tokenizer_sha256": getattr(tok.vlm, "sha256", None),
-            "columns": {"tokens": TOKENS_COLUMN, "token_len": TOKEN_LEN_COLUMN, "pad_steps": PAD_STEPS_COLUMN},
-            "chunking": {
-                "rule": "frame i gets actions[min(i+k, episode_end-1)] for k < horizon (lerobot delta_timestamps)",
-                "delta_timestamps": delta_timestamps(H, src.fps) if src.fps else None,
-                "pad_steps": "number of the chunk's last steps that lie past the episode end (action_is_pad)",
-            },
-            "tokenizer": TOKENIZER_DIR,
-            "source": {
-                "path": str(src.root), "codebase_version": src.version,
-                "tokenizer": str(tok_dir),
-                "total_frames": frames, "total_episodes": src.total_episodes,
-            },
-            "stats": {
-                "mean_tokens": total_tokens / max(1, frames), "max_tokens": L,
-                "padded_frames": padded, "clipped_normalization": clipped_norm, "clipped_code_range": clipped_code,
-                "clipped_share": clip_share,
-                "rewritten_files": sum(rewritten_cases.values()), "rewritten_cases": rewritten_cases,
-            },
-            "warnings": list(src.warnings) + clip_warnings,
-        }
-        (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # it marks the output as advtok's
-        # Last: in an object store (written in place, see advtok.atomic) its presence means the dataset is whole.
-        _write_info(src, tmp, L)
+        # Built in a hidden folder beside --out and put in place whole; see advtok.atomic.
+        with new_directory(out, overwrite, kind="dataset", sources=[*src.inputs, tok_dir], option="--out") as tmp:
+            # Token files between the two stages, inside the output being built: the local partial folder, or in an
+            # object store the unfinished output, where every node of a cluster reaches them (and a takeover of a
+            # killed run's output removes them with the rest).
+            scratch = tmp / ".advtok-scratch"
+            (tmp / "meta").mkdir(parents=True)
+            tok_copy = tmp / TOKENIZER_DIR
+            if changed:
+                tok_copy.mkdir()
+                tok.write_into(tok_copy)
+            else:
+                fs.copy_tree(tok_dir, tok_copy)
+            jobs = file_jobs(src, H, tok_copy, scratch)
+            keep_tokenizer(str(tok_copy), tok)  # this process has it loaded already (and forked workers inherit it)
+            fixed = tok.fixed_length(H, src.action_dim)
+            if workers is None:
+                workers = (os.cpu_count() or 1) if tok.vlm is None else 1
+            local = lambda: _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None)  # noqa: E731
+            with session.pool(local, cpus=workers) as pool:
+                if fixed:  # L is known before any file is read: one pass, each file read once
+                    L = fixed
+                    if pool is None:  # threads over files
+                        with _threads(len(jobs)) as threads:
+                            summaries = engines.run(encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
+                                             "encode", progress)
+                    else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
+                        groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
+                                  for g in _groups(jobs, pool, workers)]
+                        summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
+                else:  # L is the longest sequence: tokenize every file (small files in groups), then write
+                    store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
+                    # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
+                    # local worker processes pass them through token files.
+                    kept = engines.keeps(pool)
+                    groups = _groups(jobs, pool, workers)  # even shares
+                    tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
+                                            pool, "tokenize", progress, size=len, split=kept)
+                    summaries = [s for group in tokenized for s in (group[0] if kept else group)]
+                    L = max(1, max((s.max_len for s in summaries), default=1))
+                    if store:  # threads over files
+                        writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
+                        with _threads(len(jobs)) as threads:
+                            rewritten = engines.run(store.write, writes, threads, "write", progress)
+                    elif kept:  # a task per group, as in the first stage, with that task's arrays
+                        writes = [[(j.src, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
+                        arrays = [k for _, k in tokenized]
+                        del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
+                        rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress, size=len,
+                                                            kept=arrays) for r in g]
+                    else:
+                        writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
+                        rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
+                    for s, case in zip(summaries, rewritten):  # both in file order
+                        s.rewritten = case
+            fs.remove_tree(scratch)  # before meta/info.json: a finished output holds no token files
+            _copy_other_files(src, tmp, progress, unchanged)
+            frames = src.total_frames
+            total_tokens = sum(s.total_tokens for s in summaries)
+            clipped_norm = np.sum([s.clipped_normalization for s in summaries], axis=0).astype(int).tolist()
+            clipped_code = int(sum(s.clipped_code_range for s in summaries))
+            padded = int(sum(s.padded_frames for s in summaries))
+            rewritten_cases = dict(Counter(s.rewritten for s in summaries if s.rewritten))
+            clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
+            meta = {
+                "format_version": 1,
+                "advtok_version": _version(),
+                "scheme": tok.scheme,
+                "horizon": H,
+                "action_key": action_key,
+                "action_dim": src.action_dim,
+                "token_length": L,
+                "pad_id": pad_id,
+                "vocab_size": int(tok.vocab_size),
+                "vlm_tokenizer": getattr(tok.vlm, "name", None),
+                "vlm_tokenizer_sha256": getattr(tok.vlm, "sha256", None),
+                "columns": {"tokens": TOKENS_COLUMN, "token_len": TOKEN_LEN_COLUMN, "pad_steps": PAD_STEPS_COLUMN},
+                "chunking": {
+                    "rule": "frame i gets actions[min(i+k, episode_end-1)] for k < horizon (lerobot delta_timestamps)",
+                    "delta_timestamps": delta_timestamps(H, src.fps) if src.fps else None,
+                    "pad_steps": "number of the chunk's last steps that lie past the episode end (action_is_pad)",
+                },
+                "tokenizer": TOKENIZER_DIR,
+                "source": {
+                    "path": str(src.root), "codebase_version": src.version,
+                    "tokenizer": str(tok_dir),
+                    "total_frames": frames, "total_episodes": src.total_episodes,
+                },
+                "stats": {
+                    "mean_tokens": total_tokens / max(1, frames), "max_tokens": L,
+                    "padded_frames": padded, "clipped_normalization": clipped_norm, "clipped_code_range": clipped_code,
+                    "clipped_share": clip_share,
+                    "rewritten_files": sum(rewritten_cases.values()), "rewritten_cases": rewritten_cases,
+                },
+                "warnings": list(src.warnings) + clip_warnings,
+            }
+            (tmp / ADVTOK_META).write_text(json.dumps(meta, indent=2) + "\n")  # it marks the output as advtok's
+            # Last: in an object store (written in place, see advtok.atomic) its presence means the dataset is whole.
+            _write_info(src, tmp, L)
     seconds = time.perf_counter() - t0
     lengths_mean = total_tokens / max(1, frames)
     return EncodeResult(

@@ -1,7 +1,8 @@
 """Where the per-file work units run: ``--engine local`` (this process or its worker processes) or ``ray``.
 
-``encode``, ``fit-bpe`` and ``report`` only ask for a pool and submit work units to
-it; a pool has ``submit(fn, item) -> concurrent.futures.Future``, so the same
+``encode``, ``fit-bpe`` and ``report`` open a ``session`` (for Ray, the connection starts
+then, in the background, while the command reads the dataset), ask it for a pool and
+submit work units to it; a pool has ``submit(fn, item) -> concurrent.futures.Future``, so the same
 ``run`` loop (results in order, progress on the driver as each unit finishes)
 drives this process, a process pool and Ray alike. ``groups`` cuts the files
 into tasks that each carry enough work to pay for a task's overhead, and
@@ -40,11 +41,13 @@ from __future__ import annotations
 import concurrent.futures as cf
 import itertools
 import os
+import signal
 import socket
 import sys
+import threading
 import warnings
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
@@ -141,6 +144,10 @@ def _split_unit(fn, item, *kept):
     driver and ``kept`` stays in the object store for a later task (``Kept``)."""
     ok, value = _unit(fn, item, *kept)
     return ((True, value[0]), value[1]) if ok else ((False, value), None)
+
+
+def _warm(item) -> None:
+    """The work unit of ``RayPool.warm``: nothing past what ``_unit`` does (its import has imported advtok)."""
 
 
 _PREPARED = False
@@ -306,7 +313,13 @@ class RayPool:
         self._split_task = ray.remote(_split_unit).options(num_cpus=1, max_retries=RETRIES, retry_exceptions=True,
                                                            num_returns=2)
         self._refs: dict = {}  # the tasks not finished yet (a finished one's result is not kept alive here)
+        self._warming: list = []  # the warm-up tasks (``warm``)
         self._numbers = itertools.count()
+
+    def warm(self) -> None:
+        """A no-op task per CPU, so the job's workers start (and import advtok) before the first real task needs
+        them; nothing waits for these."""
+        self._warming = [self._task.remote(_warm, None) for _ in range(self.slots)]
 
     def submit(self, fn, item, *kept: Kept) -> cf.Future:
         """``fn(item, *kept values)`` as a task; its future."""
@@ -346,13 +359,16 @@ class RayPool:
     def stop(self) -> None:
         """Cancel what has not finished and wait until no task of this pool is running."""
         pending = list(self._refs.values())
+        warming, self._warming = self._warming, []
+        for ref in warming:  # a no-op still waiting for its worker: cancelled before it starts
+            self.ray.cancel(ref)
         for ref in pending:
             try:
                 self.ray.cancel(ref, force=True)
             except Exception:  # finished already, or its worker is gone
                 pass
-        if pending:
-            self.ray.wait(pending, num_returns=len(pending), timeout=60)
+        if pending or warming:
+            self.ray.wait(pending + warming, num_returns=len(pending) + len(warming), timeout=60)
         self._refs = {}
 
 
@@ -368,49 +384,122 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else ""
 
 
+class Session:
+    """Where a command's work units will run, set up while the command prepares (``session``).
+
+    For ``ray`` the connection is made in a background thread, begun as soon as its CPU count is known (a
+    joined cluster has its own; a local instance takes ``cpus``): importing Ray, joining the cluster (or
+    starting the instance) and starting the job's workers (each warmed by a no-op task, which imports advtok
+    there) then overlap the command's own reading of the dataset's footers and the tokenizer. ``pool(local)``
+    waits for it and gives the ``RayPool``; for ``local`` it is ``local()``'s pool. When the pool's block
+    ends, the same thread shuts the connection down (Ray takes up to a quarter of a second for it) while the
+    command finishes its own work, and ``close`` waits for that. One thread does both: a local instance's
+    processes die with the thread that started them (Linux's parent-death signal follows the thread).
+    """
+
+    def __init__(self, engine: str, address: str | None = None, cpus: int | None = None):
+        self.engine, self.address, self.cpus = engine, address, cpus
+        self._pool: RayPool | None = None
+        self._error: BaseException | None = None
+        self._ready, self._release = threading.Event(), threading.Event()
+        self._thread: threading.Thread | None = None
+        self._started = False  # this session connected (or started) Ray: it shuts it down
+        if engine == "ray" and (address or cpus is not None):
+            self._start()
+
+    def _start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="advtok-ray", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            # A driver registers under this machine's node address; for a cluster on 127.0.0.1 (one started
+            # on this machine by the same rule) that must be the loopback address too, or ray.init waits forever.
+            ray = _import_ray(loopback=self.address is None or _is_loopback(self.address))
+            if not ray.is_initialized():
+                _init_ray(ray, self.address, self.cpus)
+                self._started = True
+            self._pool = RayPool(ray, slots=max(1, int(ray.cluster_resources().get("CPU", 1))))
+            self._pool.warm()
+        except BaseException as exc:  # raised in the command's thread, by pool()
+            self._error = exc
+        finally:
+            self._ready.set()
+        self._release.wait()
+        if self._started:  # what this session connected (or started), it shuts down
+            ray.shutdown()
+
+    @contextmanager
+    def pool(self, local=lambda: nullcontext(None), cpus: int | None = None):
+        """The pool for the work units: ``local()``'s (a process pool, or None for this process) or the
+        ``RayPool`` (on a local instance of ``cpus`` CPUs, if the session did not know them when it began)."""
+        if self.engine != "ray":
+            with local() as p:
+                yield p
+            return
+        if self._thread is None:
+            self.cpus = cpus
+            self._start()
+        self._ready.wait()
+        if self._error is not None:
+            raise self._error
+        if self._started and threading.current_thread() is threading.main_thread():
+            # What ray.init does when the main thread calls it: SIGTERM exits the way an error does (the partial
+            # output removed, Ray shut down), rather than killing the process where it stands.
+            signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(signum))
+        try:
+            yield self._pool
+        finally:
+            self._pool.stop()  # nothing of this pool's is still running (a warm-up task, a failed run's others)
+            self._release.set()  # the shutdown begins, in the background
+
+    def close(self) -> None:
+        """Disconnect what this session connected (or stop the instance it started), and wait until that is done."""
+        self._release.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+
+def _init_ray(ray, address: str | None, cpus: int | None) -> None:
+    if address:
+        _check_reachable(address)
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
+                     runtime_env=forwarded_env())
+        except Exception as exc:
+            raise DatasetError(f"--ray-address {address}: could not join the Ray cluster "
+                               f"({type(exc).__name__}: {_first_line(exc)}).") from None
+    else:
+        # address="local" always starts a new instance, whatever RAY_ADDRESS or a leftover
+        # /tmp/ray/ray_current_cluster of an earlier run says.
+        ray.init(address="local", num_cpus=cpus or os.cpu_count() or 1, include_dashboard=False,
+                 log_to_driver=False, logging_level="ERROR")
+
+
+@contextmanager
+def session(engine: str, *, ray_address: str | None = None, cpus: int | None = None):
+    """A ``Session`` for ``engine``, begun now (a Ray connection starts in the background) and closed at the end.
+
+    A Ray connection the caller made already (``ray.is_initialized()``) is used and left open; what the
+    session starts (or connects), it shuts down at the end. A failure to connect is raised by ``pool()``.
+    """
+    s = Session(check_engine(engine, ray_address), ray_address, cpus)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
 @contextmanager
 def pool(engine: str, local, *, ray_address: str | None = None, cpus: int | None = None):
     """The pool for ``engine``: ``local()``'s (a process pool, or None for this process) or a ``RayPool``."""
-    if check_engine(engine, ray_address) == "ray":
-        with ray_pool(ray_address, cpus) as p:
-            yield p
-    else:
-        with local() as p:
-            yield p
+    with session(engine, ray_address=ray_address, cpus=cpus) as s, s.pool(local) as p:
+        yield p
 
 
 @contextmanager
 def ray_pool(address: str | None, cpus: int | None = None):
-    """A ``RayPool`` on the cluster at ``address``, or on a local instance of ``cpus`` CPUs started for it.
-
-    A Ray connection the caller made already (``ray.is_initialized()``) is used and
-    left open. What this call starts (or connects), it shuts down at the end.
-    """
-    # A driver registers under this machine's node address; for a cluster on 127.0.0.1 (one started
-    # on this machine by the same rule) that must be the loopback address too, or ray.init waits forever.
-    ray = _import_ray(loopback=address is None or _is_loopback(address))
-    started = False
-    if not ray.is_initialized():
-        if address:
-            _check_reachable(address)
-            try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="ERROR",
-                         runtime_env=forwarded_env())
-            except Exception as exc:
-                raise DatasetError(f"--ray-address {address}: could not join the Ray cluster "
-                                   f"({type(exc).__name__}: {_first_line(exc)}).") from None
-        else:
-            # address="local" always starts a new instance, whatever RAY_ADDRESS or a leftover
-            # /tmp/ray/ray_current_cluster of an earlier run says.
-            ray.init(address="local", num_cpus=cpus or os.cpu_count() or 1, include_dashboard=False,
-                     log_to_driver=False, logging_level="ERROR")
-        started = True
-    pool = RayPool(ray, slots=max(1, int(ray.cluster_resources().get("CPU", 1))))
-    try:
-        yield pool
-    except BaseException:
-        pool.stop()
-        raise
-    finally:
-        if started:
-            ray.shutdown()
+    """A ``RayPool`` on the cluster at ``address``, or on a local instance of ``cpus`` CPUs started for it."""
+    with pool("ray", None, ray_address=address, cpus=cpus) as p:
+        yield p

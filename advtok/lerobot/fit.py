@@ -11,7 +11,6 @@ import functools
 import os
 import warnings
 from collections.abc import Callable
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -176,118 +175,121 @@ def fit_dataset(
     engines.check_engine(engine, ray_address)
     # Checked before any work: not the dataset, not inside it, not containing it; replaced only if advtok's own.
     out = prepare(out, kind="tokenizer", overwrite=overwrite, sources=[dataset], option="--out")
-    src = open_dataset(dataset, action_key=action_key)
-    check_disjoint(out, src.inputs, "--out")  # also the folders its symlinks lead to
-    H = horizon_steps(horizon, horizon_seconds, src.fps)
-    if normalization == "auto":
-        normalization = scheme_default_normalization(scheme)
-    if normalization in ("none", "None", ""):
-        normalization = None
-    if normalization is not None and normalization not in NORMALIZATIONS:
-        raise DatasetError(f"--normalization {normalization!r} is not known; expected one of {list(NORMALIZATIONS)} or none.")
-    if max_chunks is not None and max_chunks < 1:
-        raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
+    # With --engine ray the connection starts now, in the background (engines.Session): it overlaps reading the
+    # dataset's footers, and its shutdown overlaps the fit itself.
+    with engines.session(engine, ray_address=ray_address, cpus=os.cpu_count() or 1) as session:
+        src = open_dataset(dataset, action_key=action_key)
+        check_disjoint(out, src.inputs, "--out")  # also the folders its symlinks lead to
+        H = horizon_steps(horizon, horizon_seconds, src.fps)
+        if normalization == "auto":
+            normalization = scheme_default_normalization(scheme)
+        if normalization in ("none", "None", ""):
+            normalization = None
+        if normalization is not None and normalization not in NORMALIZATIONS:
+            raise DatasetError(f"--normalization {normalization!r} is not known; expected one of {list(NORMALIZATIONS)} or none.")
+        if max_chunks is not None and max_chunks < 1:
+            raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
 
-    units = [FitFile(f, src.action_key, src.action_dim, H, stride) for f in src.files]
-    windows_per_file = [len(u.window_starts()) for u in units]
-    available = int(sum(windows_per_file))
-    if available == 0:
-        longest = max((e.length for f in src.files for e in f.episodes), default=0)
-        raise DatasetError(
-            f"{src.root}: no episode has {H} frames (the longest has {longest}); fitting needs full windows. "
-            "Pass a smaller --horizon."
+        units = [FitFile(f, src.action_key, src.action_dim, H, stride) for f in src.files]
+        windows_per_file = [len(u.window_starts()) for u in units]
+        available = int(sum(windows_per_file))
+        if available == 0:
+            longest = max((e.length for f in src.files for e in f.episodes), default=0)
+            raise DatasetError(
+                f"{src.root}: no episode has {H} frames (the longest has {longest}); fitting needs full windows. "
+                "Pass a smaller --horizon."
+            )
+        if max_chunks is not None and available > max_chunks:
+            keep = np.sort(np.random.default_rng(seed).choice(available, size=max_chunks, replace=False))
+            cuts = np.searchsorted(keep, np.cumsum([0] + windows_per_file))
+            offsets = np.cumsum([0] + windows_per_file[:-1])
+            units = [replace(u, picks=keep[a:b] - o) for u, a, b, o in zip(units, cuts[:-1], cuts[1:], offsets)]
+
+        # The first pass reads each file once: its mergeable summary, and the sampled windows (at most max_chunks).
+        # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded
+        # (with Ray they take it from its object store instead).
+        with session.pool() as pool:
+            if pool is None:  # a unit per file: the bars move file by file
+                grouped = [[u] for u in units]
+            else:  # a task per group of files, which pays for a task's overhead
+                grouped = engines.groups(units, [u.file.rows * u.action_dim for u in units], parts=2 * pool.slots,
+                                         batch=VALUES_PER_TASK)
+
+            def tasks(fn, arg, merge=None) -> list:
+                return [_Task(tuple(g), fn, arg, merge) for g in grouped]
+
+            # Ray keeps each group's action columns in its object store for the further passes (spilled to disk when it
+            # fills); this process reads them again each pass, so its memory stays bounded.
+            keeping = engines.keeps(pool)
+            parts = engines.run(_first_pass_keeping if keeping else _run_task, tasks(_sample, normalization), pool, "read",
+                                progress, size=lambda t: len(t.units), split=keeping)
+            held = [k for _, k in parts] if keeping else None
+            first = [r for part in parts for r in (part[0] if keeping else part)]
+            del parts
+            summaries = [summary for summary, _ in first]
+            chunks = np.concatenate([c for _, c in first if len(c)])
+            del first
+            # The sampled windows' positions are not needed again: they need not travel with every further pass.
+            grouped = [[replace(u, picks=None) for u in g] for g in grouped]
+
+            def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
+                return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
+                                   size=lambda t: len(t.units), merge=merge, kept=held)
+
+            stats = dataset_statistics(map_files, normalization, summaries)
+            del held  # the kept actions leave Ray's store
+
+        names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
+        names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
+        normalizer = statistics_normalizer(normalization, stats, names)
+
+        progress("fit", 0, 1)
+        tok = advtok.fit(chunks, scheme=scheme, normalization=normalizer, compat=compat, **code_params)
+        progress("fit", 1, 1)
+
+        # Every fitted chunk is evaluated: encoding them costs about what the fit's own pass over them did.
+        with warnings.catch_warnings():  # clipping is counted below and reported, not warned per call
+            warnings.simplefilter("ignore")
+            ids = tok.encode(chunks)
+        lengths = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
+        decoded = tok.decode(ids)
+        # Against the chunks as they were, before any clipping: what clipping took away counts as error.
+        err_raw = np.abs(decoded - chunks)
+        bound = dict(getattr(tok, "bound", {}) or {})
+        err_norm = chunk_error(tok, chunks, decoded)
+        clips = tok.clip_counts(chunks)
+        progress("evaluate", 1, 1)
+
+        tok.save(out, overwrite, sources=src.inputs, extra={FIT_INFO: {
+            "dataset": str(src.root), "codebase_version": src.version, "action_key": action_key,
+            "horizon": H, "fps": src.fps, "stride": stride, "max_chunks": max_chunks,
+            "chunks_fitted": int(len(chunks)), "windows_available": available, "normalization": normalization,
+        }})
+
+        norm_clips = np.asarray(clips.get("normalization", np.zeros(src.action_dim)), dtype=np.int64)
+        return FitResult(
+            tokenizer_dir=str(out), dataset=str(src.root), scheme=tok.scheme, horizon=H,
+            action_dim=src.action_dim, action_key=action_key, normalization=normalization,
+            frames=src.total_frames, episodes=src.total_episodes, windows_available=available,
+            chunks_fitted=int(len(chunks)), vocab_size=int(tok.vocab_size), pad_id=int(tok.pad_id),
+            tokens_per_chunk={
+                "mean": float(lengths.mean()), "median": float(np.median(lengths)),
+                "min": int(lengths.min()), "max": int(lengths.max()), "evaluated_chunks": int(len(chunks)),
+            },
+            roundtrip={
+                "evaluated_chunks": int(len(chunks)),
+                "max_abs_error": float(err_raw.max()), "mean_abs_error": float(err_raw.mean()),
+                "max_error_normalized": float(np.nanmax(err_norm)),
+                "metric_normalized": bound.get("kind", "max_abs"),
+                "max_abs_error_per_dim": err_raw.max(axis=(0, 1)).tolist(),
+            },
+            clipped={
+                "policy": clip_policy(tok),
+                "normalization_per_dim": norm_clips.tolist(),
+                "normalization_total": int(norm_clips.sum()),
+                "code_range": int(clips.get("code_range", 0)),
+                "values": int(chunks.size),
+            },
+            bound=bound,
+            warnings=list(src.warnings),
         )
-    if max_chunks is not None and available > max_chunks:
-        keep = np.sort(np.random.default_rng(seed).choice(available, size=max_chunks, replace=False))
-        cuts = np.searchsorted(keep, np.cumsum([0] + windows_per_file))
-        offsets = np.cumsum([0] + windows_per_file[:-1])
-        units = [replace(u, picks=keep[a:b] - o) for u, a, b, o in zip(units, cuts[:-1], cuts[1:], offsets)]
-
-    # The first pass reads each file once: its mergeable summary, and the sampled windows (at most max_chunks).
-    # Further passes (quantile, meanstd) read the action column again, one file at a time: memory stays bounded
-    # (with Ray they take it from its object store instead).
-    with engines.pool(engine, lambda: nullcontext(None), ray_address=ray_address) as pool:
-        if pool is None:  # a unit per file: the bars move file by file
-            grouped = [[u] for u in units]
-        else:  # a task per group of files, which pays for a task's overhead
-            grouped = engines.groups(units, [u.file.rows * u.action_dim for u in units], parts=2 * pool.slots,
-                                     batch=VALUES_PER_TASK)
-
-        def tasks(fn, arg, merge=None) -> list:
-            return [_Task(tuple(g), fn, arg, merge) for g in grouped]
-
-        # Ray keeps each group's action columns in its object store for the further passes (spilled to disk when it
-        # fills); this process reads them again each pass, so its memory stays bounded.
-        keeping = engines.keeps(pool)
-        parts = engines.run(_first_pass_keeping if keeping else _run_task, tasks(_sample, normalization), pool, "read",
-                            progress, size=lambda t: len(t.units), split=keeping)
-        held = [k for _, k in parts] if keeping else None
-        first = [r for part in parts for r in (part[0] if keeping else part)]
-        del parts
-        summaries = [summary for summary, _ in first]
-        chunks = np.concatenate([c for _, c in first if len(c)])
-        del first
-        # The sampled windows' positions are not needed again: they need not travel with every further pass.
-        grouped = [[replace(u, picks=None) for u in g] for g in grouped]
-
-        def map_files(fn, arg, merge):  # each further pass shows as the "statistics" bar filling again
-            return engines.run(_run_task, tasks(_apply, (fn, arg), merge), pool, "statistics", progress,
-                               size=lambda t: len(t.units), merge=merge, kept=held)
-
-        stats = dataset_statistics(map_files, normalization, summaries)
-        del held  # the kept actions leave Ray's store
-
-    names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
-    names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
-    normalizer = statistics_normalizer(normalization, stats, names)
-
-    progress("fit", 0, 1)
-    tok = advtok.fit(chunks, scheme=scheme, normalization=normalizer, compat=compat, **code_params)
-    progress("fit", 1, 1)
-
-    # Every fitted chunk is evaluated: encoding them costs about what the fit's own pass over them did.
-    with warnings.catch_warnings():  # clipping is counted below and reported, not warned per call
-        warnings.simplefilter("ignore")
-        ids = tok.encode(chunks)
-    lengths = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
-    decoded = tok.decode(ids)
-    # Against the chunks as they were, before any clipping: what clipping took away counts as error.
-    err_raw = np.abs(decoded - chunks)
-    bound = dict(getattr(tok, "bound", {}) or {})
-    err_norm = chunk_error(tok, chunks, decoded)
-    clips = tok.clip_counts(chunks)
-    progress("evaluate", 1, 1)
-
-    tok.save(out, overwrite, sources=src.inputs, extra={FIT_INFO: {
-        "dataset": str(src.root), "codebase_version": src.version, "action_key": action_key,
-        "horizon": H, "fps": src.fps, "stride": stride, "max_chunks": max_chunks,
-        "chunks_fitted": int(len(chunks)), "windows_available": available, "normalization": normalization,
-    }})
-
-    norm_clips = np.asarray(clips.get("normalization", np.zeros(src.action_dim)), dtype=np.int64)
-    return FitResult(
-        tokenizer_dir=str(out), dataset=str(src.root), scheme=tok.scheme, horizon=H,
-        action_dim=src.action_dim, action_key=action_key, normalization=normalization,
-        frames=src.total_frames, episodes=src.total_episodes, windows_available=available,
-        chunks_fitted=int(len(chunks)), vocab_size=int(tok.vocab_size), pad_id=int(tok.pad_id),
-        tokens_per_chunk={
-            "mean": float(lengths.mean()), "median": float(np.median(lengths)),
-            "min": int(lengths.min()), "max": int(lengths.max()), "evaluated_chunks": int(len(chunks)),
-        },
-        roundtrip={
-            "evaluated_chunks": int(len(chunks)),
-            "max_abs_error": float(err_raw.max()), "mean_abs_error": float(err_raw.mean()),
-            "max_error_normalized": float(np.nanmax(err_norm)),
-            "metric_normalized": bound.get("kind", "max_abs"),
-            "max_abs_error_per_dim": err_raw.max(axis=(0, 1)).tolist(),
-        },
-        clipped={
-            "policy": clip_policy(tok),
-            "normalization_per_dim": norm_clips.tolist(),
-            "normalization_total": int(norm_clips.sum()),
-            "code_range": int(clips.get("code_range", 0)),
-            "values": int(chunks.size),
-        },
-        bound=bound,
-        warnings=list(src.warnings),
-    )
