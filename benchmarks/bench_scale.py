@@ -4,7 +4,8 @@ In one run, on generated LeRobot v3.0 datasets (6-dim smooth actions, FAST, H=10
 - the large dataset (default 5M frames in 500 files): frames/s for ``--engine local``
   (``--workers`` 1 and 2) and ``--engine ray`` (1 and 2 CPUs), Ray both as a local instance the
   command starts and stops, and joining a running one-node cluster of that many CPUs
-  (``--ray-address``, what a real cluster looks like);
+  (``--ray-address``, what a real cluster looks like: its object store as large as ``ray start``
+  makes one, not ``ray.cluster_utils``' 150 MiB test default, which spilled FAST's token arrays to disk);
 - the same dataset with generated video files (default 2 GB) under each ``--unchanged`` mode;
 - a small-file dataset (default 300k frames in 1000 files, DROID's ~300 frames per file), so the
   per-file and per-frame costs can be told apart; and from them a paper model of DROID;
@@ -52,12 +53,18 @@ from bench_lerobot import generate, run_encode_cli  # noqa: E402
 VIDEO_KEY = "observation.images.front"
 VIDEO_BLOCK = 8 << 20  # random bytes written again and again: what matters is the size, not the content
 
+# The object store a `ray start --head` node gets by default (30% of memory; /dev/shm permitting), not
+# ray.cluster_utils' test default of 150 MiB: FAST's token arrays of 5M frames (230 MB as int32, half as uint16) wait there
+# between the two stages, and a 150 MiB store spilled them to disk, which a real cluster would not do.
 CLUSTER = r"""
-import sys
+import os, sys
 from advtok.lerobot import engines
 ray = engines._import_ray(loopback=True)
 from ray.cluster_utils import Cluster
-cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": int(sys.argv[1]), "include_dashboard": False})
+store = int(0.3 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+store = min(store, int(0.95 * os.statvfs("/dev/shm").f_frsize * os.statvfs("/dev/shm").f_blocks))
+cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": int(sys.argv[1]), "include_dashboard": False,
+                                                        "object_store_memory": store})
 cluster.wait_for_nodes()
 print(cluster.address, flush=True)
 sys.stdin.readline()
