@@ -61,12 +61,12 @@ def test_ray_tasks_carry_several_encode_batches(ray_local):
     """A Ray task costs a round trip to the driver before its worker gets the next: 5M frames make about
     RAY_BATCHES_PER_TASK times fewer tasks than for worker processes, still at least two per CPU."""
     jobs = _jobs(500, 10_000)
-    ray_groups = encode._groups(jobs, engines.RayPool(ray_local, slots=2))
-    process_groups = encode._groups(jobs, object(), workers=2)  # a process pool: one batch a group
+    ray_groups = encode._task_groups(jobs, engines.RayPool(ray_local, slots=2))
+    process_groups = encode._task_groups(jobs, object(), workers=2)  # a process pool: one batch a group
     assert [j for g in ray_groups for j in g] == jobs  # every file once, in order
     assert 4 <= len(ray_groups) <= len(process_groups) / (encode.RAY_BATCHES_PER_TASK / 2), (len(ray_groups),
                                                                                              len(process_groups))
-    few = encode._groups(_jobs(6, 300), engines.RayPool(ray_local, slots=2))
+    few = encode._task_groups(_jobs(6, 300), engines.RayPool(ray_local, slots=2))
     assert len(few) == 4  # small datasets: still two tasks per CPU
 
 

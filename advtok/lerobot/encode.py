@@ -93,16 +93,20 @@ def _noop(stage: str, done: int, total: int) -> None:
     pass
 
 
-def _groups(jobs: list[FileJob], pool=None, workers: int = 1) -> list[list[FileJob]]:
-    """Consecutive files in groups of about one encode batch of chunk values, so small files share a call
-    (``filework._tokens`` still encodes a group in batches); for a pool, at least two groups per worker, about
-    equal, and for Ray ``RAY_BATCHES_PER_TASK`` batches a group."""
-    if pool is None:
-        parts, batches = 1, 1
-    else:
-        parts, batches = 2 * getattr(pool, "slots", workers), RAY_BATCHES_PER_TASK if engines.keeps(pool) else 1
+def _groups(jobs: list[FileJob], parts: int = 1, batches: int = 1) -> list[list[FileJob]]:
+    """Consecutive files in groups of about ``batches`` encode batches of chunk values, so small files share a
+    call (at least ``parts`` groups, about equal; ``filework._tokens`` still encodes a group in batches)."""
     return engines.groups(jobs, [job.rows * job.horizon * job.action_dim for job in jobs], parts=parts,
                           batch=filework.FLOATS_PER_BATCH * batches)
+
+
+def _task_groups(jobs: list[FileJob], pool, workers: int = 1) -> list[list[FileJob]]:
+    """``_groups`` for ``pool``: one batch a group in this process; for a pool at least two groups per worker,
+    and for Ray ``RAY_BATCHES_PER_TASK`` batches a group."""
+    if pool is None:
+        return _groups(jobs)
+    return _groups(jobs, parts=2 * getattr(pool, "slots", workers),
+                   batches=RAY_BATCHES_PER_TASK if engines.keeps(pool) else 1)
 
 
 # --------------------------------------------------------------------------- the whole dataset
@@ -227,14 +231,14 @@ def encode_dataset(
                                              "encode", progress)
                     else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
                         groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
-                                  for g in _groups(jobs, pool, workers)]
+                                  for g in _task_groups(jobs, pool, workers)]
                         summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
                 else:  # L is the longest sequence: tokenize every file (small files in groups), then write
                     store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
                     # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
                     # local worker processes pass them through token files.
                     kept = engines.keeps(pool)
-                    groups = _groups(jobs, pool, workers)  # even shares
+                    groups = _task_groups(jobs, pool, workers)  # even shares
                     tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
                                             pool, "tokenize", progress, size=len, split=kept)
                     summaries = [s for group in tokenized for s in (group[0] if kept else group)]
