@@ -1,18 +1,25 @@
 """``--engine ray --ray-address`` on a two-node ``ray.cluster_utils.Cluster`` (1 CPU each, on 127.0.0.1).
 
-The cluster runs in a helper process that the module starts and stops. Each command joins it once
-through the installed console script (a fresh process: ``ray.init(address=...)``, tasks on both
-nodes, disconnect at the end). The further cases, every byte and number against ``--engine local``,
-run the same ``main`` in this process, which joins the cluster once for the module (``joined``):
-a command then uses that connection, and the cluster's workers serve every case instead of
-starting anew for each one. (``tests/test_ray.py`` runs a local Ray instance in its process: a
-process joins one Ray at a time, hence two files.)
+The cluster runs in a helper process that the module starts and stops, in an environment without
+any AWS variable, as a cluster started before, or by someone else, would be. Each command joins it
+once through the installed console script (a fresh process: ``ray.init(address=...)``, tasks on
+both nodes, disconnect at the end). The further cases, every byte and number against ``--engine
+local``, run the same ``main`` in this process, which joins the cluster once for the module
+(``joined``): a command then uses that connection, and the cluster's workers serve every case
+instead of starting anew for each one. (``tests/test_ray.py`` runs a local Ray instance in its
+process: a process joins one Ray at a time, hence two files.)
+
+The last cases are what the tasks of a job on that running cluster get: the driver's object-store
+settings (the console script gets the endpoint and the credentials of moto's S3 server, started here
+on 127.0.0.1, from its own environment only, and its tasks must read and write the store with them),
+and the data that earlier tasks kept in Ray's own object store.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -31,6 +38,17 @@ from _lerobot_common import (DATA, REPO, action_key, encoded, fitted, needs_shar
 from advtok.lerobot import engines  # noqa: E402
 from test_ray import LINGZU, LOOPBACK, _corrupt_actions, _listening, _nothing_at, _run_cli  # noqa: E402
 
+try:
+    from test_s3 import run, s3  # noqa: F401 (s3: moto's server on 127.0.0.1, a fixture; run: a command with an env)
+except pytest.skip.Exception as exc:  # moto's server is not installed: only the store cases skip
+    _NO_MOTO = str(exc)
+
+    @pytest.fixture(scope="module")
+    def s3():
+        pytest.skip(_NO_MOTO)
+
+FIXTURE = REPO / "fixtures" / "tiny-lerobot"
+
 CLUSTER = r"""
 import sys
 from advtok.lerobot import engines
@@ -48,9 +66,11 @@ print("stopped", flush=True)
 
 @pytest.fixture(scope="module")
 def two_nodes():
-    """A two-node Ray cluster (1 CPU each, on 127.0.0.1) in a helper process; yields its address."""
+    """A two-node Ray cluster (1 CPU each, on 127.0.0.1) in a helper process whose environment has no AWS
+    variable; yields its address."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
     proc = subprocess.Popen([sys.executable, "-c", CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+                            stderr=subprocess.DEVNULL, text=True, env=env)
     try:
         address = proc.stdout.readline().strip()
         if not address:
@@ -219,3 +239,62 @@ def test_report_ray_checks_stored_tokens_as_local_does(joined, tmp_path):
     check = report["check"]
     assert not check["ok"] and check["counts"]["bad_length"] == check["frames_failed"] == len(range(0, row, 50))
     assert [f["row"] for f in check["failures"]] == list(range(0, row, 50))[:200]
+
+
+# -- what a job's tasks get on a cluster started without AWS variables: the driver's store settings -------
+
+@pytest.mark.parametrize("scheme", ["fast", "bins"])  # two stages with token files in the store; one pass
+def test_tasks_on_a_cluster_started_without_aws_variables_use_the_drivers(scheme, s3, two_nodes, tmp_path):
+    from advtok.lerobot import fit_dataset
+
+    tok = tmp_path / "tok"
+    fit_dataset(FIXTURE, tok, scheme=scheme, horizon=5, max_chunks=500)
+    bucket = s3.bucket(f"env-{scheme}")
+    s3.upload(FIXTURE, f"{bucket}/ds")
+    s3.upload(tok, f"{bucket}/tok")
+    run("encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out", f"s3://{bucket}/out",
+        "--engine", "ray", "--ray-address", two_nodes, env=s3.env(), timeout=240)
+    run("encode", FIXTURE, "--tokenizer", tok, "--out", tmp_path / "local", env=s3.env(), here=True)
+    got, want = tree_hash(s3.download(f"{bucket}/out", tmp_path / "got")), tree_hash(tmp_path / "local")
+    assert got.keys() == want.keys()
+    data = [k for k in want if k.startswith("data/")]
+    assert data and all(got[k] == want[k] for k in data)  # the tasks wrote these, in the store
+
+
+def test_encode_hands_the_tokens_to_the_write_tasks_through_rays_store(joined, tmp_path):
+    """FAST's two stages: no token file under the output being built when the writes start; the local bytes."""
+    from advtok.lerobot import encode_dataset, fit_dataset
+
+    tok = tmp_path / "tok"
+    fit_dataset(FIXTURE, tok, scheme="fast", horizon=5, max_chunks=500)
+    out, looked = tmp_path / "out", []
+
+    def progress(stage, done, total):
+        if stage == "write" and done == 0:
+            partial = list(tmp_path.glob(".out.advtok-partial-*"))
+            looked.append((partial, [p for d in partial for p in d.rglob("*") if ".advtok-scratch" in p.parts]))
+
+    encode_dataset(FIXTURE, tok, out, engine="ray", ray_address=joined, progress=progress)
+    [(partial, scratch)] = looked
+    assert partial and scratch == []
+    encode_dataset(FIXTURE, tok, tmp_path / "local")
+    assert tree_hash(out) == tree_hash(tmp_path / "local")
+
+
+def test_fit_passes_after_the_first_take_the_actions_from_rays_store(joined, tmp_path):
+    """Quantiles take several passes: once the first is over, the data files are moved away, and the fit
+    still saves what the local fit saves (the further passes did not read the files again)."""
+    from advtok.lerobot import fit_dataset
+
+    ds, hidden = tmp_path / "ds", tmp_path / "hidden"
+    shutil.copytree(FIXTURE, ds)
+    args = dict(scheme="bins", horizon=5, normalization="quantile", max_chunks=500)
+    fit_dataset(ds, tmp_path / "local", **args)
+
+    def progress(stage, done, total):
+        if stage == "statistics" and not hidden.exists():  # the first pass is over
+            (ds / "data").rename(hidden)
+
+    fit_dataset(ds, tmp_path / "ray", engine="ray", ray_address=joined, progress=progress, **args)
+    assert hidden.is_dir() and not (ds / "data").exists()
+    assert tree_hash(tmp_path / "ray") == tree_hash(tmp_path / "local")
