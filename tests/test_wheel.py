@@ -63,12 +63,19 @@ def installed(dist, tmp_path_factory) -> dict:
     """A fresh venv holding only the wheel and its [lerobot,qwen] extras; its bin folder and a clean env."""
     root = tmp_path_factory.mktemp("fresh")
     venv = root / "venv"
-    _check(_run([sys.executable, "-m", "venv", venv], cwd=root), "python -m venv")
+    # No pip of its own (ensurepip's install of pip is about 3 s of CPU): this process's pip installs into it
+    # (``pip --python``), which resolves and installs for the venv's interpreter and site-packages alone.
+    _check(_run([sys.executable, "-m", "venv", "--without-pip", venv], cwd=root), "python -m venv")
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
     env["PATH"] = f"{venv / BIN}{os.pathsep}{env.get('PATH', '')}"
     env["COLUMNS"] = "200"
-    _check(_run([venv / BIN / "python", "-m", "pip", "install", "--quiet", "--no-compile", f"{dist['wheel']}[lerobot,qwen]"],
-                cwd=root, env=env), "pip install of the wheel")
+    _check(_run([sys.executable, "-m", "pip", "--python", venv / BIN / "python", "install", "--quiet", "--no-compile",
+                 f"{dist['wheel']}[lerobot,qwen]"], cwd=root, env=env), "pip install of the wheel")
+    # Nothing of this process's environment leaks in: the venv sees its own site-packages only.
+    res = _check(_run([venv / BIN / "python", "-c", "import sys; print(sys.prefix != sys.base_prefix); "
+                       "print(any(p.startswith(sys.base_prefix) and 'site-packages' in p for p in sys.path))"],
+                      cwd=root, env=env), "the venv's own python")
+    assert res.stdout.split() == ["True", "False"], res.stdout
     work = root / "work"  # outside the source tree: nothing can be imported from it by accident
     work.mkdir()
     return {"bin": venv / BIN, "venv": venv, "env": env, "work": work}
