@@ -124,9 +124,18 @@ def _expect_advtok_error_or_working(load, label, failures):
     return 1
 
 
-def _write_and_load(folder: Path, work: Path, name: str, text, label, failures, loads):
+def _fresh_copy(folder: Path, work: Path, *changed: str) -> Path:
+    """``work`` holding ``folder``'s files, as hard links (no copy of their bytes: hundreds of cases each
+    make one) except ``changed``, which are unlinked for the caller to write: no case reaches ``folder``."""
     shutil.rmtree(work, ignore_errors=True)
-    shutil.copytree(folder, work)
+    shutil.copytree(folder, work, copy_function=os.link)
+    for name in changed:
+        (work / name).unlink(missing_ok=True)
+    return work
+
+
+def _write_and_load(folder: Path, work: Path, name: str, text, label, failures, loads):
+    _fresh_copy(folder, work, name)
     (work / name).write_bytes(text.encode("utf-8", "surrogatepass") if isinstance(text, str) else text)
     loads.append(_expect_advtok_error_or_working(lambda: advtok.load(work), label, failures))
 
@@ -180,9 +189,7 @@ def test_damaged_bpe_files_raise_artifact_errors(folders, tmp_path, name):
         data = text.encode() if isinstance(text, str) else text
         # once with the old hash (caught by the hash), once with the manifest updated to the new bytes
         for fix_hash in (False, True):
-            work = tmp_path / "t"
-            shutil.rmtree(work, ignore_errors=True)
-            shutil.copytree(folder, work)
+            work = _fresh_copy(folder, tmp_path / "t", "bpe.json", *(["manifest.json"] if fix_hash else []))
             (work / "bpe.json").write_bytes(data)
             if fix_hash:
                 m = _edit(manifest, ("files", "bpe.json"), hashlib.sha256(data).hexdigest())
