@@ -23,6 +23,8 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -36,10 +38,11 @@ import pyarrow.parquet as pq  # noqa: E402
 from _lerobot_common import (DATA, REPO, action_key, encoded, fitted, needs_shared, run_here,  # noqa: E402
                              tree_hash)
 from advtok.lerobot import engines  # noqa: E402
-from test_ray import LINGZU, LOOPBACK, _corrupt_actions, _listening, _nothing_at, _run_cli  # noqa: E402
+from test_ray import ADVTOK, LINGZU, LOOPBACK, _corrupt_actions, _listening, _nothing_at, _run_cli  # noqa: E402
 
 try:
-    from test_s3 import run, s3  # noqa: F401 (s3: moto's server on 127.0.0.1, a fixture; run: a command with an env)
+    # s3: moto's server on 127.0.0.1 (a fixture); run: a command with an environment
+    from test_s3 import DATASET, _same_output, _scratch_left, run, s3  # noqa: F401
 except pytest.skip.Exception as exc:  # moto's server is not installed: only the store cases skip
     _NO_MOTO = str(exc)
 
@@ -259,6 +262,35 @@ def test_tasks_on_a_cluster_started_without_aws_variables_use_the_drivers(scheme
     assert got.keys() == want.keys()
     data = [k for k in want if k.startswith("data/")]
     assert data and all(got[k] == want[k] for k in data)  # the tasks wrote these, in the store
+
+
+@needs_shared()
+def test_ray_encode_s3_to_s3_keeps_its_token_files_in_the_store(s3, two_nodes, tmp_path):
+    """The token files between encode's two stages lie under the unfinished output in the store, where every node
+    of the cluster reaches them, not in the driver's temporary folder; the finished output holds none of them."""
+    bucket = s3.bucket("ray-enc")
+    s3.upload(DATASET, f"{bucket}/ds")
+    s3.upload(fitted(DATASET, "fast"), f"{bucket}/tok")  # fast: a variable length, so two stages
+    # The command's own temporary folder, watched while it runs (short, as Ray's socket paths may be under it).
+    tmpdir = Path(tempfile.mkdtemp(prefix="t", dir="/tmp"))
+    try:
+        with open(tmp_path / "stderr", "w") as err:
+            proc = subprocess.Popen(
+                [str(ADVTOK), "encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out",
+                 f"s3://{bucket}/out", "--engine", "ray", "--ray-address", two_nodes],
+                env=s3.env(TMPDIR=str(tmpdir)), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+            local_scratch = set()
+            while proc.poll() is None:
+                local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
+                time.sleep(0.02)
+        assert proc.returncode == 0, (tmp_path / "stderr").read_text()
+        local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+    assert not local_scratch, local_scratch
+    assert not _scratch_left(s3, f"{bucket}/out") and ".advtok-partial" not in s3.keys(f"{bucket}/out")
+    got = s3.download(f"{bucket}/out", tmp_path / "out")
+    _same_output(got, encoded(DATASET, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
 
 
 def test_encode_hands_the_tokens_to_the_write_tasks_through_rays_store(joined, tmp_path):

@@ -8,16 +8,13 @@ shared datasets and to download what the commands wrote.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import random
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -315,40 +312,6 @@ def _scratch_left(s3, prefix: str) -> list[str]:
     """Every object and folder marker under ``prefix`` that belongs to encode's token files (none in a finished output)."""
     return [i.path for i in s3.fs.get_file_info(pafs.FileSelector(prefix, recursive=True, allow_not_found=True))
             if ".advtok-scratch" in i.path]
-
-
-@needs_shared()
-def test_ray_encode_s3_to_s3_keeps_its_token_files_in_the_store(s3, tmp_path):
-    """The token files between encode's two stages lie under the unfinished output in the store, where every node
-    of a cluster reaches them, not in the driver's temporary folder; the finished output holds none of them."""
-    if importlib.util.find_spec("ray") is None:  # not imported here: this process may join a Ray in another file
-        pytest.skip("ray is not installed (pip install 'advtok[ray]')")
-    from _lerobot_common import encoded, fitted
-
-    bucket = s3.bucket("ray-enc")
-    s3.upload(DATASET, f"{bucket}/ds")
-    s3.upload(fitted(DATASET, "fast"), f"{bucket}/tok")  # fast: a variable length, so two stages
-    # The command's own temporary folder, watched while it runs. Short: Ray keeps its sockets under TMPDIR, and a
-    # socket path has at most 107 bytes.
-    tmpdir = Path(tempfile.mkdtemp(prefix="t", dir="/tmp"))
-    try:
-        with open(tmp_path / "stderr", "w") as err:
-            proc = subprocess.Popen(
-                [str(ADVTOK), "encode", f"s3://{bucket}/ds", "--tokenizer", f"s3://{bucket}/tok", "--out",
-                 f"s3://{bucket}/out", "--engine", "ray", "--workers", "2"],  # a local Ray of 2 CPUs, stopped with it
-                env=s3.env(TMPDIR=str(tmpdir)), stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
-            local_scratch = set()
-            while proc.poll() is None:
-                local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
-                time.sleep(0.02)
-        assert proc.returncode == 0, (tmp_path / "stderr").read_text()
-        local_scratch.update(p.name for p in tmpdir.glob("advtok-scratch*"))
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
-    assert not local_scratch, local_scratch
-    assert not _scratch_left(s3, f"{bucket}/out") and ".advtok-partial" not in s3.keys(f"{bucket}/out")
-    got = s3.download(f"{bucket}/out", tmp_path / "out")
-    _same_output(got, encoded(DATASET, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
 
 
 def test_a_takeover_deletes_a_dead_runs_token_files_with_the_rest(s3, monkeypatch):
