@@ -29,11 +29,11 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # must not be imported in a worker before without advtok's loopback switch (engines._import_ray); other files
 # do not import it.
 LONGEST_FIRST = (
-    "test_ray.py", "test_ray_cluster.py", "test_s3.py", "test_wheel.py", "test_defaults.py",
-    "test_safety.py", "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_cli_errors.py",
-    "test_sanitizers.py", "test_trainer_vlm.py", "test_verify_model.py", "test_report_numbers.py", "test_native.py",
-    "test_trainer_collate.py", "test_lerobot_pipeline.py", "test_fit_memory.py", "test_bpe.py", "test_errors.py",
-    "test_fuzz.py", "test_lerobot_cli.py",
+    "test_ray.py", "test_ray_cluster.py", "test_s3.py", "test_wheel.py", "test_safety.py", "test_defaults.py",
+    "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_sanitizers.py", "test_trainer_vlm.py",
+    "test_verify_model.py", "test_trainer_collate.py", "test_report_numbers.py", "test_native.py",
+    "test_lerobot_pipeline.py", "test_errors.py", "test_cli_errors.py", "test_fit_memory.py", "test_fuzz.py",
+    "test_lerobot_cli.py", "test_bpe.py",
 )
 
 

@@ -211,8 +211,9 @@ def test_encode_s3_to_s3_gives_the_local_encode_byte_for_byte(s3, tmp_path, name
     got = s3.download(f"{bucket}/out", tmp_path / "out")
     _same_output(got, encoded(DATA / name, "fast"), f"s3://{bucket}/ds", f"s3://{bucket}/tok")
     assert tree_hash(s3.download(f"{bucket}/ds", tmp_path / "ds")) == tree_hash(DATA / name)  # the source as it was
-    # report reads the encoded copy from the store and checks every frame's stored tokens.
-    check = json.loads(run("report", f"s3://{bucket}/out", "--json", env=s3.env()).stdout)["check"]
+    # report reads the encoded copy from the store and checks every frame's stored tokens (its main here, with
+    # the server's variables in place of this process's own: the fit test runs report through the console script).
+    check = json.loads(run("report", f"s3://{bucket}/out", "--json", env=s3.env(), here=True).stdout)["check"]
     frames = json.loads((got / "meta" / "advtok.json").read_text())["source"]["total_frames"]
     assert check["ok"] and check["frames_checked"] == frames and check["tokenizer"].startswith(f"s3://{bucket}/out/")
 
