@@ -26,14 +26,15 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # CPU time, own and their subprocesses', measured in a two-worker run of the whole suite), and the many short
 # ones fill in at the end, when both workers then finish close together. A serial run takes the same order;
 # within a file it is unchanged. test_ray.py and test_ray_cluster.py, whose processes join a Ray, lead: ray
-# must not be imported in a worker before without advtok's loopback switch (engines._import_ray); other files
-# do not import it.
+# must not be imported in a worker before without advtok's loopback switch (engines._import_ray); the other
+# file that starts one, test_ray_startup.py (a local Ray, about 5 s), imports it through that switch too, and
+# goes among the middle-sized files rather than with the unlisted (short) ones at the end.
 LONGEST_FIRST = (
     "test_ray.py", "test_ray_cluster.py", "test_s3.py", "test_wheel.py", "test_safety.py", "test_defaults.py",
     "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_sanitizers.py", "test_trainer_vlm.py",
     "test_verify_model.py", "test_trainer_collate.py", "test_report_numbers.py", "test_native.py",
-    "test_lerobot_pipeline.py", "test_errors.py", "test_cli_errors.py", "test_fit_memory.py", "test_fuzz.py",
-    "test_lerobot_cli.py", "test_bpe.py",
+    "test_lerobot_pipeline.py", "test_errors.py", "test_cli_errors.py", "test_ray_startup.py", "test_fit_memory.py",
+    "test_fuzz.py", "test_lerobot_cli.py", "test_bpe.py",
 )
 
 
