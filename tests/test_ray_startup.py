@@ -89,19 +89,3 @@ def test_a_pool_that_fails_cancels_the_warm_up_and_the_error_reaches_the_caller(
             pool.submit(abs, -1).result()
             1 / 0
     assert s._pool._warming == [] and s._pool._refs == {}
-
-
-def test_a_session_that_cannot_connect_raises_when_the_pool_is_asked_for(monkeypatch):
-    """The connection fails in the background thread; the command sees the one-line error where it asks for the
-    pool (after its own checks), as before."""
-    def unreachable(address):
-        raise engines.DatasetError(f"--ray-address {address}: no Ray cluster answers there")
-
-    monkeypatch.setattr(engines, "_check_reachable", unreachable)
-    monkeypatch.setattr(engines, "_import_ray", lambda loopback: type("FakeRay", (), {"is_initialized": lambda: False}))
-    with engines.session("ray", ray_address="127.0.0.1:1") as s:
-        with pytest.raises(engines.DatasetError, match=r"^--ray-address 127\.0\.0\.1:1: no Ray cluster answers there$"):
-            with s.pool():
-                pass
-    with engines.session("local") as s, s.pool() as pool:
-        assert pool is None

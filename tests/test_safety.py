@@ -374,6 +374,22 @@ def test_portable_replacement_keeps_a_restorable_old_output(tmp_path, monkeypatc
 
 # -- outputs that appear during a run ----------------------------------------------------------
 
+def _stopped(proc, timeout: float = 10.0) -> bool:
+    """Whether ``proc`` is stopped (state T in /proc) within ``timeout`` seconds; False if it exited first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{proc.pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except OSError:
+            return False
+        if state in ("T", "t"):
+            return True
+        if state in ("Z", "X"):
+            return False
+        time.sleep(0.001)
+    return False
+
+
 def _stopped_before_commit(cmd, out: Path, cwd: Path, attempts: int = 8):
     """Start ``cmd`` and SIGSTOP it once its hidden partial exists but ``out`` does not; returns the process."""
     for _ in range(attempts):
@@ -385,7 +401,9 @@ def _stopped_before_commit(cmd, out: Path, cwd: Path, attempts: int = 8):
             time.sleep(0.001)
         if proc.poll() is None:
             proc.send_signal(signal.SIGSTOP)
-            if partial.exists() and not os.path.lexists(out):
+            # The signal is only sent here; the process may run on (even commit and exit) until the kernel stops
+            # it, so look at the files once it really is stopped.
+            if _stopped(proc) and partial.exists() and not os.path.lexists(out):
                 return proc
             proc.send_signal(signal.SIGCONT)
         proc.communicate()
