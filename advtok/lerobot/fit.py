@@ -173,6 +173,14 @@ def fit_dataset(
     code_params = dict(scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max, vlm_tokenizer=vlm_tokenizer)
     check_fit_params(scheme, compat, spell=lambda name: "--" + name.replace("_", "-"), **code_params)
     engines.check_engine(engine, ray_address)
+    if normalization == "auto":
+        normalization = scheme_default_normalization(scheme)
+    if normalization in ("none", "None", ""):
+        normalization = None
+    if normalization is not None and normalization not in NORMALIZATIONS:
+        raise DatasetError(f"--normalization {normalization!r} is not known; expected one of {list(NORMALIZATIONS)} or none.")
+    if max_chunks is not None and max_chunks < 1:
+        raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
     # Checked before any work: not the dataset, not inside it, not containing it; replaced only if advtok's own.
     out = prepare(out, kind="tokenizer", overwrite=overwrite, sources=[dataset], option="--out")
     # With --engine ray the connection starts now, in the background (engines.Session): it overlaps reading the
@@ -181,14 +189,6 @@ def fit_dataset(
         src = open_dataset(dataset, action_key=action_key)
         check_disjoint(out, src.inputs, "--out")  # also the folders its symlinks lead to
         H = horizon_steps(horizon, horizon_seconds, src.fps)
-        if normalization == "auto":
-            normalization = scheme_default_normalization(scheme)
-        if normalization in ("none", "None", ""):
-            normalization = None
-        if normalization is not None and normalization not in NORMALIZATIONS:
-            raise DatasetError(f"--normalization {normalization!r} is not known; expected one of {list(NORMALIZATIONS)} or none.")
-        if max_chunks is not None and max_chunks < 1:
-            raise DatasetError(f"--max-chunks must be at least 1; got {max_chunks}.")
 
         units = [FitFile(f, src.action_key, src.action_dim, H, stride) for f in src.files]
         windows_per_file = [len(u.window_starts()) for u in units]
