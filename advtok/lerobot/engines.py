@@ -208,7 +208,7 @@ def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], N
     given = [() if kept is None else (kept[i],) for i in range(len(items))]
     if pool is None:
         for i, item in enumerate(items):
-            value = fn(item, *(k.get() for k in given[i]))
+            value = fn(item, *(k.argument() for k in given[i]))
             take(i, (value[0], Kept(value=value[1])) if split else value)
             del value  # else it stays alive through the next unit, and a merge then holds two results at once
         return results if merge is None else acc
@@ -278,15 +278,8 @@ class Kept:
     def __init__(self, value=None, ref=None):
         self._value, self._ref = value, ref
 
-    def get(self):
-        if self._ref is None:
-            return self._value
-        import ray
-
-        return ray.get(self._ref)
-
     def argument(self):
-        """What a Ray task takes as an argument for it: the reference itself, which Ray resolves before the task."""
+        """What a unit takes for it: the value, or for a Ray task the reference, which Ray resolves before the task."""
         return self._value if self._ref is None else self._ref
 
 
