@@ -110,7 +110,7 @@ def _first_pass_keeping(task: _Task):
     """``_run_task`` for an engine that keeps results for later tasks (``engines.keeps``): the results, and the
     files' action columns, which the further passes then take from the engine instead of reading the files again."""
     actions = [read_actions(u, u.file) for u in task.units]
-    return [task.fn(u, a, task.arg) for u, a in zip(task.units, actions)], actions
+    return _run_task(task, actions), actions
 
 
 def _sample(unit: FitFile, actions: np.ndarray, mode: str | None):
