@@ -24,6 +24,7 @@ from advtok._parallel import run_parts
 from advtok.errors import AdvtokError, NonFiniteError
 
 NORMALIZATIONS = ("quantile", "minmax", "meanstd")
+QUANTILES = (0.01, 0.99)  # the ranks the "quantile" normalization maps to -1 and +1
 MEANSTD_SIGMAS = 3.0  # meanstd maps mean +- 3 std onto [-1, 1]
 
 
@@ -188,7 +189,7 @@ class Normalizer:
         check_finite(x, what="frames")
         with np.errstate(over="ignore", invalid="ignore"):  # statistics that overflow are refused by __post_init__
             if mode == "quantile":
-                low, high = np.quantile(x, [0.01, 0.99], axis=0)
+                low, high = np.quantile(x, QUANTILES, axis=0)
             elif mode == "minmax":
                 low, high = x.min(axis=0), x.max(axis=0)
             else:
@@ -203,9 +204,10 @@ class Normalizer:
     @property
     def tail_share(self) -> float:
         """The most of each dim's values, of the very data it was fitted on, that fall outside [-1, 1]:
-        2% for quantile (past q01 and q99), none for minmax, 1/9 for meanstd (past mean +- 3 std, by
-        Chebyshev's inequality). Clipping that much is the fit working as made, not a misfit."""
-        return {"quantile": 0.02, "minmax": 0.0, "meanstd": 1.0 / MEANSTD_SIGMAS**2}[self.mode]
+        2% for quantile (past q01 and q99, ``QUANTILES``), none for minmax, 1/9 for meanstd (past mean
+        +- 3 std, by Chebyshev's inequality). Clipping that much is the fit working as made, not a misfit."""
+        low, high = QUANTILES
+        return {"quantile": low + (1.0 - high), "minmax": 0.0, "meanstd": 1.0 / MEANSTD_SIGMAS**2}[self.mode]
 
     def with_clip(self, clip: bool) -> "Normalizer":
         """The same statistics, clipping or not."""

@@ -36,10 +36,8 @@ from collections.abc import Callable
 import numpy as np
 
 from advtok.codes import code_class
-from advtok.stages import MEANSTD_SIGMAS, Normalizer, exact_mean, exact_sums
+from advtok.stages import MEANSTD_SIGMAS, NORMALIZATIONS, QUANTILES, Normalizer, exact_mean, exact_sums
 
-NORMALIZATIONS = ("quantile", "minmax", "meanstd")
-QUANTILES = (0.01, 0.99)  # the ranks advtok's "quantile" normalization maps to -1 and +1
 BINS = 1 << 14  # histogram bins per rank and pass: 128 KiB each, so a key range of 2**64 needs at most 4 passes
 GATHER = 1 << 22  # values gathered in all, over all ranks, once each rank's bin is that small
 SIGN = np.uint64(1 << 63)
