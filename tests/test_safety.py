@@ -412,6 +412,13 @@ def _stopped_before_commit(cmd, out: Path, cwd: Path, attempts: int = 8):
     pytest.fail("could not hold the run between its start and its commit")
 
 
+def _signal_state(pid: int) -> dict:
+    """What /proc says of a held process's signals and threads (which of them may take a SIGINT)."""
+    status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    threads = {t.name: (t / "stat").read_text().rpartition(")")[2].split()[0] for t in Path(f"/proc/{pid}/task").iterdir()}
+    return {"status": [line for line in status if line.startswith(("Sig", "ShdPnd"))], "threads": threads}
+
+
 def _many_files(tmp_path) -> Path:
     """The fixture's episodes over 40 files: slow enough to hold the run mid-way."""
     ds = copy_fixture(tmp_path)
@@ -461,10 +468,11 @@ def test_ctrl_c_mid_run_says_so_and_leaves_no_output(tmp_path, tok):
     ds = _many_files(tmp_path)
     out = tmp_path / "enc"
     proc = _stopped_before_commit(["encode", ds, "--tokenizer", tok, "--out", out, "--workers", "1"], out, tmp_path)
+    held = _signal_state(proc.pid)  # for the message below, should the interrupt go unseen
     proc.send_signal(signal.SIGINT)
     proc.send_signal(signal.SIGCONT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
+    got, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, (proc.returncode, err, got[-500:], os.path.lexists(out), held)
     assert "interrupted" in err and "Traceback" not in err, err
     assert not os.path.lexists(out) and leftovers(tmp_path) == []
 
