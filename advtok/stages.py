@@ -6,15 +6,15 @@ Shapes, named once:
     D  action dimensions
     K  = H * D, scalars per chunk
 
-A ``Pipeline`` runs its stages forward to encode and derives decoding by
-running the inverses in reverse; nobody writes a decode chain by hand.
+Each stage has ``forward`` and its ``inverse``; a code (``advtok.codes``) encodes through
+its stages in order and decodes through their inverses in reverse.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
-from typing import Protocol, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy import fft
@@ -78,47 +78,6 @@ def exact_mean(sums: list, count: int) -> np.ndarray:
         except OverflowError:
             out.append(np.inf if total > 0 else -np.inf)
     return np.array(out, dtype=np.float64)
-
-
-class Stage(Protocol):
-    def forward(self, x: np.ndarray) -> np.ndarray: ...
-
-    def inverse(self, y: np.ndarray) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class Pipeline:
-    """Stages applied in order; ``inverse`` runs their inverses backwards.
-
-    >>> p = Pipeline((Scale(2.0), Scale(5.0)))
-    >>> float(p.inverse(p.forward(np.array(3.0))))
-    3.0
-    """
-
-    stages: tuple
-
-    def forward(self, x: np.ndarray) -> np.ndarray:
-        for stage in self.stages:
-            x = stage.forward(x)
-        return x
-
-    def inverse(self, y: np.ndarray) -> np.ndarray:
-        for stage in reversed(self.stages):
-            y = stage.inverse(y)
-        return y
-
-
-@dataclass(frozen=True)
-class Scale:
-    """Multiply by a constant; a toy stage used in examples."""
-
-    factor: float
-
-    def forward(self, x):
-        return x * self.factor
-
-    def inverse(self, y):
-        return y / self.factor
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,17 +255,6 @@ class Normalizer:
         # Manifests written before the flag existed clipped: absent means True, so they encode as they did.
         return cls(d["mode"], np.asarray(d["low"], dtype=np.float64), np.asarray(d["high"], dtype=np.float64),
                    tuple(names) if names is not None else None, bool(d.get("clip", True)))
-
-
-@dataclass(frozen=True)
-class Identity:
-    """The 'no normalization' stage: chunks are already in [-1, 1]."""
-
-    def forward(self, x):
-        return x
-
-    def inverse(self, y):
-        return y
 
 
 @dataclass(frozen=True)
