@@ -49,31 +49,32 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
     return lib, None
 
 
+_P, _I64, _INT, _F32, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_float, ctypes.c_double
+# Each C function: its return type and its arguments (pointers for arrays), in the order of _native.c.
+_SIGNATURES = {
+    "quantize_f32": (None, [_P, _I64, _F32, _I64, _I64, _P, _P]),
+    "quantize_f64": (None, [_P, _I64, _F64, _I64, _I64, _P, _P]),
+    "dct_f64": (None, [_P, _I64, _I64, _I64, _P, _P]),
+    "dct_quantize_f64": (None, [_P, _I64, _I64, _I64, _P, _F64, _I64, _I64, _P, _P, _P]),
+    "build_table": (None, [_P, _P, _I64, _P, _P, _I64]),
+    "encode_symbol_rows": (_I64, [_P, _I64, _I64, _P, _P, _I64, _P, _P, _P, _P, _P, _I64, _I64, _P, _P, _P]),
+    "encode_byte_rows": (_I64, [_P, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, _I64, _I64,
+                                _P, _P, _P, _P, _P]),
+    "words_open": (_P, []),
+    "words_close": (None, [_P]),
+    "tokens_to_values": (None, [_P, _P, _P, _I64, _I64, _P, _P, _P, _P, _I64, _P, _P]),
+    "gather_bytes": (None, [_P, _I64, _P, _P, _P, _P]),
+    "text_ids": (_I64, [_P, _P, _I64, _P, _P, _P, _I64, _P, _I64, _P, _P]),
+    "parse_digits": (_I64, [_P, _P, _I64, _P, _I64, _I64, _I64, _P, _P, _P]),
+    "layout_rows": (None, [_P, _I64, _P, _P, _I64, _P, _I64, _INT, _I64, _I64, _I64, _P, _P, _P, _P, _P, _P, _P]),
+}
+
+
 def _declare(lib: ctypes.CDLL) -> None:
     """The C functions' argument and return types (an AttributeError names a function ``lib`` lacks)."""
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.quantize_f32.argtypes = [p, i64, ctypes.c_float, i64, i64, p, p]
-    lib.quantize_f64.argtypes = [p, i64, ctypes.c_double, i64, i64, p, p]
-    lib.quantize_f32.restype = lib.quantize_f64.restype = None
-    lib.dct_f64.argtypes = [p, i64, i64, i64, p, p]
-    lib.dct_quantize_f64.argtypes = [p, i64, i64, i64, p, ctypes.c_double, i64, i64, p, p, p]
-    lib.dct_f64.restype = lib.dct_quantize_f64.restype = None
-    lib.build_table.argtypes = [p, p, i64, p, p, i64]
-    lib.build_table.restype = None
-    lib.encode_symbol_rows.argtypes = [p, i64, i64, p, p, i64, p, p, p, p, p, i64, i64, p, p, p]
-    lib.encode_byte_rows.argtypes = [p, i64, i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, i64, i64, p, p, p, p, p]
-    lib.words_open.argtypes, lib.words_open.restype = [], p
-    lib.words_close.argtypes, lib.words_close.restype = [p], None
-    lib.encode_symbol_rows.restype = lib.encode_byte_rows.restype = i64
-    lib.tokens_to_values.argtypes = [p, p, p, i64, i64, p, p, p, p, i64, p, p]
-    lib.gather_bytes.argtypes = [p, i64, p, p, p, p]
-    lib.tokens_to_values.restype = lib.gather_bytes.restype = None
-    lib.text_ids.argtypes = [p, p, i64, p, p, p, i64, p, i64, p, p]
-    lib.text_ids.restype = i64
-    lib.parse_digits.argtypes = [p, p, i64, p, i64, i64, i64, p, p, p]
-    lib.parse_digits.restype = i64
-    lib.layout_rows.argtypes = [p, i64, p, p, i64, p, i64, ctypes.c_int, i64, i64, i64, p, p, p, p, p, p, p]
-    lib.layout_rows.restype = None
+    for name, (restype, argtypes) in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = restype, argtypes
 
 
 lib, why_not = _load()
@@ -81,6 +82,23 @@ lib, why_not = _load()
 
 def _c(a: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=dtype)
+
+
+def _call(fn, *args):
+    """``fn(*args)`` with every array passed as the address of its data (callers make them contiguous)."""
+    return fn(*(a.ctypes.data if isinstance(a, np.ndarray) else a for a in args))
+
+
+def _clip_stats(run, n: int, work: int) -> tuple[int, int, int]:
+    """``run(a, b, stats)`` over the row parts; (values clipped below, clipped above, largest code) of them all."""
+
+    def part(a: int, b: int) -> list[int]:
+        stats = np.zeros(3, dtype=np.int64)
+        run(a, b, stats)
+        return stats.tolist()
+
+    parts = run_parts(part, n, work)
+    return sum(p[0] for p in parts), sum(p[1] for p in parts), max((p[2] for p in parts), default=0)
 
 
 def quantize(coef: np.ndarray, scale, offset: int, high: int):
@@ -98,14 +116,8 @@ def quantize(coef: np.ndarray, scale, offset: int, high: int):
     fn = lib.quantize_f32 if coef.dtype == np.float32 else lib.quantize_f64
     scale = float(coef.dtype.type(scale))  # exact: ctypes passes it on in the coefficients' type
     flat = coef.reshape(n, k)
-
-    def part(a: int, b: int) -> list[int]:
-        stats = np.zeros(3, dtype=np.int64)
-        fn(flat[a:b].ctypes.data, (b - a) * k, scale, int(offset), int(high), out[a:b].ctypes.data, stats.ctypes.data)
-        return stats.tolist()
-
-    parts = run_parts(part, n, coef.size)
-    return out, sum(p[0] for p in parts), sum(p[1] for p in parts), max((p[2] for p in parts), default=0)
+    run = lambda a, b, stats: _call(fn, flat[a:b], (b - a) * k, scale, int(offset), int(high), out[a:b], stats)
+    return (out, *_clip_stats(run, n, coef.size))
 
 
 def dct(x: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -113,7 +125,7 @@ def dct(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     x, c = _c(x, np.float64), _c(c, np.float64)
     n, h, d = x.shape
     coef = np.empty_like(x)
-    run_parts(lambda a, b: lib.dct_f64(x[a:b].ctypes.data, b - a, h, d, c.ctypes.data, coef[a:b].ctypes.data), n, x.size)
+    run_parts(lambda a, b: _call(lib.dct_f64, x[a:b], b - a, h, d, c, coef[a:b]), n, x.size)
     return coef
 
 
@@ -122,15 +134,9 @@ def dct_quantize(x: np.ndarray, c: np.ndarray, scale: float, offset: int, high: 
     x, c = _c(x, np.float64), _c(c, np.float64)
     n, h, d = x.shape
     codes = np.empty((n, h * d), dtype=np.int32)
-
-    def part(a: int, b: int) -> list[int]:
-        stats, scratch = np.zeros(3, dtype=np.int64), np.empty(h * d, dtype=np.float64)
-        lib.dct_quantize_f64(x[a:b].ctypes.data, b - a, h, d, c.ctypes.data, float(scale), int(offset), int(high),
-                             codes[a:b].ctypes.data, stats.ctypes.data, scratch.ctypes.data)
-        return stats.tolist()
-
-    parts = run_parts(part, n, x.size)
-    return codes, sum(p[0] for p in parts), sum(p[1] for p in parts), max((p[2] for p in parts), default=0)
+    run = lambda a, b, stats: _call(lib.dct_quantize_f64, x[a:b], b - a, h, d, c, float(scale), int(offset),
+                                    int(high), codes[a:b], stats, np.empty(h * d, dtype=np.float64))
+    return (codes, *_clip_stats(run, n, x.size))
 
 
 def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -143,26 +149,23 @@ def build_table(keys: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, np.nda
         size <<= 1
     table_keys = np.full(size, -1, dtype=np.int64)
     table_ranks = np.full(size, -1, dtype=np.int32)
-    lib.build_table(keys.ctypes.data, ranks.ctypes.data, keys.size, table_keys.ctypes.data, table_ranks.ctypes.data,
-                    size)
+    _call(lib.build_table, keys, ranks, keys.size, table_keys, table_ranks, size)
     return table_keys, table_ranks
 
 
 def _merge_call(fn, codes, needs, first_args, merger_args, complete=None, cache=None):
     """One C merge call over (n, k) rows: (flat int32 ids, int64 lengths, ok)."""
     keys, ranks, left, right, new, self_r, n_ids = merger_args
-    tables = [_c(a, t) for a, t in ((keys, np.int64), (ranks, np.int32), (left, np.int32), (right, np.int32),
-                                    (new, np.int32), (self_r, np.int32))]
-    keys, ranks, left, right, new, self_r = tables
+    keys, ranks = _c(keys, np.int64), _c(ranks, np.int32)
+    left, right, new, self_r = (_c(a, np.int32) for a in (left, right, new, self_r))
     n, k = codes.shape
     needs = _c(needs, np.int64)
     out = np.empty(max(int(needs.sum()), 1), dtype=np.int32)  # a row yields at most one id per symbol
     lengths = np.zeros(n, dtype=np.int64)
-    extra = [] if complete is None else [complete.ctypes.data]
+    extra = [] if complete is None else [complete]
     last = [] if cache is None else [cache.ptr]
-    o = fn(codes.ctypes.data, n, k, *[a.ctypes.data for a in first_args], keys.ctypes.data, keys.size,
-           ranks.ctypes.data, left.ctypes.data, right.ctypes.data, new.ctypes.data, self_r.ctypes.data, left.size,
-           int(n_ids), out.ctypes.data, lengths.ctypes.data, *extra, needs.ctypes.data, *last)
+    o = _call(fn, codes, n, k, *first_args, keys, keys.size, ranks, left, right, new, self_r, left.size, int(n_ids),
+              out, lengths, *extra, needs, *last)
     if o == -2:
         raise MemoryError("advtok's C BPE encoder could not allocate its block buffers")
     if o < 0:
@@ -221,10 +224,8 @@ def tokens_to_values(flat, lengths, k, vals, off, length, whole):
     starts = np.cumsum(lengths) - lengths
     out = np.empty((n, k), dtype=np.float64)
     state = np.empty(n, dtype=np.int8)
-    run_parts(lambda a, b: lib.tokens_to_values(flat.ctypes.data, starts[a:].ctypes.data, lengths[a:].ctypes.data,
-                                                b - a, k, vals.ctypes.data, off.ctypes.data, length.ctypes.data,
-                                                whole.ctypes.data, length.size, out[a:].ctypes.data,
-                                                state[a:].ctypes.data), n, out.size)
+    run_parts(lambda a, b: _call(lib.tokens_to_values, flat, starts[a:], lengths[a:], b - a, k, vals, off, length,
+                                 whole, length.size, out[a:], state[a:]), n, out.size)
     return out, state
 
 
@@ -233,8 +234,7 @@ def gather_bytes(ids, table, offsets, lengths) -> bytes:
     ids, offsets, lengths = _c(ids, np.int64), _c(offsets, np.int64), _c(lengths, np.int64)
     table = _c(table, np.uint8)
     out = np.empty(int(lengths[ids].sum()), dtype=np.uint8)
-    lib.gather_bytes(ids.ctypes.data, ids.size, table.ctypes.data, offsets.ctypes.data, lengths.ctypes.data,
-                     out.ctypes.data)
+    _call(lib.gather_bytes, ids, ids.size, table, offsets, lengths, out)
     return out.tobytes()
 
 
@@ -244,14 +244,13 @@ def text_ids(vals, counts, t_flat, t_off, t_len, sep):
     Returns (flat int32, lengths, ok); ok is False when a value has no table entry."""
     vals, counts = _c(vals, np.int64), _c(counts, np.int64)
     t_flat, t_off, t_len, sep = _c(t_flat, np.int64), _c(t_off, np.int64), _c(t_len, np.int64), _c(sep, np.int64)
-    args = [vals.ctypes.data, counts.ctypes.data, counts.size, t_flat.ctypes.data, t_off.ctypes.data,
-            t_len.ctypes.data, t_len.size, sep.ctypes.data, sep.size]
-    total = lib.text_ids(*args, None, None)
+    args = [vals, counts, counts.size, t_flat, t_off, t_len, t_len.size, sep, sep.size]
+    total = _call(lib.text_ids, *args, None, None)
     if total < 0:
         return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int64), False
     out = np.empty(total, dtype=np.int32)
     lengths = np.zeros(counts.size, dtype=np.int64)
-    lib.text_ids(*args, out.ctypes.data, lengths.ctypes.data)
+    _call(lib.text_ids, *args, out, lengths)
     return out, lengths, True
 
 
@@ -262,8 +261,7 @@ def parse_digits(flat, lengths, codes, width, max_value):
     n = lengths.size
     vals = np.empty(max(flat.size, 1), dtype=np.int64)
     counts, state = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int8)
-    o = lib.parse_digits(flat.ctypes.data, lengths.ctypes.data, n, codes.ctypes.data, codes.size, int(width),
-                         int(max_value), vals.ctypes.data, counts.ctypes.data, state.ctypes.data)
+    o = _call(lib.parse_digits, flat, lengths, n, codes, codes.size, int(width), int(max_value), vals, counts, state)
     return vals[:o], counts, state
 
 
@@ -279,8 +277,6 @@ def layout_rows(head, flat, act_len, suffix, pad_id, left, lo_in, hi_extra, widt
     starts = np.empty(m, dtype=np.int64)
     n_loss = int((head.size - lo_in + act_len + hi_extra).sum())
     rows, cols = np.empty(n_loss, dtype=np.int64), np.empty(n_loss, dtype=np.int64)
-    lib.layout_rows(head.ctypes.data, head.size, flat.ctypes.data, act_len.ctypes.data, m, suffix.ctypes.data,
-                    suffix.size, int(bool(left)), int(lo_in), int(hi_extra), int(width), ids.ctypes.data,
-                    attention.ctypes.data, loss.ctypes.data, position.ctypes.data, starts.ctypes.data,
-                    rows.ctypes.data, cols.ctypes.data)
+    _call(lib.layout_rows, head, head.size, flat, act_len, m, suffix, suffix.size, int(bool(left)), int(lo_in),
+          int(hi_extra), int(width), ids, attention, loss, position, starts, rows, cols)
     return ids, attention, loss, position, starts, rows, cols
