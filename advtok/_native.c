@@ -242,8 +242,13 @@ static inline int64_t push(Nodes *b, int64_t used, int32_t node, int64_t r) {
     return used + 1;
 }
 
-/* Queue node under rank r2 (-1: no merge) while merging rank r; -1 once a rank does not come after r. */
-static inline int64_t queue(Nodes *b, int64_t used, int32_t node, int64_t r2, int64_t r) {
+#define MAX(a, b) ((a) > (b) ? (a) : (b))
+#define MIN(a, b) ((a) < (b) ? (a) : (b))
+
+/* Queue node under rank r2 (-1: no merge) while merging rank r, and raise *hi to r2; -1 once a rank does not
+ * come after r. */
+static inline int64_t queue(Nodes *b, int64_t used, int32_t node, int64_t r2, int64_t r, int64_t *hi) {
+    *hi = MAX(*hi, r2);
     if (used < 0 || r2 < 0)
         return used;
     if (r2 <= r)
@@ -259,9 +264,6 @@ static inline void unlink_node(Nodes *b, int32_t node) {
         b->prv[c] = a;
     b->sym[node] = -1;
 }
-
-#define MAX(a, b) ((a) > (b) ? (a) : (b))
-#define MIN(a, b) ((a) < (b) ? (a) : (b))
 
 /* _merge_runs: merge the n run nodes of a block in place; the node count, or -1 when the table is not
  * rank-monotone. */
@@ -312,11 +314,8 @@ static int64_t merge_runs(Nodes *b, int64_t n, const Table *t) {
                     nxt[p] = tn;
                     if (after >= 0)
                         prv[after] = tn;
-                    if (after >= 0 && !wstart[after]) {
-                        int64_t r2 = rank_of(t, x, sym[after]);
-                        used = queue(b, used, tn, r2, r);
-                        hi = MAX(hi, r2);
-                    }
+                    if (after >= 0 && !wstart[after])
+                        used = queue(b, used, tn, rank_of(t, x, sym[after]), r, &hi);
                 }
             } else {
                 int32_t q = nxt[p];
@@ -359,21 +358,13 @@ static int64_t merge_runs(Nodes *b, int64_t n, const Table *t) {
                 unlink_node(b, after);
             }
             /* Queue the pairs the new run takes part in. */
-            if (cnt[zn] >= 2) {
-                used = queue(b, used, zn, t->self_rank[z], r);
-                hi = MAX(hi, (int64_t)t->self_rank[z]);
-            }
-            if (!wstart[zn]) {
-                int64_t r2 = rank_of(t, sym[prv[zn]], z);
-                used = queue(b, used, prv[zn], r2, r);
-                hi = MAX(hi, r2);
-            }
+            if (cnt[zn] >= 2)
+                used = queue(b, used, zn, t->self_rank[z], r, &hi);
+            if (!wstart[zn])
+                used = queue(b, used, prv[zn], rank_of(t, sym[prv[zn]], z), r, &hi);
             after = nxt[zn];
-            if (after >= 0 && !wstart[after]) {
-                int64_t r2 = rank_of(t, z, sym[after]);
-                used = queue(b, used, zn, r2, r);
-                hi = MAX(hi, r2);
-            }
+            if (after >= 0 && !wstart[after])
+                used = queue(b, used, zn, rank_of(t, z, sym[after]), r, &hi);
             if (used < 0)
                 return -1;
         }
@@ -445,6 +436,19 @@ static void word_starts(const int32_t *row, int64_t k, const Split *sp) {
             start[j] = 1;
 }
 
+/* Symbol s after the m nodes so far: the last node's run goes on when it holds s and s does not start a word,
+ * else s is a new node. Returns the new node count. */
+static inline int64_t append_symbol(Nodes *b, int64_t m, int32_t s, int starts_word) {
+    if (!starts_word && b->sym[m - 1] == s) {
+        b->cnt[m - 1] += 1;
+        return m;
+    }
+    b->sym[m] = s;
+    b->cnt[m] = 1;
+    b->wstart[m] = (unsigned char)starts_word;
+    return m + 1;
+}
+
 /* Append the run nodes of one word's UTF-8 bytes (code points cps[0 .. len)); returns the new node count
  * and adds the bytes kept to *kept. A byte without an id is dropped, as the reference drops it, and
  * *whole cleared. The first node starts the word (the first byte that has an id). */
@@ -468,14 +472,7 @@ static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Spli
                 continue;
             }
             *kept += 1;
-            if (m > first && b->sym[m - 1] == s) {
-                b->cnt[m - 1] += 1; /* the run goes on */
-                continue;
-            }
-            b->sym[m] = s;
-            b->cnt[m] = 1;
-            b->wstart[m] = m == first;
-            m++;
+            m = append_symbol(b, m, s, m == first);
         }
     }
     return m;
@@ -483,17 +480,8 @@ static int64_t word_nodes(const int32_t *cps, int64_t len, int64_t m, const Spli
 
 /* Append the run nodes of one row of codes, the whole row one word of the symbols symbol_ids[code]. */
 static int64_t symbol_nodes(const int32_t *row, int64_t k, int64_t m, const int32_t *symbol_ids, Nodes *b) {
-    for (int64_t j = 0; j < k; j++) {
-        int32_t s = symbol_ids[row[j]];
-        if (j && b->sym[m - 1] == s) {
-            b->cnt[m - 1] += 1; /* the run goes on */
-            continue;
-        }
-        b->sym[m] = s;
-        b->cnt[m] = 1;
-        b->wstart[m] = j == 0;
-        m++;
-    }
+    for (int64_t j = 0; j < k; j++)
+        m = append_symbol(b, m, symbol_ids[row[j]], j == 0);
     return m;
 }
 
@@ -508,6 +496,20 @@ static int64_t merge_block(Nodes *b, int64_t m, const Table *t) {
     return merge_runs(b, m, t);
 }
 
+/* The ids of the merged word whose first node is i, into dst; their count. A word's first node starts
+ * it and is never unlinked; the next word's first node (or -1) ends it. */
+static int64_t word_ids(const Nodes *b, int64_t i, int32_t *dst) {
+    int64_t n = 0;
+    while (i >= 0) {
+        for (int32_t c = 0; c < b->cnt[i]; c++)
+            dst[n++] = b->sym[i];
+        i = b->nxt[i];
+        if (i >= 0 && b->wstart[i])
+            break;
+    }
+    return n;
+}
+
 /* _flush: merge the m run nodes of a block holding rows row0 .. row0 + nb_rows - 1, then append
  * each row's ids to out. Returns the new write position, or -1 when the table is not rank-monotone.
  * out never grows: a row yields at most one id per symbol, and the caller sized out for all symbols. */
@@ -515,24 +517,12 @@ static int64_t flush(Nodes *b, int64_t m, int64_t row0, int64_t nb_rows, const i
                      int64_t o, int64_t *lengths, const Table *t) {
     if (merge_block(b, m, t) < 0)
         return -1;
-    for (int64_t r = 0; r < nb_rows; r++) {
-        int64_t i = row_first[r];
-        if (i == row_first[r + 1])
-            continue; /* a row with no symbols */
-        /* A row's first node starts a word and is never unlinked, so the walk stops at the next
-         * nonempty row's first node; merges add nodes at m and beyond, so the last one walks to -1. */
-        int64_t next = r + 1;
-        while (next < nb_rows && row_first[next] == row_first[next + 1])
-            next++;
-        int64_t stop = next < nb_rows ? row_first[next] : -1;
-        while (i != stop) {
-            int32_t c = b->cnt[i];
-            for (int32_t j = 0; j < c; j++)
-                out[o++] = b->sym[i];
+    for (int64_t r = 0; r < nb_rows; r++)
+        if (row_first[r] < row_first[r + 1]) { /* a row with symbols is one word, from its first node */
+            int64_t c = word_ids(b, row_first[r], out + o);
+            o += c;
             lengths[row0 + r] += c;
-            i = b->nxt[i];
         }
-    }
     return o;
 }
 
@@ -731,20 +721,6 @@ static int64_t words_get(Words *w, const int32_t *cps, int64_t len, int *is_new)
         return -1;
     *is_new = 1;
     return e;
-}
-
-/* The ids of the merged word whose first node is i, into dst; their count. A word's first node starts
- * it and is never unlinked; the next word's first node (or -1) ends it. */
-static int64_t word_ids(const Nodes *b, int64_t i, int32_t *dst) {
-    int64_t n = 0;
-    while (i >= 0) {
-        for (int32_t c = 0; c < b->cnt[i]; c++)
-            dst[n++] = b->sym[i];
-        i = b->nxt[i];
-        if (i >= 0 && b->wstart[i])
-            break;
-    }
-    return n;
 }
 
 /* Merge the waiting words' nodes, store their ids, then append every row's words to out (a reference
