@@ -182,14 +182,10 @@ class VerifyBatch:
         Usage: ``logits = model(**batch.model_inputs()).logits``.
         """
         torch = require("torch", "verify", "Building torch model inputs")
-        if not self.images:
-            return {
-                name: torch.as_tensor(getattr(self, name), device=device)
-                for name in ("input_ids", "attention_mask", "position_ids")
-            }
         # A multimodal model places image tokens with its own (e.g. 3-D rotary) positions, computed
         # from the attention mask, so no 1-D position_ids are passed; each row carries its own images.
-        out = {name: torch.as_tensor(getattr(self, name), device=device) for name in ("input_ids", "attention_mask")}
+        names = ("input_ids", "attention_mask") + (() if self.images else ("position_ids",))
+        out = {name: torch.as_tensor(getattr(self, name), device=device) for name in names}
         for name, value in self.images.items():
             t = torch.as_tensor(value, device=device)
             out[name] = torch.cat([t] * self.num_candidates, dim=0)
@@ -361,13 +357,7 @@ def _layout(prompt, prefix, actions, suffix, loss, pad_id, padding_side, length=
     if M and act_len.min() == 0 and not allow_empty:
         raise AdvtokError("A candidate encoded to zero action tokens; there is nothing to score.")
     seq_len = P + n_pre + act_len + n_suf
-    L = int(seq_len.max()) if M else 0
-    if length is not None:
-        if length < L:
-            raise AdvtokError(
-                f"The example needs {L} tokens but length={length}; raise length (nothing is truncated)."
-            )
-        L = int(length)
+    L = int(length) if length is not None else int(seq_len.max()) if M else 0  # _examples checks length fits
     # Score offsets inside a row (before padding).
     lo_in = P + (0 if loss == "all" else n_pre)
     hi_extra = 0 if loss == "actions" else n_suf
@@ -718,11 +708,8 @@ def select(scores, k: int = 1, *, batch: VerifyBatch | None = None) -> int:
         raise ShapeError(f"batch holds {batch.num_candidates} candidates but scores has {s.size}.")
     nan = np.isnan(s)
     keyed = np.where(nan, np.inf, s)
-    if batch is not None:
-        tie = [tuple(batch.scored_ids(m).tolist()) for m in range(s.size)]
-        order = sorted(range(s.size), key=lambda m: (bool(nan[m]), keyed[m], tie[m], m))
-    else:
-        order = sorted(range(s.size), key=lambda m: (bool(nan[m]), keyed[m], m))
+    tie = [tuple(batch.scored_ids(m).tolist()) if batch is not None else () for m in range(s.size)]
+    order = sorted(range(s.size), key=lambda m: (bool(nan[m]), keyed[m], tie[m], m))
     return int(order[k - 1])
 
 
@@ -887,8 +874,7 @@ class Verifier:
 
     def scores(self, prompt, drafts, *, log: bool = False) -> np.ndarray:
         """C per draft, float64 (M,); lower is better."""
-        batch = self.batch(prompt, drafts)
-        return self._scores(batch, log)
+        return self._scores(self.batch(prompt, drafts), log)
 
     def _scores(self, batch: VerifyBatch, log: bool) -> np.ndarray:
         if self.shared_prefix:
