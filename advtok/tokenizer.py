@@ -190,11 +190,9 @@ class Tokenizer:
         represent) raises, naming it; ``on_error="mask"`` returns
         ``(ids, valid)`` instead, with an empty id array for each invalid chunk.
         """
-        if _check_on_error(on_error) == "mask":
-            flat, lengths, valid = self.encode_flat(chunks, on_error="mask")
-            return ragged.split(flat, lengths), valid
-        flat, lengths = self.encode_flat(chunks)
-        return ragged.split(flat, lengths)
+        got = self.encode_flat(chunks, on_error=on_error)
+        ids = ragged.split(got[0], got[1])
+        return (ids, got[2]) if on_error == "mask" else ids
 
     def encode_flat(self, chunks, *, on_error: str = "raise"):
         """Like ``encode``, as one flat int32 array of all ids and the (N,) lengths.
@@ -252,12 +250,9 @@ class Tokenizer:
             integer(pad_id, "pad_id", -MAX_ID - 1)
         if length is not None:
             integer(length, "length", 0)
-        pad = self.pad_id if pad_id is None else pad_id
-        if _check_on_error(on_error) == "mask":
-            flat, lengths, valid = self.encode_flat(chunks, on_error="mask")
-            return (*ragged.pad_flat(flat, lengths, pad, length, side), valid)
-        flat, lengths = self.encode_flat(chunks)
-        return ragged.pad_flat(flat, lengths, pad, length, side)
+        got = self.encode_flat(chunks, on_error=on_error)
+        padded = ragged.pad_flat(got[0], got[1], self.pad_id if pad_id is None else pad_id, length, side)
+        return (*padded, got[2]) if on_error == "mask" else padded
 
     # -- decode --------------------------------------------------------------------------
     def decode(self, ids, lengths=None, *, horizon: int | None = None, action_dim: int | None = None,
@@ -475,9 +470,7 @@ def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given)
     cls = code_class(scheme)
     if compat not in COMPATS:
         raise AdvtokError(f"unknown compat {compat!r}: expected None (advtok's own BPE) or 'pi-fast'")
-    if compat and compat not in cls.COMPATS:
-        having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)
-        raise AdvtokError(f"{spell('compat')}={compat!r} applies to the {having} schemes, not {scheme!r}")
+    _check_compat(cls, compat, spell("compat"))
     unknown = sorted(set(given) - set(FIT_DEFAULTS))
     if unknown:
         raise AdvtokError(f"unknown fit parameter(s) {', '.join(unknown)}; expected some of {', '.join(FIT_DEFAULTS)}")
@@ -489,6 +482,12 @@ def check_fit_params(scheme: str, compat: str | None = None, spell=str, **given)
                 f"{', '.join(spell(n) for n in takes) or 'none of these'}; leave it out or choose a scheme that uses it")
     defaults = {**FIT_DEFAULTS, **cls.PARAMS}  # the scheme's own defaults first
     return {name: defaults[name] if given.get(name) is None else given[name] for name in defaults}
+
+
+def _check_compat(cls: type[Code], compat: str | None, name: str = "compat") -> None:
+    if compat and compat not in cls.COMPATS:
+        having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)
+        raise AdvtokError(f"{name}={compat!r} applies to the {having} schemes, not {cls.scheme!r}")
 
 
 def fit(chunks, scheme: str = "fast", *, normalization=_DEFAULT, scale: float | None = None,
@@ -624,9 +623,7 @@ def _from_manifest(path: Path, m: Fields, vlm_tokenizer=None) -> Tokenizer:
     m.get("advtok_version", string, optional=True)
     cls = CODES[m.get("scheme", _one_of, tuple(CODES))]
     compat = m.get("compat", _one_of, COMPATS[1:], optional=True)
-    if compat and compat not in cls.COMPATS:
-        having = " and ".join(s for s, c in CODES.items() if compat in c.COMPATS)
-        raise AdvtokError(f"compat is {compat!r}, which only the {having} schemes have; scheme is {cls.scheme!r}")
+    _check_compat(cls, compat)
     h = m.get("horizon", positive_int, optional=True)
     d = m.get("action_dim", positive_int, optional=True)
     if h is not None and d is not None:
