@@ -28,7 +28,7 @@ import json
 from functools import lru_cache
 
 import numpy as np
-from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
 
 from advtok import backend, ragged
 from advtok._parallel import CACHED_MERGE_WORK, MERGE_WORK, run_parts as _run_parts
@@ -180,6 +180,15 @@ def _hash_words(codes_flat: np.ndarray, starts: np.ndarray, ends: np.ndarray) ->
     return np.stack(out, axis=1)
 
 
+def _train(tok: Tokenizer, rows, vocab_size: int, alphabet: list[str], **options) -> Tokenizer:
+    """``tok`` trained on the strings ``rows`` as the reference trainer trains: min_frequency 2, no special
+    tokens, every character of ``alphabet`` in the vocabulary."""
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, min_frequency=2, show_progress=False, special_tokens=[],
+                                  initial_alphabet=alphabet, **options)
+    tok.train_from_iterator(rows, trainer=trainer)
+    return tok
+
+
 DENSE_PAIRS = 1 << 22  # vocabularies up to 2048 ids use a dense pair table (16 MB)
 
 
@@ -231,7 +240,6 @@ class ByteLevelBPE:
 
     def __init__(self, tokenizer: Tokenizer):
         self.tokenizer = tokenizer
-        self.vocab_size = int(tokenizer.get_vocab_size(with_added_tokens=True))
         cfg = json.loads(tokenizer.to_str())
         self._merger = None
         self._tables: dict[int, tuple] = {}
@@ -300,20 +308,10 @@ class ByteLevelBPE:
         """Train exactly as the reference trainer does on (N, K) non-negative codes."""
         tok = Tokenizer(models.BPE())
         tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-        from tokenizers import decoders, processors
-
         tok.decoder = decoders.ByteLevel()
         tok.post_processor = processors.ByteLevel(trim_offsets=False)
-        trainer = trainers.BpeTrainer(
-            vocab_size=vocab_size,
-            min_frequency=2,
-            show_progress=False,
-            special_tokens=[],
-            initial_alphabet=[chr(i) for i in range(alphabet_size)],
-            max_token_length=10000,
-        )
-        tok.train_from_iterator((_codes_to_str(row) for row in codes), trainer=trainer)
-        return cls(tok)
+        alphabet = [chr(i) for i in range(alphabet_size)]
+        return cls(_train(tok, (_codes_to_str(row) for row in codes), vocab_size, alphabet, max_token_length=10000))
 
     # -- encoding -------------------------------------------------------------------------
     def encode(self, codes: np.ndarray) -> list[np.ndarray]:
@@ -452,11 +450,7 @@ class ByteLevelBPE:
         if (state == 3).any():
             return None
         valid = state == 0
-        reasons: list[str | None] = [None] * len(lengths)
-        starts = np.cumsum(lengths) - lengths
-        for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = self._why_invalid(np.asarray(flat)[starts[i] : starts[i] + lengths[i]], k)
-        return out, valid, reasons
+        return out, valid, self._reasons(valid, np.asarray(flat), lengths, k)
 
     def _decode_bytes(self, flat, lengths, k):
         """Every row through its bytes: one gather and one UTF-8 decode for the whole batch."""
@@ -486,11 +480,7 @@ class ByteLevelBPE:
         if rows.size:
             idx = first[rows][:, None] + np.arange(k)
             codes[rows] = cps[idx]
-        reasons: list[str | None] = [None] * n
-        offsets = np.concatenate([[0], np.cumsum(lengths)])
-        for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = self._why_invalid(flat[offsets[i] : offsets[i + 1]], k)
-        return codes, valid, reasons
+        return codes, valid, self._reasons(valid, flat, lengths, k)
 
     def _decode_wellformed(self, safe, lengths, row_of, valid, k):
         """The common case, in one UTF-8 call: the whole buffer is well-formed.
@@ -518,15 +508,16 @@ class ByteLevelBPE:
             codes = cps.reshape(n, k)
         else:
             codes = np.zeros((n, k), dtype=np.int64)
-            rows = np.flatnonzero(valid)
-            cstart = np.cumsum(chars) - chars
-            if rows.size:
-                codes[rows] = cps[cstart[rows][:, None] + np.arange(k)]
-        reasons: list[str | None] = [None] * n
-        offsets = np.concatenate([[0], np.cumsum(lengths)])
-        for i in np.flatnonzero(~valid).tolist():
-            reasons[i] = self._why_invalid(safe[offsets[i] : offsets[i + 1]], k)
-        return codes, valid, reasons
+            if valid.any():
+                codes[valid] = ragged.fixed(cps, chars, valid, k)
+        return codes, valid, self._reasons(valid, safe, lengths, k)
+
+    def _reasons(self, valid, flat, lengths, k: int) -> list[str | None]:
+        """Why each row that is not valid is not (None for the valid rows)."""
+        reasons: list[str | None] = [None] * len(lengths)
+        for i, seq in ragged.rows_where(~valid, flat, lengths):
+            reasons[i] = self._why_invalid(seq, k)
+        return reasons
 
     def _why_invalid(self, ids: np.ndarray, k: int) -> str:
         pieces = []
@@ -586,20 +577,12 @@ class SymbolBPE:
                 f"vocab_size {vocab_size} is smaller than the code alphabet ({alphabet_size} symbols for this "
                 f"scale and horizon); use vocab_size >= {alphabet_size} or a smaller scale"
             )
-        tok = Tokenizer(models.BPE())
-        trainer = trainers.BpeTrainer(
-            vocab_size=vocab_size,
-            min_frequency=2,
-            show_progress=False,
-            special_tokens=[],
-            initial_alphabet=[chr(cls.BASE + i) for i in range(alphabet_size)],
-            limit_alphabet=alphabet_size,
-            max_token_length=None,
-        )
-        tok.train_from_iterator((cls._row_str(r) for r in rows), trainer=trainer)
+        alphabet = [chr(cls.BASE + i) for i in range(alphabet_size)]
+        tok = _train(Tokenizer(models.BPE()), (cls._row_str(r) for r in rows), vocab_size, alphabet,
+                     limit_alphabet=alphabet_size, max_token_length=None)
         # Symbols the data never showed are still part of the alphabet: make sure each has an id.
-        missing = [chr(cls.BASE + i) for i in range(alphabet_size) if chr(cls.BASE + i) not in tok.get_vocab()]
-        if missing:
+        vocab = tok.get_vocab()
+        if any(c not in vocab for c in alphabet):
             raise AdvtokError("internal: BPE training dropped alphabet symbols")  # pragma: no cover
         return cls(tok, alphabet_size)
 
@@ -631,12 +614,11 @@ class SymbolBPE:
         length at a time through ``encode_flat``, put back in row order."""
         lengths = np.asarray(lengths, dtype=np.int64)
         flat = np.asarray(flat)
-        starts = np.cumsum(lengths) - lengths
         ids = [np.zeros(0, np.int32)] * len(lengths)
         out_len = np.zeros(len(lengths), dtype=np.int64)
         for width in np.unique(lengths).tolist():
             rows = np.flatnonzero(lengths == width)
-            f, l = self.encode_flat(flat[starts[rows][:, None] + np.arange(width)])
+            f, l = self.encode_flat(ragged.fixed(flat, lengths, rows, width))
             out_len[rows] = l
             for row, piece in zip(rows.tolist(), ragged.split(f, l)):
                 ids[row] = piece
@@ -669,9 +651,7 @@ class SymbolBPE:
                                               self._len, self._whole)
         valid = state == 0
         reasons: list[str | None] = [None] * len(lengths)
-        offsets = np.concatenate([[0], np.cumsum(lengths)])
-        for i in np.flatnonzero(~valid).tolist():
-            seq = flat[offsets[i] : offsets[i + 1]]
+        for i, seq in ragged.rows_where(~valid, flat, lengths):
             # The loop stops at the token that overflows K (state 2), so an out-of-range id after it is
             # still in the row: name it rather than count values through it.
             outside = ((seq < 0) | (seq >= self.vocab_size)).any()

@@ -257,21 +257,20 @@ class FastCode(Code):
         v, clipped = self._quantized(x)
         if self.escape_digits:
             flat, lengths = self._encode_escaped(v - self.reach)
-            return _tail(flat, self.tail_end), lengths, clipped
-        if not self.compat:
+        elif not self.compat:
             flat, lengths = self.bpe.encode_flat(v)
-            return _tail(flat, self.tail_end), lengths, clipped
-        # The reference vocabulary may lack the bytes of a value never seen in fitting, and its
-        # BPE then drops that value without a word; advtok refuses such rows instead.
-        flat, lengths, complete = self.bpe.encode_flat(v)
-        lost = ~complete
-        if lost.any():
-            i = int(np.flatnonzero(lost)[0])
-            raise AdvtokError(
-                f"chunk {i} holds DCT codes this tokenizer's vocabulary cannot represent ({int(lost.sum())} chunks "
-                f"in all; its rounded coefficients span {int(v[i].min()) + self.min_token}..{int(v[i].max()) + self.min_token})"
-                ". The input is outside what the tokenizer was fitted on: normalize it as the fitting data was, "
-                "or refit on data like it")
+        else:
+            # The reference vocabulary may lack the bytes of a value never seen in fitting, and its
+            # BPE then drops that value without a word; advtok refuses such rows instead.
+            flat, lengths, complete = self.bpe.encode_flat(v)
+            lost = ~complete
+            if lost.any():
+                i = int(np.flatnonzero(lost)[0])
+                span = f"{int(v[i].min()) + self.min_token}..{int(v[i].max()) + self.min_token}"
+                raise AdvtokError(
+                    f"chunk {i} holds DCT codes this tokenizer's vocabulary cannot represent ({int(lost.sum())} chunks "
+                    f"in all; its rounded coefficients span {span}). The input is outside what the tokenizer was "
+                    "fitted on: normalize it as the fitting data was, or refit on data like it")
         return _tail(flat, self.tail_end), lengths, clipped
 
     def _encode_escaped(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -302,11 +301,8 @@ class FastCode(Code):
         coef = (codes - r) / float(self.scale)
         if parse.any():
             rows = np.flatnonzero(parse)
-            lengths = np.asarray(lengths, dtype=np.int64)
-            sub_len = lengths[rows]
-            within = np.arange(sub_len.sum()) - np.repeat(np.cumsum(sub_len) - sub_len, sub_len)
-            sub_ids = ids[np.repeat((np.cumsum(lengths) - lengths)[rows], sub_len) + within]
-            sub_coef, sub_valid, sub_reasons = self._parse_escaped(sub_ids, sub_len, k)
+            sub_len = np.asarray(lengths, dtype=np.int64)[rows]
+            sub_coef, sub_valid, sub_reasons = self._parse_escaped(ids[ragged.positions(lengths, rows)], sub_len, k)
             coef[rows], valid[rows] = sub_coef, sub_valid
             for j, i in enumerate(rows.tolist()):
                 reasons[i] = sub_reasons[j]
@@ -321,11 +317,8 @@ class FastCode(Code):
         coef = np.zeros((n, k))
         if valid.all():
             coef[:] = values.reshape(n, k) / float(self.scale)
-        else:
-            rows = np.flatnonzero(valid)
-            if rows.size:
-                start = np.cumsum(nvals) - nvals
-                coef[rows] = values[start[rows][:, None] + np.arange(k)] / float(self.scale)
+        elif valid.any():
+            coef[valid] = ragged.fixed(values, nvals, valid, k) / float(self.scale)
         reasons: list[str | None] = [None] * n
         for i in np.flatnonzero(~valid).tolist():
             reasons[i] = (self.bpe.why_bad_id(ids, lengths, i) if bad_id[i] else
@@ -500,14 +493,10 @@ class BinsCode(Code):
         out_of_range = np.bincount(row_of, weights=(ids < 0) | (ids >= self.bins), minlength=n) > 0
         valid = (lengths == k) & ~out_of_range
         x = np.zeros((n, k))
-        rows = np.flatnonzero(valid)
-        starts = np.cumsum(lengths) - lengths
-        if rows.size:
-            x[rows] = UniformBins(self.bins).inverse(ids[starts[rows][:, None] + np.arange(k)])
+        if valid.any():
+            x[valid] = UniformBins(self.bins).inverse(ragged.fixed(ids, lengths, valid, k))
         reasons = [None] * n
-        bounds = np.concatenate([[0], np.cumsum(lengths)])
-        for i in np.flatnonzero(~valid).tolist():
-            seq = ids[bounds[i] : bounds[i + 1]]
+        for i, seq in ragged.rows_where(~valid, ids, lengths):
             bad = seq[(seq < 0) | (seq >= self.bins)]
             reasons[i] = (f"id {int(_tail(bad[:1], self.tail_end)[0])} is not a bin (bins are 0..{self.bins - 1}"
                           f"{'' if self.tail_end is None else ' before the vocabulary-tail mapping'})"
@@ -574,9 +563,8 @@ class Vla0Code(Code):
         if valid.all():
             return Integers(self.b).inverse(vals).reshape(n, h, d), valid, reasons
         x = np.zeros((n, k))
-        rows = np.flatnonzero(valid)
-        if rows.size:
-            x[rows] = Integers(self.b).inverse(vals[(np.cumsum(counts) - counts)[rows][:, None] + np.arange(k)])
+        if valid.any():
+            x[valid] = Integers(self.b).inverse(ragged.fixed(vals, counts, valid, k))
         return x.reshape(n, h, d), valid, reasons
 
 

@@ -7,6 +7,33 @@ import numpy as np
 from advtok.errors import AdvtokError
 
 
+def starts(lengths) -> np.ndarray:
+    """Where each row of ragged (flat, lengths) begins in flat."""
+    return np.cumsum(lengths) - lengths
+
+
+def positions(lengths, rows) -> np.ndarray:
+    """Where the elements of ``rows`` (indices or a mask) of ragged (flat, lengths) lie in flat, row after row.
+
+    >>> positions(np.array([2, 0, 3]), np.array([2, 0])).tolist()
+    [2, 3, 4, 0, 1]
+    """
+    lengths = np.asarray(lengths, dtype=np.int64)
+    sub = lengths[rows]
+    return np.arange(sub.sum(), dtype=np.int64) + np.repeat(starts(lengths)[rows] - starts(sub), sub)
+
+
+def fixed(flat: np.ndarray, lengths, rows, k: int) -> np.ndarray:
+    """Rows ``rows`` of ragged (flat, lengths), each k long, as one (len(rows), k) array."""
+    return flat[starts(lengths)[rows][:, None] + np.arange(k)]
+
+
+def rows_where(mask, flat: np.ndarray, lengths) -> list[tuple[int, np.ndarray]]:
+    """(i, row i) of ragged (flat, lengths) for every row where ``mask`` is True."""
+    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    return [(i, flat[bounds[i] : bounds[i + 1]]) for i in np.flatnonzero(mask).tolist()]
+
+
 def gather(table_flat: np.ndarray, table_off: np.ndarray, table_len: np.ndarray, keys: np.ndarray):
     """Concatenate ``table[k]`` for every k in ``keys``; returns (flat, lengths).
 
@@ -20,8 +47,7 @@ def gather(table_flat: np.ndarray, table_off: np.ndarray, table_len: np.ndarray,
     total = int(lens.sum())
     if total == 0:
         return table_flat[:0], lens
-    starts = np.cumsum(lens) - lens
-    pos = np.arange(total, dtype=np.int64) - np.repeat(starts - table_off[keys], lens)
+    pos = np.arange(total, dtype=np.int64) - np.repeat(starts(lens) - table_off[keys], lens)
     return table_flat[pos], lens
 
 
@@ -37,12 +63,8 @@ def merge_rows(second: np.ndarray, first_rows, second_rows) -> tuple[np.ndarray,
     (fa, la), (fb, lb) = first_rows, second_rows
     lengths = np.empty(second.size, dtype=np.int64)
     lengths[~second], lengths[second] = la, lb
-    starts = np.cumsum(lengths) - lengths
     out = np.empty(int(lengths.sum()), dtype=np.result_type(fa, fb))
-    for flat, lens, rows in ((fa, la, ~second), (fb, lb, second)):
-        lens = np.asarray(lens, dtype=np.int64)
-        within = np.arange(lens.sum()) - np.repeat(np.cumsum(lens) - lens, lens)
-        out[np.repeat(starts[rows], lens) + within] = flat
+    out[positions(lengths, ~second)], out[positions(lengths, second)] = fa, fb
     return out, lengths
 
 
@@ -73,7 +95,7 @@ def pad_flat(flat: np.ndarray, lengths: np.ndarray, pad_id: int, length: int | N
                           "raise the length or leave it unset to pad to the longest")
     out = np.full((len(lengths), L), pad_id, dtype=np.int32)
     row = np.repeat(np.arange(len(lengths)), lengths)
-    within = np.arange(flat.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    within = np.arange(flat.size) - np.repeat(starts(lengths), lengths)
     col = within if side == "right" else within + np.repeat(L - lengths, lengths)
     out[row, col] = flat
     return out, lengths.astype(np.int32)
