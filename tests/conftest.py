@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -29,18 +31,72 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # must not be imported in a worker before without advtok's loopback switch (engines._import_ray); the other
 # file that starts one, test_ray_startup.py (a local Ray, about 5 s), imports it through that switch too, and
 # goes among the middle-sized files rather than with the unlisted (short) ones at the end.
-LONGEST_FIRST = (
-    "test_ray.py", "test_ray_cluster.py", "test_s3.py", "test_wheel.py", "test_safety.py", "test_defaults.py",
-    "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_sanitizers.py", "test_trainer_vlm.py",
-    "test_verify_model.py", "test_trainer_collate.py", "test_report_numbers.py", "test_native.py",
-    "test_lerobot_pipeline.py", "test_errors.py", "test_cli_errors.py", "test_ray_startup.py", "test_fit_memory.py",
-    "test_fuzz.py", "test_lerobot_cli.py", "test_bpe.py",
+# The files that import torch, transformers or lerobot (HEAVY_FILES) go to one worker as one unit
+# (pytest_xdist_make_scheduler below): the other worker then never imports them (about 6.5 s of CPU, as
+# they are imported on first use, see Deferred), and their first uses of lerobot and transformers, their
+# `qwen` tokenizer and their fitted tokenizers (_lerobot_common's caches) are paid once.
+HEAVY_FILES = (
+    "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_trainer_vlm.py", "test_verify_model.py",
+    "test_trainer_collate.py", "test_trainer_step.py", "test_verify.py", "test_core_misc.py",
 )
+LONGEST_FIRST = (
+    "test_ray.py", "test_ray_cluster.py", *HEAVY_FILES, "test_s3.py", "test_wheel.py", "test_defaults.py",
+    "test_safety.py", "test_sanitizers.py", "test_report_numbers.py", "test_native.py", "test_lerobot_pipeline.py",
+    "test_errors.py", "test_cli_errors.py", "test_ray_startup.py", "test_fit_memory.py", "test_fuzz.py",
+    "test_lerobot_cli.py", "test_bpe.py",
+)
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """--dist loadfile, with HEAVY_FILES as one unit (one worker runs them all)."""
+    if config.getoption("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class HeavyFilesTogether(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            scope = super()._split_scope(nodeid)
+            return "HEAVY_FILES" if Path(scope).name in HEAVY_FILES else scope
+
+    return HeavyFilesTogether(config, log)
 
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order stays otherwise
+
+
+class Deferred:
+    """A module imported when first used, not when the test file is collected.
+
+    torch, transformers and lerobot cost about 6.5 s of CPU to import; every xdist worker collects every test
+    file, so a module-level import made both workers pay it although only one runs the files that use them
+    (HEAVY, below). Use ``torch = Deferred("torch")`` at module level and ``needs(...)`` in an autouse fixture.
+    """
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr):
+        if attr.startswith("_"):  # pytest probes every module attribute for its own markers while collecting
+            raise AttributeError(attr)
+        return getattr(importlib.import_module(self._name), attr)
+
+
+def installed_or_skip(*names: str, reason: str) -> None:
+    """At collection: skip the test file unless every top-level package of ``names`` is installed (no import)."""
+    missing = [n for n in names if importlib.util.find_spec(n.split(".")[0]) is None]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} not installed: {reason}", allow_module_level=True)
+
+
+def needs(*names: str, reason: str) -> None:
+    """In a test or fixture: import ``names``, skipping (as the module-level imports did) if any import fails."""
+    try:
+        for name in names:
+            importlib.import_module(name)
+    except Exception as exc:  # ImportError, or torchvision's "operator torchvision::nms does not exist"
+        pytest.skip(f"{reason} ({type(exc).__name__}: {str(exc)[:120]})")
 
 
 @pytest.fixture(scope="session")

@@ -19,11 +19,19 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-transformers = pytest.importorskip("transformers", reason="transformers is not installed (tests/install-heavy.sh)")
-
 import advtok  # noqa: E402
 from _lerobot_common import run_here  # noqa: E402
-from conftest import golden_cases  # noqa: E402
+from conftest import golden_cases, installed_or_skip, needs  # noqa: E402
+
+# transformers is imported by the first test, not when this file is collected (see conftest.Deferred).
+REASON = "transformers is not installed (tests/install-heavy.sh)"
+installed_or_skip("transformers", reason=REASON)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs("transformers", reason=REASON)
+
 
 CASES = golden_cases()
 ADVTOK = Path(sys.executable).parent / "advtok"

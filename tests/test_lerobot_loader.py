@@ -23,16 +23,21 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before huggingface_hub is imported: no network here
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
-try:
-    import torch
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-except Exception as exc:  # ImportError, or torchvision's "operator torchvision::nms does not exist"
-    pytest.skip(f"lerobot cannot be imported ({type(exc).__name__}: {str(exc)[:120]}); "
-                "run: bash tests/install-heavy.sh", allow_module_level=True)
-
 import advtok  # noqa: E402
 from _lerobot_common import DATA, FIXTURE, HORIZON, action_key, encoded, needs_shared, scratch, tree_hash  # noqa: E402
 from advtok.lerobot import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN  # noqa: E402
+from conftest import Deferred, installed_or_skip, needs  # noqa: E402
+
+# Imported by the first test (conftest.Deferred): collecting this file costs no torch or lerobot import.
+HEAVY = ("torch", "lerobot.datasets.lerobot_dataset")
+REASON = "lerobot cannot be imported; run: bash tests/install-heavy.sh"
+installed_or_skip(*HEAVY, reason=REASON)
+torch, lerobot_dataset = (Deferred(name) for name in HEAVY)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs(*HEAVY, reason=REASON)
 
 MAX_CHECKED = 1500  # frames per dataset read through __getitem__ (all episode ends are always among them)
 
@@ -61,7 +66,9 @@ def _frames_to_check(ds, horizon):
 
 
 def _check_loader(dst_root, repo_id, dataset_dir, key, fps):
-    ds = LeRobotDataset(repo_id, root=dataset_dir, delta_timestamps={key: [k / fps for k in range(HORIZON)]})
+    needs(*HEAVY, reason=REASON)  # for the callers in other files (test_s3.py)
+    ds = lerobot_dataset.LeRobotDataset(repo_id, root=dataset_dir,
+                                        delta_timestamps={key: [k / fps for k in range(HORIZON)]})
     meta = json.loads((dataset_dir / "meta" / "advtok.json").read_text())
     tok = advtok.load(dataset_dir / "meta" / "advtok_tokenizer")
     L = meta["token_length"]

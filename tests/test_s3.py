@@ -8,6 +8,7 @@ shared datasets and to download what the commands wrote.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import random
@@ -22,7 +23,9 @@ from pathlib import Path
 import pytest
 
 pafs = pytest.importorskip("pyarrow.fs")
-pytest.importorskip("moto.server", reason="moto's server is in the test extra: pip install 'moto[server]'")
+# Only the server's process imports moto (about 0.8 s of CPU): a worker that collects this file need not.
+if importlib.util.find_spec("moto") is None or importlib.util.find_spec("flask") is None:
+    pytest.skip("moto's server is in the test extra: pip install 'moto[server]'", allow_module_level=True)
 
 from _lerobot_common import DATA, action_key, needs_shared, run_here, tree_hash  # noqa: E402
 

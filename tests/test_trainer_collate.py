@@ -17,24 +17,28 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
-try:
-    import torch
-    import transformers
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-except Exception as exc:  # ImportError, or a torchvision that does not match torch
-    pytest.skip(f"lerobot/torch/transformers cannot be imported ({type(exc).__name__}: {str(exc)[:120]}); "
-                "run: bash tests/install-heavy.sh", allow_module_level=True)
-
 import advtok  # noqa: E402
 from _lerobot_common import DATA, HORIZON, action_key, encoded, needs_shared  # noqa: E402
 from advtok.lerobot import TOKEN_LEN_COLUMN, TOKENS_COLUMN  # noqa: E402
 from advtok.lerobot.collate import CoTrainingCollate  # noqa: E402
 from advtok.verify import Framing, build_batch, scores, training_batch  # noqa: E402
+from conftest import Deferred, installed_or_skip, needs  # noqa: E402
 from test_lerobot_loader import _loadable_copy  # noqa: E402
+
+# Imported by the first test (conftest.Deferred): collecting this file costs no torch or lerobot import.
+HEAVY = ("torch", "transformers", "lerobot.datasets.lerobot_dataset")
+REASON = "lerobot/torch/transformers cannot be imported; run: bash tests/install-heavy.sh"
+installed_or_skip(*HEAVY, reason=REASON)
+torch, transformers, lerobot_dataset = (Deferred(name) for name in HEAVY)
 
 NAME = "so101-record-test"
 FRAMING = Framing.openpi()
 pytestmark = [needs_shared(), pytest.mark.filterwarnings("ignore::advtok.errors.ClipWarning")]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs(*HEAVY, reason=REASON)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +47,7 @@ def dataset():
     root, repo_id, dst = _loadable_copy(encoded(src, "textual-fast"), f"collate-{NAME}")
     fps = json.loads((src / "meta" / "info.json").read_text())["fps"]
     key = action_key(src)
-    ds = LeRobotDataset(repo_id, root=dst, delta_timestamps={key: [k / fps for k in range(HORIZON)]})
+    ds = lerobot_dataset.LeRobotDataset(repo_id, root=dst, delta_timestamps={key: [k / fps for k in range(HORIZON)]})
     ends = np.asarray(ds.meta.episodes["dataset_to_index"])
     frames = sorted(set(range(0, len(ds), 97)) | set((ends - 1).tolist()) | set((ends - 2).tolist()))
     return ds, dst, key, frames

@@ -16,24 +16,26 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
-try:
-    import torch
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.processor import DataProcessorPipeline
-    from lerobot.processor.pipeline import ProcessorStepRegistry
-
-    from advtok.lerobot.processor import REGISTRY_NAME, AdvtokActionTokenizerStep, batch_to_transition
-except Exception as exc:
-    pytest.skip(f"lerobot's processor package cannot be imported ({type(exc).__name__}: {str(exc)[:120]}); "
-                "run: bash tests/install-heavy.sh", allow_module_level=True)
-
 import advtok  # noqa: E402
 from _lerobot_common import DATA, HORIZON, action_key, encoded, needs_shared  # noqa: E402
 from advtok.lerobot import TOKEN_LEN_COLUMN, TOKENS_COLUMN  # noqa: E402
+from conftest import Deferred, installed_or_skip, needs  # noqa: E402
 from test_lerobot_loader import _loadable_copy  # noqa: E402
+
+# Imported by the first test (conftest.Deferred): collecting this file costs no torch or lerobot import.
+HEAVY = ("torch", "lerobot.datasets.lerobot_dataset", "lerobot.processor", "lerobot.processor.pipeline",
+         "advtok.lerobot.processor")
+REASON = "lerobot's processor package cannot be imported; run: bash tests/install-heavy.sh"
+installed_or_skip(*HEAVY, reason=REASON)
+torch, lerobot_dataset, processor, pipeline, advtok_step = (Deferred(name) for name in HEAVY)
 
 NAME = "so101-record-test"
 pytestmark = [needs_shared(), pytest.mark.filterwarnings("ignore::advtok.errors.ClipWarning")]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs(*HEAVY, reason=REASON)
 
 
 @pytest.fixture(scope="module", params=["fast", "textual-fast"])
@@ -43,11 +45,15 @@ def batch(request):
     root, repo_id, dst = _loadable_copy(encoded(src, request.param), f"step-{NAME}-{request.param}")
     fps = json.loads((src / "meta" / "info.json").read_text())["fps"]
     key = action_key(src)
-    ds = LeRobotDataset(repo_id, root=dst, delta_timestamps={key: [k / fps for k in range(HORIZON)]})
+    ds = lerobot_dataset.LeRobotDataset(repo_id, root=dst, delta_timestamps={key: [k / fps for k in range(HORIZON)]})
     ends = np.asarray(ds.meta.episodes["dataset_to_index"])
     frames = sorted(set(range(0, len(ds), 53)) | set((ends - 1).tolist()))
     loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, frames), batch_size=len(frames))
     return next(iter(loader)), dst
+
+
+def _step(**kw):
+    return advtok_step.AdvtokActionTokenizerStep(**kw)
 
 
 def _stored(b):
@@ -60,12 +66,12 @@ def _out_ids(out):
 
 
 def test_step_is_registered():
-    assert ProcessorStepRegistry.get(REGISTRY_NAME) is AdvtokActionTokenizerStep
+    assert pipeline.ProcessorStepRegistry.get(advtok_step.REGISTRY_NAME) is advtok_step.AdvtokActionTokenizerStep
 
 
 def test_pipeline_tokens_equal_what_encode_stored(batch):
     b, dst = batch
-    pipe = DataProcessorPipeline([AdvtokActionTokenizerStep(tokenizer=dst, max_action_tokens=128)])
+    pipe = processor.DataProcessorPipeline([_step(tokenizer=dst, max_action_tokens=128)])
     fresh = {k: v for k, v in b.items() if k not in (TOKENS_COLUMN, TOKEN_LEN_COLUMN)}
     out = pipe(fresh)  # lerobot's own converters: the step sees only the actions
     assert out[TOKENS_COLUMN].shape == (len(b["action"]), 128) and out[TOKENS_COLUMN].dtype == torch.int64
@@ -77,8 +83,8 @@ def test_pipeline_tokens_equal_what_encode_stored(batch):
 
 def test_stored_tokens_are_taken_as_they_are(batch):
     b, dst = batch
-    pipe = DataProcessorPipeline([AdvtokActionTokenizerStep(tokenizer=dst, max_action_tokens=128)],
-                                 to_transition=batch_to_transition)
+    pipe = processor.DataProcessorPipeline([_step(tokenizer=dst, max_action_tokens=128)],
+                                           to_transition=advtok_step.batch_to_transition)
     odd = dict(b)
     odd[TOKENS_COLUMN] = b[TOKENS_COLUMN].clone()
     odd[TOKEN_LEN_COLUMN] = b[TOKEN_LEN_COLUMN].clone()
@@ -91,26 +97,26 @@ def test_stored_tokens_are_taken_as_they_are(batch):
 
 def test_a_bad_chunk_is_masked_not_fatal(batch):
     b, dst = batch
-    step = AdvtokActionTokenizerStep(tokenizer=dst, max_action_tokens=128)
+    step = _step(tokenizer=dst, max_action_tokens=128)
     x = b["action"].clone()
     x[2, 1, 0] = float("nan")
     tokens, mask, valid = step.tokenize(x)
     assert valid.tolist() == [i != 2 for i in range(len(x))] and not mask[2].any()
     assert [t[m].tolist() for t, m in zip(tokens, mask)][3:] == _stored(b)[3:]
     with pytest.raises(advtok.AdvtokError, match="max_action_tokens=2"):
-        AdvtokActionTokenizerStep(tokenizer=dst, max_action_tokens=2).tokenize(b["action"])
+        _step(tokenizer=dst, max_action_tokens=2).tokenize(b["action"])
 
 
 def test_step_round_trips_through_the_pipelines_save_and_load(batch, tmp_path):
     b, dst = batch
     fresh = {k: v for k, v in b.items() if k not in (TOKENS_COLUMN, TOKEN_LEN_COLUMN)}
-    pipe = DataProcessorPipeline([AdvtokActionTokenizerStep(tokenizer=dst, max_action_tokens=96)], name="advtok")
+    pipe = processor.DataProcessorPipeline([_step(tokenizer=dst, max_action_tokens=96)], name="advtok")
     expect = pipe(fresh)
     pipe.save_pretrained(tmp_path / "saved")
     cfg = json.loads((tmp_path / "saved" / "advtok.json").read_text())
-    assert cfg["steps"][0]["registry_name"] == REGISTRY_NAME and "state_file" in cfg["steps"][0]
+    assert cfg["steps"][0]["registry_name"] == advtok_step.REGISTRY_NAME and "state_file" in cfg["steps"][0]
     assert "tokenizer" not in cfg["steps"][0]["config"]  # the tokenizer travels in the state, not as a path
-    again = DataProcessorPipeline.from_pretrained(tmp_path / "saved", config_filename="advtok.json")
+    again = processor.DataProcessorPipeline.from_pretrained(tmp_path / "saved", config_filename="advtok.json")
     got = again(fresh)
     assert again.steps[0].max_action_tokens == 96
     for k in (TOKENS_COLUMN, "action.token_mask", "action.token_valid"):
@@ -119,4 +125,4 @@ def test_step_round_trips_through_the_pipelines_save_and_load(batch, tmp_path):
 
 def test_a_step_without_tokenizer_says_what_to_do():
     with pytest.raises(advtok.AdvtokError, match="from_pretrained"):
-        AdvtokActionTokenizerStep().tokenize(np.zeros((1, HORIZON, 6)))
+        _step().tokenize(np.zeros((1, HORIZON, 6)))

@@ -9,13 +9,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch", reason="torch is not installed (tests/install-heavy.sh)")
-transformers = pytest.importorskip("transformers", reason="transformers is not installed (tests/install-heavy.sh)")
-if not hasattr(transformers, "Qwen2_5_VLForConditionalGeneration"):
-    pytest.skip("this transformers has no Qwen2.5-VL", allow_module_level=True)
+import advtok
+from advtok.verify import Framing, Verifier, build_batch, scores, select, shared_prefix_scores
+from conftest import Deferred, installed_or_skip, needs
 
-import advtok  # noqa: E402
-from advtok.verify import Framing, Verifier, build_batch, scores, select, shared_prefix_scores  # noqa: E402
+# Imported by the first test (conftest.Deferred): collecting this file costs no torch or transformers import.
+REASON = "torch or transformers is not installed (tests/install-heavy.sh)"
+installed_or_skip("torch", "transformers", reason=REASON)
+torch, transformers = Deferred("torch"), Deferred("transformers")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs("torch", "transformers", reason=REASON)
+    if not hasattr(transformers, "Qwen2_5_VLForConditionalGeneration"):
+        pytest.skip("this transformers has no Qwen2.5-VL")
+
 
 H, D, M = 8, 2, 16
 FRAMING = Framing.openpi()

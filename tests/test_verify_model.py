@@ -12,15 +12,25 @@ import copy
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch", reason="torch is not installed (tests/install-heavy.sh installs the CPU wheel)")
-transformers = pytest.importorskip("transformers", reason="transformers is not installed (tests/install-heavy.sh)")
-
 import advtok  # noqa: E402
 from advtok.verify import Framing, build_batch, scores, select, shared_prefix_scores, training_example  # noqa: E402
+from conftest import Deferred, installed_or_skip, needs  # noqa: E402
+
+# Imported by the first test (conftest.Deferred): collecting this file costs no torch or transformers import.
+REASON = "torch or transformers is not installed (tests/install-heavy.sh installs the CPU wheel)"
+installed_or_skip("torch", "transformers", reason=REASON)
+torch, transformers = Deferred("torch"), Deferred("transformers")
 
 H, D, M = 8, 2, 16
 # Noisy drafts leave the fitted range now and then; the core's ClipWarning is right for users, noise here.
 pytestmark = pytest.mark.filterwarnings("ignore::advtok.errors.ClipWarning")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy():
+    needs("torch", "transformers", reason=REASON)
+
+
 FRAMING = Framing.openpi()
 
 
