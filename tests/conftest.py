@@ -28,9 +28,8 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # CPU time, own and their subprocesses', measured in a two-worker run of the whole suite), and the many short
 # ones fill in at the end, when both workers then finish close together. A serial run takes the same order;
 # within a file it is unchanged. test_ray.py and test_ray_cluster.py, whose processes join a Ray, lead: ray
-# must not be imported in a worker before without advtok's loopback switch (engines._import_ray); the other
-# file that starts one, test_ray_startup.py (a local Ray, about 5 s), imports it through that switch too, and
-# goes among the middle-sized files rather than with the unlisted (short) ones at the end.
+# must not be imported in a worker before without advtok's loopback switch (engines._import_ray). The tests
+# that need a local Ray in the test process are all in test_ray.py, which starts one for the module.
 # The files that import torch, transformers or lerobot (HEAVY_FILES) go to one worker as one unit
 # (pytest_xdist_make_scheduler below): the other worker then never imports them (about 6.5 s of CPU, as
 # they are imported on first use, see Deferred), and their first uses of lerobot and transformers, their
@@ -42,7 +41,7 @@ HEAVY_FILES = (
 LONGEST_FIRST = (
     "test_ray.py", "test_ray_cluster.py", *HEAVY_FILES, "test_s3.py", "test_wheel.py", "test_defaults.py",
     "test_safety.py", "test_sanitizers.py", "test_report_numbers.py", "test_native.py", "test_lerobot_pipeline.py",
-    "test_errors.py", "test_cli_errors.py", "test_ray_startup.py", "test_fit_memory.py", "test_fuzz.py",
+    "test_errors.py", "test_cli_errors.py", "test_fit_memory.py", "test_fuzz.py",
     "test_lerobot_cli.py", "test_bpe.py",
 )
 

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq  # noqa: E402
 from _lerobot_common import (DATA, REPO, SCHEMES, action_key, encoded, fitted, needs_shared, run_here,  # noqa: E402
                              shared_datasets, tree_hash)
 from advtok.errors import AdvtokError, DatasetError, MissingExtraError  # noqa: E402
-from advtok.lerobot import DatasetWarning, encode_dataset, engines  # noqa: E402
+from advtok.lerobot import DatasetWarning, encode, encode_dataset, engines, filework  # noqa: E402
 
 ADVTOK = Path(sys.executable).parent / "advtok"
 CASES = [(p, s) for p in shared_datasets() for s in SCHEMES]
@@ -351,3 +351,43 @@ def test_unreachable_ray_address_fit_and_report(command, tmp_path):
     _nothing_at(out)
     code, _, err = run_here(command, fixture, *args, "--ray-address", "127.0.0.1:1")  # without --engine ray
     assert code == 1 and err.strip() == "error: --ray-address needs --engine ray; add it, or drop --ray-address.", err
+
+
+# -- what a Ray command does to start sooner: the session's background connection, larger encode tasks -----
+
+def _jobs(files: int, rows: int) -> list[filework.FileJob]:
+    return [filework.FileJob(src=f"/d/file-{n:03d}.parquet", rel=f"data/file-{n:03d}.parquet", action_key="action",
+                             action_dim=6, episodes=((0, rows),), rows=rows, horizon=10, tokenizer_dir="/t",
+                             scratch=f"/s/{n:06d}.npy") for n in range(files)]
+
+
+def test_ray_tasks_carry_several_encode_batches(ray_local):
+    """A Ray task costs a round trip to the driver before its worker gets the next: 5M frames make about
+    RAY_BATCHES_PER_TASK times fewer tasks than for worker processes, still at least two per CPU."""
+    jobs = _jobs(500, 10_000)
+    ray_groups = encode._task_groups(jobs, engines.RayPool(ray_local, slots=2))
+    process_groups = encode._task_groups(jobs, object(), workers=2)  # a process pool: one batch a group
+    assert [j for g in ray_groups for j in g] == jobs  # every file once, in order
+    assert 4 <= len(ray_groups) <= len(process_groups) / (encode.RAY_BATCHES_PER_TASK / 2), (len(ray_groups),
+                                                                                             len(process_groups))
+    few = encode._task_groups(_jobs(6, 300), engines.RayPool(ray_local, slots=2))
+    assert len(few) == 4  # small datasets: still two tasks per CPU
+
+
+def test_a_session_connects_and_warms_its_workers_before_the_pool_is_asked_for(ray_local):
+    with engines.session("ray", cpus=2) as s:
+        assert s._ready.wait(60), "the session did not connect by itself"
+        warming = list(s._pool._warming)  # one no-op per CPU, already submitted
+        assert len(warming) == 2
+        assert ray_local.get(warming, timeout=60) == [(True, None), (True, None)]
+        with s.pool() as pool:
+            assert pool is s._pool and pool.submit(abs, -3).result() == 3
+    assert ray_local.is_initialized()  # a connection the caller made is left open
+
+
+def test_a_pool_that_fails_cancels_the_warm_up_and_the_error_reaches_the_caller(ray_local):
+    with pytest.raises(ZeroDivisionError):
+        with engines.session("ray", cpus=2) as s, s.pool() as pool:
+            pool.submit(abs, -1).result()
+            1 / 0
+    assert s._pool._warming == [] and s._pool._refs == {}
