@@ -49,8 +49,8 @@ from advtok.atomic import new_directory, prepare
 from advtok.errors import AdvtokError, ClipWarning, DatasetError
 from advtok.lerobot import engines, filework, unchanged as unchanged_files
 from advtok.lerobot.chunks import delta_timestamps
-from advtok.lerobot.filework import (FileJob, TokenStore, encode_files, encode_job, keep_tokenizer, tokenize_files,
-                                     tokenize_kept, tokenizer_at, write_files, write_kept)
+from advtok.lerobot.filework import (FileJob, TokenStore, encode_files, keep_tokenizer, tokenize_files, tokenize_kept,
+                                     tokenizer_at, write_files, write_kept)
 from advtok.lerobot.layouts import ADVTOK_META, INFO_PATH, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN
 from advtok.lerobot.reader import DatasetWarning, LeRobotSource, open_dataset, walk
 
@@ -109,12 +109,45 @@ def _task_groups(jobs: list[FileJob], pool, workers: int = 1) -> list[list[FileJ
                    batches=RAY_BATCHES_PER_TASK if engines.keeps(pool) else 1)
 
 
+def _run_files(jobs: list[FileJob], tmp: Path, fixed: int | None, pad_id: int, pool, workers: int,
+               progress: Progress) -> tuple[int, list]:
+    """The per-file work of ``filework`` over ``jobs``, each data file written under ``tmp``: (L, a summary per file).
+
+    Without a pool, the files are written by threads of this process, one file a unit; a pool's task takes a
+    group of files (the group it tokenized), which pays for a task's overhead (a Ray task's above all).
+    """
+    groups = _task_groups(jobs, pool, workers)  # even shares
+    units = [[j] for j in jobs] if pool is None else groups
+    if fixed:  # L is known before any file is read: one pass, each file read once
+        with _threads(len(jobs), pool) as runner:
+            return fixed, _flat(encode_files, [[(j, str(tmp / j.rel), fixed, pad_id) for j in u] for u in units],
+                                runner, "encode", progress)
+    # L is the longest sequence: tokenize every file (small files in groups), then write. Ray keeps each task's
+    # token arrays in its object store for the write tasks (no token files); local worker processes pass them
+    # through token files, and this process keeps them in memory up to a budget (``TokenStore``).
+    kept = engines.keeps(pool)
+    store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
+    tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups, pool,
+                            "tokenize", progress, size=len, split=kept)
+    summaries = [s for group in tokenized for s in (group[0] if kept else group)]
+    arrays = [k for _, k in tokenized] if kept else None
+    del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
+    L = max(1, max((s.max_len for s in summaries), default=1))
+    writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in u] for u in units]
+    with _threads(len(jobs), pool) as runner:
+        rewritten = _flat(store.write if store else write_kept if kept else write_files, writes, runner, "write",
+                          progress, kept=arrays)
+    for s, case in zip(summaries, rewritten):  # both in file order
+        s.rewritten = case
+    return L, summaries
+
+
+def _flat(fn, groups: list[list], runner, stage: str, progress: Progress, **kw) -> list:
+    """``engines.run`` of ``fn`` over groups of files, its results (a list per group) as one list in file order."""
+    return [r for group in engines.run(fn, groups, runner, stage, progress, size=len, **kw) for r in group]
+
+
 # --------------------------------------------------------------------------- the whole dataset
-
-
-def _check_out(src: LeRobotSource, tok_dir: Path, out: Path, overwrite: bool) -> Path:
-    """Refuse an --out that overlaps the inputs, or that exists and is not to be replaced; its real path."""
-    return prepare(out, kind="dataset", overwrite=overwrite, sources=[*src.inputs, tok_dir], option="--out")
 
 
 def _resolve_tokenizer(tok_dir: Path, scheme: str | None, vlm_tokenizer: str | None):
@@ -185,7 +218,8 @@ def encode_dataset(
             if fit_info.is_file():
                 action_key = json.loads(fit_info.read_text()).get("action_key", "action")
         src = open_dataset(dataset, action_key=action_key)
-        out = _check_out(src, tok_dir, out, overwrite)
+        # Before any work: an --out that overlaps the inputs, or exists and is not to be replaced, is refused.
+        out = prepare(out, kind="dataset", overwrite=overwrite, sources=[*src.inputs, tok_dir], option="--out")
         unchanged_files.check_target(unchanged, src.root, out)
         tok, changed = _resolve_tokenizer(tok_dir, scheme, vlm_tokenizer)
         if tok.action_dim is not None and int(tok.action_dim) != src.action_dim:
@@ -218,46 +252,12 @@ def encode_dataset(
                 fs.copy_tree(tok_dir, tok_copy)
             jobs = file_jobs(src, H, tok_copy, scratch)
             keep_tokenizer(str(tok_copy), tok)  # this process has it loaded already (and forked workers inherit it)
-            fixed = tok.fixed_length(H, src.action_dim)
             if workers is None:
                 workers = (os.cpu_count() or 1) if tok.vlm is None else 1
             local = lambda: _pool(workers, len(jobs), str(tok_copy), fork=tok.vlm is None)  # noqa: E731
             with session.pool(local, cpus=workers) as pool:
-                if fixed:  # L is known before any file is read: one pass, each file read once
-                    L = fixed
-                    if pool is None:  # threads over files
-                        with _threads(len(jobs)) as threads:
-                            summaries = engines.run(encode_job, [(j, str(tmp / j.rel), L, pad_id) for j in jobs], threads,
-                                             "encode", progress)
-                    else:  # a task per group of files, which pays for a task's overhead (a Ray task's above all)
-                        groups = [[(j, str(tmp / j.rel), L, pad_id) for j in g]
-                                  for g in _task_groups(jobs, pool, workers)]
-                        summaries = [s for g in engines.run(encode_files, groups, pool, "encode", progress, size=len) for s in g]
-                else:  # L is the longest sequence: tokenize every file (small files in groups), then write
-                    store = TokenStore(TOKENS_IN_MEMORY) if pool is None else None
-                    # Ray keeps each task's token arrays in its object store for the write tasks (no token files);
-                    # local worker processes pass them through token files.
-                    kept = engines.keeps(pool)
-                    groups = _task_groups(jobs, pool, workers)  # even shares
-                    tokenized = engines.run(store.tokenize if store else tokenize_kept if kept else tokenize_files, groups,
-                                            pool, "tokenize", progress, size=len, split=kept)
-                    summaries = [s for group in tokenized for s in (group[0] if kept else group)]
-                    L = max(1, max((s.max_len for s in summaries), default=1))
-                    if store:  # threads over files
-                        writes = [(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in jobs]
-                        with _threads(len(jobs)) as threads:
-                            rewritten = engines.run(store.write, writes, threads, "write", progress)
-                    elif kept:  # a task per group, as in the first stage, with that task's arrays
-                        writes = [[(j.src, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
-                        arrays = [k for _, k in tokenized]
-                        del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
-                        rewritten = [r for g in engines.run(write_kept, writes, pool, "write", progress, size=len,
-                                                            kept=arrays) for r in g]
-                    else:
-                        writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in g] for g in groups]
-                        rewritten = [r for g in engines.run(write_files, writes, pool, "write", progress, size=len) for r in g]
-                    for s, case in zip(summaries, rewritten):  # both in file order
-                        s.rewritten = case
+                L, summaries = _run_files(jobs, tmp, tok.fixed_length(H, src.action_dim), pad_id, pool, workers,
+                                          progress)
             fs.remove_tree(scratch)  # before meta/info.json: a finished output holds no token files
             _copy_other_files(src, tmp, progress, unchanged)
             frames = src.total_frames
@@ -266,6 +266,7 @@ def encode_dataset(
             clipped_code = int(sum(s.clipped_code_range for s in summaries))
             padded = int(sum(s.padded_frames for s in summaries))
             rewritten_cases = dict(Counter(s.rewritten for s in summaries if s.rewritten))
+            rewritten = sum(rewritten_cases.values())
             clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
             meta = {
                 "format_version": 1,
@@ -295,7 +296,7 @@ def encode_dataset(
                     "mean_tokens": total_tokens / max(1, frames), "max_tokens": L,
                     "padded_frames": padded, "clipped_normalization": clipped_norm, "clipped_code_range": clipped_code,
                     "clipped_share": clip_share,
-                    "rewritten_files": sum(rewritten_cases.values()), "rewritten_cases": rewritten_cases,
+                    "rewritten_files": rewritten, "rewritten_cases": rewritten_cases,
                 },
                 "warnings": list(src.warnings) + clip_warnings,
             }
@@ -303,16 +304,14 @@ def encode_dataset(
             # Last: in an object store (written in place, see advtok.atomic) its presence means the dataset is whole.
             _write_info(src, tmp, L)
     seconds = time.perf_counter() - t0
-    lengths_mean = total_tokens / max(1, frames)
     return EncodeResult(
         out=str(out), dataset=str(src.root), codebase_version=src.version, scheme=tok.scheme, horizon=H,
         action_key=action_key, frames=frames, episodes=src.total_episodes, files=len(src.files),
         token_length=L, pad_id=pad_id,
-        tokens_per_frame={"mean": lengths_mean, "max": L},
-        padded_frames=padded,
+        tokens_per_frame={"mean": meta["stats"]["mean_tokens"], "max": L}, padded_frames=padded,
         clipped={"normalization_per_dim": clipped_norm, "normalization_total": int(sum(clipped_norm)), "code_range": clipped_code,
                  "share": clip_share},
-        rewritten_files=sum(rewritten_cases.values()), rewritten_cases=rewritten_cases,
+        rewritten_files=rewritten, rewritten_cases=rewritten_cases,
         seconds=seconds, frames_per_second=frames / seconds if seconds > 0 else float("inf"),
         warnings=list(src.warnings) + clip_warnings,
     )
@@ -413,11 +412,12 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
 
 
 @contextmanager
-def _threads(jobs: int):
-    """Threads over files in this process, for stages that mostly run without the GIL (pyarrow, numpy)."""
+def _threads(jobs: int, pool=None):
+    """``pool``, or without one threads over files in this process, for stages that mostly run without the GIL
+    (pyarrow, numpy)."""
     n = min(_parallel.THREADS, jobs)
-    if n <= 1:
-        yield None
+    if pool is not None or n <= 1:
+        yield pool
         return
     with cf.ThreadPoolExecutor(n) as pool:
         yield pool

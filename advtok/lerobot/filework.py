@@ -34,7 +34,7 @@ from advtok.errors import AdvtokError, DatasetError, first_line, require
 from advtok.lerobot.chunks import chunk_index, frame_bounds, row_multiplicity
 from advtok.lerobot.layouts import PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENS_COLUMN
 from advtok.lerobot.parquet_append import FooterError, append_columns
-from advtok.lerobot.reader import READ, actions_from_column, parquet_file
+from advtok.lerobot.reader import READ, actions_from_column, open_parquet, parquet_file, read_columns
 
 FLOATS_PER_BATCH = 1 << 21  # 16 MB of float64 chunk values per encode call; small files are grouped up to it
 MIN_BATCH_ROWS = 256
@@ -92,16 +92,10 @@ def keep_tokenizer(path: str, tok) -> None:
     _TOKENIZERS[path] = tok
 
 
-def _read(path: str, columns: list[str] | None = None):
-    """A data file's footer and its table (only ``columns``, or all of them)."""
-    try:
-        pf = parquet_file(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
-        return pf, pf.read(columns=columns, **READ)
-    except AdvtokError:  # an object store's own error says what to check
-        raise
-    except Exception as exc:
-        what = f"column {columns[0]!r}" if columns else "the data"
-        raise DatasetError(f"{path}: {what} could not be read ({first_line(exc, 200)}); restore this file.") from None
+def _read(path: str, column: str):
+    """A data file's footer and its table of ``column``."""
+    pf = open_parquet(path)  # not pq.read_table: that imports pyarrow.dataset and pandas (0.3 s per process)
+    return pf, read_columns(pf, path, [column])
 
 
 @dataclass
@@ -267,12 +261,16 @@ def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm
     return _Tokens(flat, lengths, pad, clipped_norm, clipped_code)
 
 
-def _tokenize(jobs: list[FileJob]) -> list[_Tokens]:
-    files = []
-    for job in jobs:
-        _, table = _read(job.src, [job.action_key])
-        files.append(_rows(job, table.column(job.action_key)))
-    return _tokens(files)
+def _tokenize(jobs: list[FileJob], keep) -> list[FileSummary]:
+    """Tokenize a group of files in one pass (``_tokens``) and hand each file's tokens to ``keep(job, tokens)``
+    (a token file, memory, an engine's store); one summary per file."""
+    t0 = time.perf_counter()
+    files = [_rows(job, _read(job.src, job.action_key)[1].column(job.action_key)) for job in jobs]
+    summaries = []
+    for job, tokens in zip(jobs, _tokens(files)):
+        keep(job, tokens)
+        summaries.append(tokens.summary(job, t0))
+    return summaries
 
 
 def tokenize_file(job: FileJob) -> FileSummary:
@@ -286,12 +284,7 @@ def tokenize_file(job: FileJob) -> FileSummary:
 
 def tokenize_files(jobs: list[FileJob]) -> list[FileSummary]:
     """``tokenize_file`` for several files of one dataset in one pass: small files share encode calls."""
-    t0 = time.perf_counter()
-    summaries = []
-    for job, tokens in zip(jobs, _tokenize(jobs)):
-        _save_scratch(job.scratch, tokens, job.rows)
-        summaries.append(tokens.summary(job, t0))
-    return summaries
+    return _tokenize(jobs, _save_scratch)
 
 
 def _pack(tokens: _Tokens, rows: int) -> np.ndarray:
@@ -313,13 +306,13 @@ def _unpack(data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return data[1 + 2 * rows :], data[1 : 1 + rows], data[1 + rows : 1 + 2 * rows]
 
 
-def _save_scratch(scratch: str, tokens: _Tokens, rows: int) -> None:
+def _save_scratch(job: FileJob, tokens: _Tokens) -> None:
     # Through advtok.fs: with an object store's --out the token file lies in the store, under the unfinished
     # output, so the task that writes the data file may run on another machine than the one that tokenized it.
-    path = fs.resolve(scratch)
+    path = fs.resolve(job.scratch)
     path.parent.mkdir(parents=True, exist_ok=True)
     with fs.open_output(path) as fh:
-        np.save(fh, _pack(tokens, rows))
+        np.save(fh, _pack(tokens, job.rows))
 
 
 def _load_scratch(scratch: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -330,11 +323,8 @@ def _load_scratch(scratch: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def tokenize_kept(jobs: list[FileJob]) -> tuple[list[FileSummary], list[np.ndarray]]:
     """``tokenize_files`` for an engine that keeps results for later tasks itself (Ray's object store,
     ``engines.keeps``): the summaries, and each file's token columns as one array (``_pack``), no token file."""
-    t0 = time.perf_counter()
-    summaries, packed = [], []
-    for job, tokens in zip(jobs, _tokenize(jobs)):
-        packed.append(_pack(tokens, job.rows))
-        summaries.append(tokens.summary(job, t0))
+    packed: list[np.ndarray] = []
+    summaries = _tokenize(jobs, lambda job, tokens: packed.append(_pack(tokens, job.rows)))
     return summaries, packed
 
 
@@ -350,24 +340,24 @@ class TokenStore:
 
     def tokenize(self, jobs: list[FileJob]) -> list[FileSummary]:
         """Tokenize a group of files in one pass (``_tokens``); one summary per file."""
-        t0 = time.perf_counter()
-        summaries = []
-        for job, tokens in zip(jobs, _tokenize(jobs)):
-            size = tokens.flat.nbytes + tokens.lengths.nbytes + tokens.pad_steps.nbytes
-            if self.held + size <= self.budget:
-                self.kept[job.scratch] = tokens
-                self.held += size
-            else:
-                _save_scratch(job.scratch, tokens, job.rows)
-            summaries.append(tokens.summary(job, t0))
-        return summaries
+        return _tokenize(jobs, self._keep)
 
-    def write(self, args) -> str | None:
-        src, scratch, dst, length, pad_id = args
-        tokens = self.kept.pop(scratch, None)  # writer threads pop distinct keys
-        if tokens is None:
-            return write_file(*args)
-        return _write_rows(_open(src), src, dst, tokens.flat, tokens.lengths, tokens.pad_steps, length, pad_id)
+    def _keep(self, job: FileJob, tokens: _Tokens) -> None:
+        size = tokens.flat.nbytes + tokens.lengths.nbytes + tokens.pad_steps.nbytes
+        if self.held + size <= self.budget:
+            self.kept[job.scratch] = tokens
+            self.held += size
+        else:
+            _save_scratch(job, tokens)
+
+    def write(self, group: list[tuple]) -> list[str | None]:
+        """``write_files``, taking the token arrays kept in memory where there are any."""
+        out = []
+        for src, scratch, dst, length, pad_id in group:
+            tokens = self.kept.pop(scratch, None)  # writer threads pop distinct keys
+            arrays = _load_scratch(scratch) if tokens is None else (tokens.flat, tokens.lengths, tokens.pad_steps)
+            out.append(_write_rows(open_parquet(src), src, dst, *arrays, length, pad_id))
+        return out
 
 # --------------------------------------------------------------------------- writing one data file
 
@@ -403,16 +393,7 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> st
     entry for which the file was rewritten whole instead.
     """
     flat, lengths, pads = _load_scratch(scratch)
-    return _write_rows(_open(src), src, dst, flat, lengths, pads, length, pad_id)
-
-
-def _open(src: str):
-    try:
-        return parquet_file(src)
-    except AdvtokError:
-        raise
-    except Exception as exc:
-        raise DatasetError(f"{src}: not a readable parquet file ({first_line(exc, 200)}); restore this file.") from None
+    return _write_rows(open_parquet(src), src, dst, flat, lengths, pads, length, pad_id)
 
 
 def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary:
@@ -422,7 +403,7 @@ def encode_file(job: FileJob, dst: str, length: int, pad_id: int) -> FileSummary
     the action column is read, and no token file is written.
     """
     t0 = time.perf_counter()
-    pf, table = _read(job.src, [job.action_key])
+    pf, table = _read(job.src, job.action_key)
     [tokens] = _tokens([_rows(job, table.column(job.action_key))])
     del table
     bad = np.flatnonzero(tokens.lengths != length)
@@ -578,23 +559,21 @@ def _int32(values: np.ndarray):
     return pa.Array.from_buffers(pa.int32(), len(values), [None, pa.py_buffer(values)])
 
 
-# Work units as a pool submits them: one argument each (a tuple, or a group of them for one task).
+# Work units as a pool submits them: one argument each, a group of argument tuples (one per file) for one task.
 
 
 def write_files(group: list[tuple]) -> list[str | None]:
+    """``write_file`` for a group of (src, scratch, dst, length, pad_id)."""
     return [write_file(*args) for args in group]
 
 
 def write_kept(group: list[tuple], packed: list[np.ndarray]) -> list[str | None]:
-    """``write_file`` for a group of (src, dst, length, pad_id) that ``tokenize_kept`` tokenized into ``packed``."""
-    return [_write_rows(_open(src), src, dst, *_unpack(data), length, pad_id)
-            for (src, dst, length, pad_id), data in zip(group, packed, strict=True)]
-
-
-def encode_job(args) -> FileSummary:
-    return encode_file(*args)
+    """``write_files`` for a group that ``tokenize_kept`` tokenized into ``packed`` (no token files)."""
+    return [_write_rows(open_parquet(src), src, dst, *_unpack(data), length, pad_id)
+            for (src, _, dst, length, pad_id), data in zip(group, packed, strict=True)]
 
 
 def encode_files(group: list[tuple]) -> list[FileSummary]:
+    """``encode_file`` for a group of (job, dst, length, pad_id)."""
     return [encode_file(*args) for args in group]
 

@@ -149,7 +149,8 @@ def parquet_file(path):
     return pq.ParquetFile(fs.arrow_file(path), pre_buffer=not fs.is_local(path))
 
 
-def _parquet_file(path: Path):
+def open_parquet(path):
+    """``parquet_file``, with a damaged file as a one-line ``DatasetError`` naming it."""
     try:
         return parquet_file(path)
     except AdvtokError:  # an object store's own error says what to check
@@ -159,6 +160,17 @@ def _parquet_file(path: Path):
             f"{path}: not a readable parquet file ({first_line(exc, 200)}); re-download or restore this file "
             "from the original dataset."
         ) from None
+
+
+def read_columns(pf, path, columns: list[str]):
+    """The table of ``columns`` of the data file ``pf`` (opened from ``path``); a failed read is a one-line error."""
+    try:
+        return pf.read(columns=columns, **READ)
+    except AdvtokError:  # an object store's own error says what to check
+        raise
+    except Exception as exc:
+        raise DatasetError(f"{path}: column {columns[0]!r} could not be read ({first_line(exc, 200)}); "
+                           "re-download or restore this file.") from None
 
 
 def _is_float_list(arrow_type) -> bool:
@@ -256,7 +268,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     seen_episodes: dict[int, str] = {}
     for number, path in enumerate(paths):
         rel = path.relative_to(root).as_posix()
-        pf = _parquet_file(path)
+        pf = open_parquet(path)
         schema = pf.schema_arrow
         if action_key not in schema.names:
             candidates = [f.name for f in schema if _is_float_list(f.type)]
@@ -283,11 +295,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
             src.warn(f"{path}: column {action_key!r} is {ftype} here but {arrow_type} in the first file; reading both.")
         rows = pf.metadata.num_rows
         if "episode_index" in schema.names:
-            try:
-                ids = to_numpy(pf.read(columns=["episode_index"], **READ).column(0))
-            except Exception as exc:
-                raise DatasetError(f"{path}: episode_index could not be read ({first_line(exc, 200)}); restore this file.") from None
-            runs = _episode_runs(np.asarray(ids), path)
+            runs = _episode_runs(np.asarray(to_numpy(read_columns(pf, path, ["episode_index"]).column(0))), path)
         else:
             runs = file_episode_runs(path, number, rows)
             if number == 0:
@@ -345,7 +353,7 @@ def _action_dim(src: LeRobotSource, arrow_type) -> int:
         return int(arrow_type.list_size)
     for f in src.files:
         if f.rows:
-            col = _parquet_file(f.path).read_row_group(0, columns=[src.action_key], **READ).column(0)
+            col = open_parquet(f.path).read_row_group(0, columns=[src.action_key], **READ).column(0)
             lengths = list_lengths(col.combine_chunks())
             if len(lengths):
                 return int(lengths[0])
@@ -391,17 +399,8 @@ def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.n
     Raises ``DatasetError`` for ragged rows, nulls or non-finite values, naming
     the file, the first bad row and what to do.
     """
-    _pa()  # the lerobot extra (pyarrow), or an error that names it
     if table is None:
-        try:
-            table = _parquet_file(data_file.path).read(columns=[src.action_key], **READ)
-        except AdvtokError:
-            raise
-        except Exception as exc:
-            raise DatasetError(
-                f"{data_file.path}: column {src.action_key!r} could not be read ({first_line(exc, 200)}); "
-                "re-download or restore this file."
-            ) from None
+        table = read_columns(open_parquet(data_file.path), data_file.path, [src.action_key])
     return actions_from_column(table.column(src.action_key), src.action_dim, data_file.path, src.action_key)
 
 
