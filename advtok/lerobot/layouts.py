@@ -6,8 +6,8 @@ version strings all over the code.
 
 >>> layout_for("v2.1").episodes_meta
 'meta/episodes.jsonl'
->>> layout_for("v3.0").one_episode_per_file
-False
+>>> layout_for("v3.0").data_glob
+'data/*/file-*.parquet'
 """
 
 from __future__ import annotations
@@ -24,34 +24,14 @@ class Layout:
     version: str
     data_path: str  # the default template; a dataset's own info.json wins
     data_glob: str  # how to find the data files whatever the template says
-    one_episode_per_file: bool
     episodes_meta: str  # file or folder of per-episode metadata
-    tasks_meta: str
-    stats_meta: tuple[str, ...]  # stats files this version may carry
 
 
-V2_0 = Layout(
-    version="v2.0",
-    data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-    data_glob="data/*/episode_*.parquet",
-    one_episode_per_file=True,
-    episodes_meta="meta/episodes.jsonl",
-    tasks_meta="meta/tasks.jsonl",
-    stats_meta=("meta/stats.json",),
-)
-
-# v2.1 is v2.0 with per-episode stats added.
-V2_1 = replace(V2_0, version="v2.1", stats_meta=("meta/episodes_stats.jsonl", "meta/stats.json"))
-
-V3_0 = Layout(
-    version="v3.0",
-    data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-    data_glob="data/*/file-*.parquet",
-    one_episode_per_file=False,
-    episodes_meta="meta/episodes",
-    tasks_meta="meta/tasks.parquet",
-    stats_meta=("meta/stats.json",),
-)
+V2_0 = Layout("v2.0", data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+              data_glob="data/*/episode_*.parquet", episodes_meta="meta/episodes.jsonl")
+V2_1 = replace(V2_0, version="v2.1")  # v2.0 with per-episode stats added (meta/episodes_stats.jsonl)
+V3_0 = Layout("v3.0", data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+              data_glob="data/*/file-*.parquet", episodes_meta="meta/episodes")
 
 LAYOUTS: dict[str, Layout] = {layout.version: layout for layout in (V2_0, V2_1, V3_0)}
 
