@@ -86,8 +86,8 @@ class CoTrainingCollate:
                         f"item {n} has no {key!r} (its keys: {', '.join(sorted(map(str, item)))}); the collate "
                         f"function reads the token columns that `advtok encode` writes. Load the encoded dataset, "
                         f"or name the columns with tokens_key= / length_key=.")
-            tokens.append(_numpy(item[self.tokens_key]).reshape(-1))
-            lengths.append(int(_numpy(item[self.length_key]).reshape(-1)[0]))
+            tokens.append(as_numpy(item[self.tokens_key]).reshape(-1))
+            lengths.append(int(as_numpy(item[self.length_key]).reshape(-1)[0]))
         width = max(len(t) for t in tokens)
         padded = np.zeros((len(tokens), width), dtype=np.int64)
         for i, t in enumerate(tokens):
@@ -122,7 +122,8 @@ class CoTrainingCollate:
         return ids
 
 
-def _numpy(value) -> np.ndarray:
+def as_numpy(value) -> np.ndarray:
+    """A torch tensor (on any device) or array-like as a numpy array."""
     if hasattr(value, "detach"):
         value = value.detach().cpu().numpy()
     return np.asarray(value)

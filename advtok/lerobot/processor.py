@@ -39,7 +39,7 @@ from lerobot.processor.pipeline import ProcessorStep, ProcessorStepRegistry
 
 import advtok
 from advtok.errors import AdvtokError, ArtifactError
-from advtok.lerobot.collate import tokenizer_of
+from advtok.lerobot.collate import as_numpy, tokenizer_of
 from advtok.lerobot.layouts import TOKEN_LEN_COLUMN, TOKENS_COLUMN
 
 __all__ = ["AdvtokActionTokenizerStep", "batch_to_transition", "REGISTRY_NAME"]
@@ -48,10 +48,6 @@ REGISTRY_NAME = "advtok_action_tokenizer"
 TOKEN_MASK = "action.token_mask"  # lerobot's ACTION_TOKEN_MASK
 TOKEN_VALID = "action.token_valid"
 _STATE_PREFIX = "advtok_tokenizer/"
-
-
-def _numpy(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 def batch_to_transition(batch: dict) -> EnvTransition:
@@ -160,7 +156,7 @@ class AdvtokActionTokenizerStep(ProcessorStep):
 
     def tokenize(self, action) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Actions (B, H, D) or (H, D) -> (tokens (B, W) int64, mask (B, W) bool, valid (B,) bool)."""
-        x = _numpy(action)
+        x = as_numpy(action)
         single = x.ndim == 2
         ids, lengths, valid = self._tokenizer().encode_padded(x[None] if single else x, pad_id=self._pad(),
                                                               on_error="mask")
@@ -168,7 +164,7 @@ class AdvtokActionTokenizerStep(ProcessorStep):
         return tuple(a[0] for a in out) if single else out
 
     def _from_stored(self, tokens, token_len):
-        t, n = _numpy(tokens), _numpy(token_len)
+        t, n = as_numpy(tokens), as_numpy(token_len)
         single = t.ndim == 1
         t = t[None] if single else t
         n = n.reshape(len(t), -1)[:, 0].astype(np.int64)
