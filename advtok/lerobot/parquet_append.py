@@ -250,14 +250,20 @@ _NEW = {
 _FULL = {_FMD_KV: ("list", None, None)}
 
 
-def footer(data: bytes) -> tuple[bytes, int]:
-    """The footer's thrift bytes and where the footer starts, from a file's bytes (or its tail)."""
-    if len(data) < 12 or data[-4:] != MAGIC:
-        raise FooterError("encrypted footer (advtok appends to plain parquet files only; decrypt the file first)" if data[-4:] == b"PARE" else "not a plain parquet file")
-    size = struct.unpack("<I", data[-8:-4])[0]
-    start = len(data) - 8 - size
-    if start < 0 or size == 0:
+def _footer_start(tail: bytes, size: int) -> int:
+    """Where the footer starts in a parquet file of ``size`` bytes whose last 8 bytes are ``tail``."""
+    if size < 12 or tail[-4:] != MAGIC:
+        raise FooterError("encrypted footer (advtok appends to plain parquet files only; decrypt the file first)" if tail[-4:] == b"PARE" else "not a plain parquet file")
+    meta_size = struct.unpack("<I", tail[-8:-4])[0]
+    start = size - 8 - meta_size
+    if start < len(MAGIC) or meta_size == 0:
         raise FooterError("footer length out of range")
+    return start
+
+
+def footer(data: bytes) -> tuple[bytes, int]:
+    """The footer's thrift bytes and where the footer starts, from a file's bytes."""
+    start = _footer_start(data[-8:], len(data))
     return data[start : len(data) - 8], start
 
 
@@ -277,19 +283,11 @@ def append_columns(src: str, new: bytes, full: bytes, dst: str) -> None:
     with fs.open_input(src) as fh:  # src and dst may be local paths or URIs (advtok.fs)
         fh.seek(0, 2)
         size = fh.tell()
-        if size < 12:
-            raise FooterError("not a plain parquet file")
-        fh.seek(size - 8)
-        tail = fh.read(8)
-        if tail[-4:] != MAGIC:
-            raise FooterError("encrypted footer (advtok appends to plain parquet files only; decrypt the file first)" if tail[-4:] == b"PARE" else "not a plain parquet file")
-        meta_size = struct.unpack("<I", tail[:4])[0]
-        src_end = size - 8 - meta_size
-        if src_end < len(MAGIC):
-            raise FooterError("footer length out of range")
+        fh.seek(max(0, size - 8))
+        src_end = _footer_start(fh.read(8), size)
         fh.seek(src_end)
         try:
-            tail_bytes = _spliced_footer(fh.read(meta_size), src_end, new, full)
+            tail_bytes = _spliced_footer(fh.read(size - 8 - src_end), src_end, new, full)
         except IndexError:  # a struct or list runs past the footer's end
             raise FooterError("the footer ends inside a value") from None
         fh.seek(0)
