@@ -172,14 +172,11 @@ def prepare(out, *, kind: str, overwrite: bool = False, sources: Iterable = (), 
     An empty folder holds nothing and is taken over. Leftovers of killed runs
     for this path are cleaned up (see ``clean_leftovers``).
     """
-    k = KINDS[kind]
     real = check_disjoint(out, sources, option)
-    if not fs.is_local(real):
-        _remote_state(real, out, k, kind, overwrite, option)
-        return real
-    _usable_parent(real.parent, out, option)
-    clean_leftovers(real)
-    _claimable(real, out, k, kind, overwrite, option)
+    if fs.is_local(real):
+        _usable_parent(real.parent, out, option)
+        clean_leftovers(real)
+    _state(real, out, KINDS[kind], kind, overwrite, option)
     return real
 
 
@@ -202,19 +199,39 @@ def _usable_parent(parent: Path, out, option: str) -> None:
         )
 
 
-def _claimable(real: Path, out, k: Kind, kind: str, overwrite: bool, option: str) -> None:
-    if not os.path.lexists(real):
-        return
-    if k.folder and not real.is_dir():
-        raise _refusal("file", out, option, k)
-    if not k.folder and real.is_dir():
-        raise _refusal("folder", out, option, k)
-    if k.folder and _empty_dir(real):
-        return
+def _state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -> str:
+    """What is at an output: "new" (nothing, or an empty folder), "unfinished" (in an object store, a dead
+    run's) or "finished" (advtok's own, to be replaced).
+
+    Refuses a file where a folder goes (or the reverse), an existing folder without ``overwrite``, what
+    advtok did not write, and in an object store an unfinished output whose writer may still be running:
+    alive on this host, or on another host unless ``overwrite`` says it is gone.
+    """
+    local = fs.is_local(real)
+    if not (os.path.lexists(real) if local else real.exists()):  # a missing bucket is a StoreError here
+        return "new"
+    if k.folder != real.is_dir():
+        raise _refusal("file" if k.folder else "folder", out, option, k)
+    # An empty folder holds nothing (a store keeps one when its last object goes).
+    if k.folder and (_empty_dir(real) if local else not fs.walk(real)):
+        return "new"
+    writer = _writer_of(real) if k.folder and not local else None
+    if writer is not None and not (real / k.finish).is_file():
+        me = fs.writer_id()
+        host, pid = writer.get("host"), writer.get("pid")
+        if host == me["host"] and isinstance(pid, int) and pid != me["pid"] and _alive(pid):
+            raise OutputError(f"{_at(option, out)} is being written by another advtok run (pid {pid}); wait for it "
+                              "to finish, or choose another path.")
+        if host != me["host"] and not overwrite:
+            raise OutputError(f"{_at(option, out)} holds an unfinished output of an advtok run on host {host} "
+                              f"(pid {pid}), which cannot be checked from here; if that run is gone, pass --overwrite "
+                              "(overwrite=True) to replace it, or choose another path.")
+        return "unfinished"
     if k.folder and not overwrite:
         raise _refusal("exists", out, option, k)
     if not owned(real, kind):
         raise _refusal("foreign", out, option, k)
+    return "finished"
 
 
 # -- leftovers ---------------------------------------------------------------------------------
@@ -420,50 +437,13 @@ def _writer_of(real) -> dict | None:
     return doc if isinstance(doc, dict) else {}
 
 
-def _remote_state(real, out, k: Kind, kind: str, overwrite: bool, option: str) -> str:
-    """What is at an output in an object store: "new", "unfinished" (a dead run's) or "finished" (to replace).
-
-    Refuses what ``_claimable`` refuses locally, and an unfinished output whose writer may still be
-    running: alive on this host, or on another host unless ``overwrite`` says it is gone.
-    """
-    if not real.exists():  # a missing bucket is a StoreError here, before any work
-        return "new"
-    if k.folder and real.is_file():
-        raise _refusal("file", out, option, k)
-    if k.folder and not fs.walk(real):  # an empty folder (a store keeps one when its last object goes) holds nothing
-        return "new"
-    if not k.folder:
-        if real.is_dir():
-            raise _refusal("folder", out, option, k)
-        if not owned(real, kind):
-            raise _refusal("foreign", out, option, k)
-        return "finished"
-    writer = _writer_of(real)
-    if writer is not None and not (real / k.finish).is_file():
-        me = fs.writer_id()
-        host, pid = writer.get("host"), writer.get("pid")
-        if host == me["host"] and isinstance(pid, int) and pid != me["pid"] and _alive(pid):
-            raise OutputError(f"{_at(option, out)} is being written by another advtok run (pid {pid}); wait for it "
-                              "to finish, or choose another path.")
-        if host != me["host"] and not overwrite:
-            raise OutputError(f"{_at(option, out)} holds an unfinished output of an advtok run on host {host} "
-                              f"(pid {pid}), which cannot be checked from here; if that run is gone, pass --overwrite "
-                              "(overwrite=True) to replace it, or choose another path.")
-        return "unfinished"
-    if not overwrite:
-        raise _refusal("exists", out, option, k)
-    if not owned(real, kind):
-        raise _refusal("foreign", out, option, k)
-    return "finished"
-
-
 @contextmanager
 def _remote_directory(out, k: Kind, kind: str, overwrite: bool, option: str):
     """Yield the output folder itself; the caller writes ``k.finish`` last (see the module's docstring)."""
     if k.finish is None:
         raise OutputError(f"{_at(option, out)}: {k.name} cannot be written to an object store yet; write it to a "
                           "local folder and copy it up.")
-    state = _remote_state(out, out, k, kind, overwrite, option)
+    state = _state(out, out, k, kind, overwrite, option)
     partial = out / PARTIAL_OBJECT
     partial.write_text(json.dumps(fs.writer_id()) + "\n")  # first: from here on the folder is unfinished
     if state != "new":
