@@ -19,7 +19,7 @@ from advtok.atomic import check_disjoint, prepare
 from advtok.errors import DatasetError
 from advtok.lerobot import engines
 from advtok.lerobot.chunks import full_window_starts, horizon_steps
-from advtok.lerobot.reader import DataFile, open_dataset, read_actions
+from advtok.lerobot.reader import DataFile, feature_names, open_dataset, read_actions
 from advtok.lerobot.stats import (NORMALIZATIONS, chunk_error, clip_policy, dataset_statistics, file_summary,
                                   scheme_default_normalization, statistics_normalizer)
 
@@ -239,9 +239,7 @@ def fit_dataset(
             stats = dataset_statistics(map_files, normalization, summaries)
             del held  # the kept actions leave Ray's store
 
-        names = ((src.info.get("features") or {}).get(action_key) or {}).get("names")
-        names = names if isinstance(names, list) and len(names) == src.action_dim and all(isinstance(n, str) for n in names) else None
-        normalizer = statistics_normalizer(normalization, stats, names)
+        normalizer = statistics_normalizer(normalization, stats, feature_names(src.info, action_key, src.action_dim))
 
         progress("fit", 0, 1)
         tok = advtok.fit(chunks, scheme=scheme, normalization=normalizer, compat=compat, **code_params)

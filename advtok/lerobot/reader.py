@@ -77,7 +77,6 @@ class LeRobotSource:
     fps: float | None
     action_key: str
     action_dim: int
-    action_arrow_type: str
     files: list[DataFile]
     warnings: list[str] = field(default_factory=list)
     columns: tuple[str, ...] = ()  # the first data file's columns
@@ -258,7 +257,7 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
     _check_listed_files(root, info, layout, {p.relative_to(root).as_posix() for p in paths})
     src = LeRobotSource(
         root=root, info=info, layout=layout, fps=fps, action_key=action_key,
-        action_dim=0, action_arrow_type="", files=[], links=tuple(links),
+        action_dim=0, files=[], links=tuple(links),
     )
     if fps is None:
         src.warn(f"{root / INFO_PATH}: no usable fps ({info.get('fps')!r}); --horizon-seconds will not work.")
@@ -310,7 +309,6 @@ def open_dataset(root: str | Path, *, action_key: str = "action") -> LeRobotSour
         files.append(DataFile(path=path, rel=rel, rows=rows, episodes=tuple(Episode(*r) for r in runs)))
 
     src.files = files
-    src.action_arrow_type = str(arrow_type)
     src.action_dim = _action_dim(src, arrow_type)
     _compare_with_info(src)
     return src
@@ -391,6 +389,21 @@ def _compare_with_info(src: LeRobotSource) -> None:
     shape = feature.get("shape")
     if shape is not None and list(shape) != [src.action_dim]:
         src.warn(f"{where}: features[{src.action_key!r}].shape is {shape} but the data has {src.action_dim} dims; using the data.")
+
+
+def feature_names(info: dict, key: str, dim: int) -> list[str] | None:
+    """The names ``info.json`` gives the ``dim`` values of feature ``key`` (a list, or lerobot's one-entry
+    mapping such as ``{"motors": [...]}``), or None where they are absent or do not fit.
+
+    >>> feature_names({"features": {"action": {"names": {"motors": ["a", "b"]}}}}, "action", 2)
+    ['a', 'b']
+    """
+    names = ((info.get("features") or {}).get(key) or {}).get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and len(names) == dim and all(isinstance(n, str) for n in names):
+        return list(names)
+    return None
 
 
 def read_actions(src: LeRobotSource, data_file: DataFile, *, table=None) -> np.ndarray:

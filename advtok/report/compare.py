@@ -22,7 +22,7 @@ from advtok.errors import AdvtokError, ShapeError
 from advtok.report.check import EncodedDataset, is_encoded
 from advtok.lerobot import engines
 from advtok.report.dataset import DatasetChunks, engine_codec
-from advtok.report.metrics import data_scale, evaluate
+from advtok.report.metrics import data_scale, dim_labels, evaluate
 from advtok.report.sweep import SweepSpec, cheapest_meeting, parse_sweep, run_sweep
 
 REPORT_FORMAT = 1
@@ -287,12 +287,10 @@ def report_chunks(
 
     first = results[0] if results else None
     if first is not None:
-        d = len(first["error"]["normalized"]["per_dim"]["names"])
         names = first["error"]["normalized"]["per_dim"]["names"]
     else:
-        x, _ = chunks_for(default_h)
-        d = x.shape[2]
-        names = list(dim_names) if dim_names is not None and len(dim_names) == d else [f"dim_{j}" for j in range(d)]
+        names = dim_labels(dim_names, chunks_for(default_h)[0].shape[2])
+    d = len(names)
     src = dict(source or {"kind": "array"})
     return {
         "advtok_report": REPORT_FORMAT,

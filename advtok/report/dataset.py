@@ -19,7 +19,8 @@ import numpy as np
 from advtok import fs
 from advtok.errors import DatasetError
 from advtok.lerobot import chunk_index, engines, open_dataset, read_actions
-from advtok.report.metrics import round_trip
+from advtok.lerobot.reader import feature_names
+from advtok.report.metrics import dim_labels, round_trip
 
 VALUES_PER_TASK = 1 << 21  # chunk values a round-trip task of --engine ray carries, about (16 MB of float64)
 
@@ -32,12 +33,7 @@ def action_names(info: dict, action_key: str, action_dim: int) -> list[str]:
     >>> action_names({"features": {"action": {"names": None}}}, "action", 2)
     ['dim_0', 'dim_1']
     """
-    names = ((info.get("features") or {}).get(action_key) or {}).get("names")
-    if isinstance(names, dict) and len(names) == 1:
-        names = next(iter(names.values()))
-    if isinstance(names, list) and len(names) == action_dim and all(isinstance(n, str) for n in names):
-        return list(names)
-    return [f"dim_{j}" for j in range(action_dim)]
+    return feature_names(info, action_key, action_dim) or dim_labels(None, action_dim)
 
 
 def default_action_key(root: Path) -> str:

@@ -39,6 +39,11 @@ from advtok.lerobot.stats import chunk_error, clip_policy, unclipped_normalize
 BOUND_TOL = 1e-6
 
 
+def dim_labels(dim_names: Sequence[str] | None, d: int) -> list[str]:
+    """``dim_names`` when there are ``d`` of them, else ``dim_0..dim_{d-1}``."""
+    return list(dim_names) if dim_names is not None and len(dim_names) == d else [f"dim_{j}" for j in range(d)]
+
+
 def tokenizer_params(tok) -> dict[str, Any]:
     """The knobs that distinguish one fitted tokenizer from another, for labels and JSON.
 
@@ -239,9 +244,7 @@ def evaluate(
     if chunks.ndim != 3:
         raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {chunks.shape}")
     n, h, d = chunks.shape
-    names = list(dim_names) if dim_names is not None else [f"dim_{j}" for j in range(d)]
-    if len(names) != d:
-        names = [f"dim_{j}" for j in range(d)]
+    names = dim_labels(dim_names, d)
 
     ids, decoded, valid, enc_s, dec_s = (codec or round_trip)(tok, chunks)
     lengths = np.array([len(s) for s in ids], dtype=np.int64)
