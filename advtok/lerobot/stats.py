@@ -31,6 +31,7 @@ True
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -66,12 +67,10 @@ def file_summary(actions: np.ndarray, mode: str | None = None) -> dict:
 
 def merge_summaries(parts: list[dict]) -> dict:
     """One summary for all files."""
-    out = dict(parts[0])
-    for p in parts[1:]:
-        merged = {"count": out["count"] + p["count"], "min": np.minimum(out["min"], p["min"]), "max": np.maximum(out["max"], p["max"])}
-        if "sum" in out:
-            merged["sum"] = _add_sums(out["sum"], p["sum"])
-        out = merged
+    out = {"count": sum(p["count"] for p in parts), "min": np.min([p["min"] for p in parts], axis=0),
+           "max": np.max([p["max"] for p in parts], axis=0)}
+    if "sum" in parts[0]:
+        out["sum"] = functools.reduce(_add_sums, [p["sum"] for p in parts])
     return out
 
 
