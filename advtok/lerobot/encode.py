@@ -79,7 +79,7 @@ class EncodeResult:
     tokens_per_frame: dict
     padded_frames: int
     clipped: dict
-    rewritten_files: int  # data files rewritten whole by pyarrow instead of spliced (filework.REWRITE_CASES)
+    rewritten_files: int  # data files rewritten whole by pyarrow instead of spliced (filework._rewrite_case)
     rewritten_cases: dict  # how many of them for each case
     seconds: float
     frames_per_second: float

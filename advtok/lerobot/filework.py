@@ -67,7 +67,7 @@ class FileSummary:
     clipped_normalization: list[int]
     clipped_code_range: int
     seconds: float
-    rewritten: str | None = None  # set by the write: the ``REWRITE_CASES`` entry if the file was rewritten whole
+    rewritten: str | None = None  # set by the write: the ``_rewrite_case`` if the file was rewritten whole
 
 
 def _pa():
@@ -134,21 +134,6 @@ def _chunk_count(count, rows: np.ndarray, weight: np.ndarray, horizon: int, of_r
     return total
 
 
-def _normalized_rows(tok, actions: np.ndarray, job: FileJob) -> tuple[np.ndarray, np.ndarray]:
-    """The file's actions normalized once per row, and what normalizing every chunk would clip, per dim.
-
-    Normalization is elementwise, so gathering chunks from normalized rows gives
-    exactly the values ``Tokenizer.encode`` normalizes, at 1/H of the work.
-    Clipping is counted over chunk values, as encoding the chunks counts it.
-    """
-    z, counts = tok.normalize_counted(actions, check=False)  # without normalization: the input as it is
-    if np.any(counts):
-        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
-        counts = _chunk_count(lambda r: tok.normalize_counted(r, check=False)[1], actions, weight, job.horizon,
-                              of_rows=counts)
-    return z, np.asarray(counts, dtype=np.int64)
-
-
 @dataclass
 class _Rows:
     """One file's actions normalized once per row, and where every frame's chunk starts and stops."""
@@ -161,11 +146,20 @@ class _Rows:
 
 
 def _rows(job: FileJob, column) -> _Rows:
+    """The file's actions normalized once per row, and what normalizing every chunk would clip, per dim.
+
+    Normalization is elementwise, so gathering chunks from normalized rows gives
+    exactly the values ``Tokenizer.encode`` normalizes, at 1/H of the work.
+    Clipping is counted over chunk values, as encoding the chunks counts it.
+    """
     tok = tokenizer_at(job.tokenizer_dir)
     actions = actions_from_column(column, job.action_dim, job.src, job.action_key)
-    z, clipped_norm = _normalized_rows(tok, actions, job)
-    start, stop = frame_bounds(job.episodes, job.rows)
-    return _Rows(job, z, clipped_norm, start, stop)
+    z, counts = tok.normalize_counted(actions, check=False)  # without normalization: the input as it is
+    if np.any(counts):
+        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
+        counts = _chunk_count(lambda r: tok.normalize_counted(r, check=False)[1], actions, weight, job.horizon,
+                              of_rows=counts)
+    return _Rows(job, z, np.asarray(counts, dtype=np.int64), *frame_bounds(job.episodes, job.rows))
 
 
 def _cat(parts: list[np.ndarray], dtype=np.int32) -> np.ndarray:
@@ -389,8 +383,8 @@ def write_file(src: str, scratch: str, dst: str, length: int, pad_id: int) -> st
     """Write ``dst``: the rows of ``src`` with the token columns from ``scratch`` appended.
 
     Row groups, column order, types and compression of the source are kept, and
-    its column chunks are copied as bytes. Returns None, or the ``REWRITE_CASES``
-    entry for which the file was rewritten whole instead.
+    its column chunks are copied as bytes. Returns None, or the ``_rewrite_case``
+    for which the file was rewritten whole instead.
     """
     flat, lengths, pads = _load_scratch(scratch)
     return _write_rows(open_parquet(src), src, dst, flat, lengths, pads, length, pad_id)
@@ -433,11 +427,10 @@ MAX_ROW_GROUP_ROWS = 64 * 1024 * 1024
 # instead, and counted (``FileSummary.rewritten``, ``EncodeResult.rewritten_files``). A file the splice
 # refuses for any other reason is an error, never a silent rewrite.
 LARGE_ROW_GROUP = "row group over 64Mi rows"
-REWRITE_CASES = (LARGE_ROW_GROUP,)
 
 
 def _rewrite_case(md) -> str | None:
-    """The ``REWRITE_CASES`` entry of a data file (its parquet metadata ``md``), or None: it is spliced."""
+    """Why a data file (its parquet metadata ``md``) is rewritten whole (``LARGE_ROW_GROUP``), or None: it is spliced."""
     if any(md.row_group(g).num_rows > MAX_ROW_GROUP_ROWS for g in range(md.num_row_groups)):
         return LARGE_ROW_GROUP
     return None
@@ -448,8 +441,8 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
 
     The source's column chunks are copied as bytes and only the new columns are
     written, by pyarrow (``parquet_append``); the row groups, column order, types
-    and compression of the source are kept. Returns None, or the ``REWRITE_CASES``
-    entry for which the file was rewritten whole instead.
+    and compression of the source are kept. Returns None, or the ``_rewrite_case``
+    for which the file was rewritten whole instead.
     """
     pa = _pa()
     md = pf.metadata
@@ -464,13 +457,16 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
                np.ascontiguousarray(pads, dtype=np.int32)]
     dst = fs.resolve(dst)  # a local path, or a URI (advtok.fs)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    case = _rewrite_case(md)
-    if case is not None:
-        _rewrite(pf, dst, out_schema, columns)
-        return case
     sizes = [md.row_group(g).num_rows for g in range(md.num_row_groups)]
+    case = _rewrite_case(md)
+    if case is not None:  # every row group of the source decoded and encoded again, the token columns added
+        where, filesystem = fs.arrow_output(dst)
+        _write_groups(where, out_schema, columns, sizes, _compression(md), filesystem, source=pf)
+        return case
+    token_file = io.BytesIO()  # the token columns alone, with the source's row-group sizes (empty ones too)
     try:
-        append_columns(src, _token_file(columns, sizes, new_schema, _compression(md)), _empty_file(out_schema), dst)
+        _write_groups(token_file, new_schema, columns, sizes, _compression(md))
+        append_columns(src, token_file.getvalue(), _empty_file(out_schema), dst)
         check = parquet_file(dst).metadata
         written = (check.num_rows, check.num_columns)
     except FooterError as exc:
@@ -487,20 +483,18 @@ def _write_rows(pf, src: str, dst: str, flat, lengths, pads, length: int, pad_id
     return None
 
 
-def _rewrite(pf, dst: str, out_schema, columns: list) -> None:
-    """Write ``dst`` through pyarrow: every row group of ``pf`` decoded and encoded again, the token columns added."""
-    pa = _pa()
+def _write_groups(where, schema, columns: list, sizes: list[int], compression: str, filesystem=None,
+                  source=None) -> None:
+    """Write a parquet file of ``schema`` at ``where``: row groups of ``sizes`` rows holding the token
+    columns, after the columns of the same row group of ``source`` (a ParquetFile) when one is given."""
     import pyarrow.parquet as pq
 
-    md = pf.metadata
-    row = 0
-    where, filesystem = fs.arrow_output(fs.resolve(dst))
-    with pq.ParquetWriter(where, out_schema, filesystem=filesystem, compression=_compression(md)) as writer:
-        for g in range(md.num_row_groups):
-            part = pf.read_row_group(g, **READ)
-            n = part.num_rows
-            arrays = list(part.columns) + _token_arrays(columns, row, n)
-            writer.write_table(pa.Table.from_arrays(arrays, schema=out_schema), row_group_size=max(1, n))
+    pa, row = _pa(), 0
+    with pq.ParquetWriter(where, schema, filesystem=filesystem, compression=compression) as writer:
+        for g, n in enumerate(sizes):
+            arrays = list(source.read_row_group(g, **READ).columns) if source is not None else []
+            writer.write_table(pa.Table.from_arrays(arrays + _token_arrays(columns, row, n), schema=schema),
+                               row_group_size=max(1, n))
             row += n
 
 
@@ -515,19 +509,6 @@ def _compression(md) -> str:
     """The source's compression (that of its first column chunk), which the token columns get too."""
     compression = md.row_group(0).column(0).compression.lower() if md.num_row_groups and md.num_columns else "snappy"
     return compression if compression in ("snappy", "gzip", "brotli", "zstd", "lz4", "none") else "snappy"
-
-
-def _token_file(columns: list, sizes: list[int], new_schema, compression: str) -> bytes:
-    """The token columns alone as a parquet file with the source's row-group sizes, empty ones too."""
-    import pyarrow.parquet as pq
-
-    pa, buf, row = _pa(), io.BytesIO(), 0
-    with pq.ParquetWriter(buf, new_schema, compression=compression) as writer:
-        for n in sizes:
-            writer.write_table(pa.Table.from_arrays(_token_arrays(columns, row, n), schema=new_schema),
-                               row_group_size=max(1, n))
-            row += n
-    return buf.getvalue()
 
 
 _EMPTY_FILES: dict[bytes, bytes] = {}
