@@ -30,10 +30,11 @@ from advtok.lerobot import engines
 from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN,
                             chunk_index)
 from advtok.lerobot.reader import actions_from_column, episode_runs, file_episode_runs, parquet_file, walk
-from advtok.report.dataset import DatasetChunks, action_names, episode_bounds
+from advtok.report.dataset import DatasetChunks, action_names
 from advtok.report.metrics import chunk_bound_excess, round_trip_bound
 
 MAX_LISTED = 200  # failures listed in full; the count is always exact
+FAILURES = ("bad_length", "bad_padding", "bad_pad_steps", "decode_failure", "out_of_bound")  # what a frame can fail
 
 
 class StoredTokensError(DatasetError):
@@ -101,9 +102,8 @@ class EncodedDataset:
         if not paths:
             raise DatasetError(f"{root / 'data'}: no parquet data files; expected the files 'advtok encode' wrote.")
 
-        acts, toks, lens, pads, index, frames, starts, stops, episode = ([] for _ in range(9))
+        parts, toks, lens, pads, index, frames = ([] for _ in range(6))
         offset = 0
-        have_pad = have_frame = True
         for number, path in enumerate(paths):
             pf = parquet_file(path)
             names = pf.schema_arrow.names
@@ -116,44 +116,31 @@ class EncodedDataset:
             want = [key, tok_col, len_col] + [c for c in (pad_col, "episode_index", "frame_index", "index") if c in names]
             t = pf.read(columns=want)
             n = t.num_rows
-            acts.append(actions_from_column(t.column(key), int(meta["action_dim"]), path, key))
             tk = t.column(tok_col).combine_chunks()
             width = tk.type.list_size if hasattr(tk.type, "list_size") else None
             if width is None:
                 raise DatasetError(f"{path}: {tok_col!r} is {tk.type}; expected fixed_size_list<int32>[L].")
             toks.append(np.asarray(tk.flatten().to_numpy(zero_copy_only=False), dtype=np.int64).reshape(n, width))
-            lens.append(np.asarray(t.column(len_col).to_numpy(), dtype=np.int64))
-            have_pad &= pad_col in names
-            pads.append(np.asarray(t.column(pad_col).to_numpy(), dtype=np.int64) if pad_col in names else None)
+            lens.append(_ints(t, len_col))
+            pads.append(_ints(t, pad_col))
+            index.append(_ints(t, "index") if "index" in names else np.arange(n, dtype=np.int64) + offset)
+            frames.append(_ints(t, "frame_index"))
             if "episode_index" in names:
                 runs = episode_runs(np.asarray(t.column("episode_index").to_numpy()))
             else:
                 runs = file_episode_runs(path, number, n)
-            s, e, ep = episode_bounds(n, runs, offset)
-            starts.append(s)
-            stops.append(e)
-            episode.append(ep)
-            index.append(np.asarray(t.column("index").to_numpy(), dtype=np.int64) if "index" in names
-                         else np.arange(n, dtype=np.int64) + offset)
-            have_frame &= "frame_index" in names
-            frames.append(np.asarray(t.column("frame_index").to_numpy(), dtype=np.int64) if "frame_index" in names
-                          else np.arange(n, dtype=np.int64) + offset - s)
+            parts.append((actions_from_column(t.column(key), int(meta["action_dim"]), path, key), runs))
             offset += n
         widths = {a.shape[1] for a in toks}
         if len(widths) > 1:
             raise DatasetError(f"{root}: {tok_col!r} has different lengths {sorted(widths)} across files; re-run 'advtok encode'.")
-        starts_a, stops_a = np.concatenate(starts), np.concatenate(stops)
-        frame_pos = np.arange(offset, dtype=np.int64) - starts_a
-        data = DatasetChunks(root, info, key, np.concatenate(acts), starts_a, stops_a, np.concatenate(episode),
-                             frame_pos, version=info.get("codebase_version"), fps=info.get("fps"))
-        return cls(root, meta, data, np.concatenate(toks), np.concatenate(lens),
-                   np.concatenate(pads) if have_pad else None, np.concatenate(index),
-                   np.concatenate(frames) if have_frame else None)
+        data = DatasetChunks.from_runs(root, info, key, parts, version=info.get("codebase_version"), fps=info.get("fps"))
+        return cls(root, meta, data, np.concatenate(toks), np.concatenate(lens), _joined(pads), np.concatenate(index),
+                   _joined(frames))
 
     def frame_ref(self, i: int) -> dict[str, int]:
-        ref = {"row": int(i), "index": int(self.index[i]), "episode_index": int(self.data.episode[i]),
-               "frame_index": int(self.frame_col[i] if self.frame_col is not None else self.data.frame[i])}
-        return ref
+        return {"row": int(i), "index": int(self.index[i]), "episode_index": int(self.data.episode[i]),
+                "frame_index": int(self.frame_col[i] if self.frame_col is not None else self.data.frame[i])}
 
     def check(self, tokenizer=None, batch: int = 4096, pool=None, progress=None) -> dict[str, Any]:
         """Check every frame; returns counts and the failing frames with what is wrong.
@@ -170,11 +157,9 @@ class EncodedDataset:
         ranges = [_RowRange(state, a, min(n, a + batch), str(self.root)) for a in range(0, n, batch)]
         parts = engines.run(_check_range, ranges, pool, "check", progress or (lambda *a: None),
                             size=lambda r: r.stop - r.start)
-        counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
+        counts = {kind: sum(part["counts"][kind] for part in parts) for kind in FAILURES}
         failures: list[dict] = []
         for part in parts:  # in row order: the failures listed are the first ones
-            for kind, c in part["counts"].items():
-                counts[kind] += c
             failures.extend(part["failures"][: MAX_LISTED - len(failures)])
         n_failed = sum(counts.values())
         return {
@@ -190,6 +175,16 @@ class EncodedDataset:
             "counts": counts,
             "failures": failures,
         }
+
+
+def _ints(table, name: str) -> np.ndarray | None:
+    """Column ``name`` of a data file's ``table`` as int64, or None where the file has no such column."""
+    return np.asarray(table.column(name).to_numpy(), dtype=np.int64) if name in table.column_names else None
+
+
+def _joined(parts: list) -> np.ndarray | None:
+    """The files' parts of a column as one array, or None when a file lacks the column."""
+    return np.concatenate(parts) if all(p is not None for p in parts) else None
 
 
 @dataclass(frozen=True)
@@ -214,7 +209,7 @@ def _check_range(rows: _RowRange) -> dict[str, Any]:
     width = enc.tokens.shape[1]
     bound = round_trip_bound(tok, H, D)
     failures: list[dict] = []
-    counts = {"bad_length": 0, "bad_padding": 0, "bad_pad_steps": 0, "decode_failure": 0, "out_of_bound": 0}
+    counts = dict.fromkeys(FAILURES, 0)
     faithful = 0  # over the bound, but exactly what encoding the chunk gives (encode clipped it)
 
     def fail(i: int, kind: str, reason) -> None:
@@ -260,14 +255,13 @@ def _check_range(rows: _RowRange) -> dict[str, Any]:
     return {"counts": counts, "failures": failures, "faithful": faithful}
 
 
-def _reencode_to(tok, chunks: np.ndarray, seqs: list, rows=None) -> dict:
+def _reencode_to(tok, chunks: np.ndarray, seqs: list, rows: list) -> dict:
     """For each of ``chunks``: does encoding it now give exactly its stored ``seqs`` entry (so the stored
-    tokens are faithful)? Returns {position in the batch: bool}, keyed by ``rows`` (default 0..)."""
+    tokens are faithful)? Returns {its entry of ``rows``: bool}."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ClipWarning)
         ids = tok.encode(chunks)
-    return {k: len(a) == len(b) and bool(np.all(np.asarray(a) == np.asarray(b)))
-            for k, a, b in zip(rows if rows is not None else range(len(seqs)), ids, seqs)}
+    return {k: len(a) == len(b) and bool(np.all(np.asarray(a) == np.asarray(b))) for k, a, b in zip(rows, ids, seqs)}
 
 
 def _decode_reason(tok, seq, decode_kwargs) -> str:

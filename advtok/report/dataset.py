@@ -71,21 +71,22 @@ class DatasetChunks:
         """Read every action of a LeRobot dataset through :mod:`advtok.lerobot`."""
         root = fs.resolve(root).expanduser()  # a local path or a URI (advtok.fs)
         src = open_dataset(root, action_key=action_key or default_action_key(root.resolve()))
-        acts, starts, stops, episode, frame = [], [], [], [], []
-        offset = 0
-        for f in src.files:
-            acts.append(read_actions(src, f))
-            s, e, ep = episode_bounds(f.rows, [(r.index, r.start, r.stop) for r in f.episodes], offset)
-            starts.append(s)
-            stops.append(e)
-            episode.append(ep)
-            frame.append(np.arange(f.rows, dtype=np.int64) + offset - s)
-            offset += f.rows
-        if not offset:
+        if not src.total_frames:
             raise DatasetError(f"{src.root}: the dataset has no frames; nothing to report on.")
-        return cls(src.root, src.info, src.action_key, np.concatenate(acts), np.concatenate(starts),
-                   np.concatenate(stops), np.concatenate(episode), np.concatenate(frame),
-                   version=src.version, fps=src.fps, n_episodes=src.total_episodes, warnings=src.warnings)
+        files = [(read_actions(src, f), [(r.index, r.start, r.stop) for r in f.episodes]) for f in src.files]
+        return cls.from_runs(src.root, src.info, src.action_key, files, version=src.version, fps=src.fps,
+                             n_episodes=src.total_episodes, warnings=src.warnings)
+
+    @classmethod
+    def from_runs(cls, root, info: dict, action_key: str, files: list, **kw) -> "DatasetChunks":
+        """From each data file's actions and ``(episode, start, stop)`` runs (rows within the file), in file order."""
+        bounds, offset = [], 0
+        for actions, runs in files:
+            bounds.append(episode_bounds(len(actions), runs, offset))
+            offset += len(actions)
+        starts, stops, episode = (np.concatenate(b) for b in zip(*bounds))
+        return cls(root, info, action_key, np.concatenate([a for a, _ in files]), starts, stops, episode,
+                   np.arange(offset, dtype=np.int64) - starts, **kw)
 
     @property
     def dim_names(self) -> list[str]:
