@@ -151,10 +151,9 @@ def report_chunks(
                                  n_worst=n_worst, holdout=holdout, codec=codec)
     scheme_list = parse_schemes(schemes)
     specs = [s if isinstance(s, SweepSpec) else parse_sweep(s) for s in sweeps]
-    toks = [advtok.load(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else t
-            for t in tokenizers]
-    tok_sources = [str(t) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else "given"
-                   for t in tokenizers]
+    given = [(advtok.load(t), str(t)) if isinstance(t, (str, bytes)) or hasattr(t, "__fspath__") else (t, "given")
+             for t in tokenizers]  # (tokenizer, where it came from)
+    toks = [tok for tok, _ in given]
     if not toks and not scheme_list and not specs:
         raise AdvtokError(
             f"nothing to report: expected --tokenizer TOKDIR and/or --schemes {','.join(CODES)} "
@@ -212,9 +211,13 @@ def report_chunks(
     # One reference scale for every tokenizer, so their scaled errors compare.
     scale_ref = data_scale(scored(default_h)[0])
     half = scale_ref["half_range"]
-    results = []
-    notes = []
-    for tok, src in zip(toks, tok_sources):
+    results, notes = [], []
+
+    def score(tok, x, ids, source: str, fitted_here: bool) -> None:
+        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half, codec=codec)
+        results.append({**m, "horizon": int(x.shape[1]), "source": source, "fitted_here": fitted_here})
+
+    for tok, src in given:
         h = getattr(tok, "horizon", None) or horizon or default_h  # a fitted horizon is the only one it takes
         x, ids = scored(h)
         if getattr(tok, "action_dim", None) not in (None, x.shape[2]):
@@ -222,17 +225,12 @@ def report_chunks(
                 f"tokenizer {src} expects action_dim {tok.action_dim} but the data has {x.shape[2]} dims; "
                 "pick the matching --action-key or tokenizer"
             )
-        m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half, codec=codec)
-        m.update({"horizon": int(x.shape[1]), "source": src, "fitted_here": False})
-        results.append(m)
+        score(tok, x, ids, src, False)
     if scheme_list:
         x, ids = scored(default_h)
         train = fitting(default_h)
         for scheme in scheme_list:
-            tok = fit(train, scheme)
-            m = evaluate(tok, x, dim_names=dim_names, frame_ids=ids, n_worst=n_worst, half_range=half, codec=codec)
-            m.update({"horizon": int(x.shape[1]), "source": "fitted here", "fitted_here": True})
-            results.append(m)
+            score(fit(train, scheme), x, ids, "fitted here", True)
     if (scheme_list or specs) and not holdout:
         notes.append("Tokenizers fitted here were trained on the same chunks they are scored on "
                      "(in-sample); token counts on unseen data can be somewhat higher (try --holdout 0.2).")
@@ -248,42 +246,33 @@ def report_chunks(
 
     sweep_results = []
     if specs:
-        x, _ = scored(default_h)
-        train = fitting(default_h)
-        ev = lambda tok, _c: evaluate(tok, x, dim_names=dim_names, n_worst=0, half_range=half, codec=codec)  # noqa: E731
-        for spec in specs:
-            sweep_results.append(run_sweep(spec, train, fit, ev))
+        x, train = scored(default_h)[0], fitting(default_h)
+        sweep_results = [run_sweep(spec, train, fit, lambda tok, _c: evaluate(
+            tok, x, dim_names=dim_names, n_worst=0, half_range=half, codec=codec)) for spec in specs]
 
     target = None
     if target_rmse is not None:
         cands = [{"name": m["name"], "tokens_mean": m["tokens"]["mean"],
                   "rmse": m["error"]["scaled"]["rmse"]}
                  for m in results if m["decode_failures"]["count"] == 0]
-        best = cheapest_meeting(cands, target_rmse)
+        best = cheapest_meeting(cands, target_rmse) or {}
         per_sweep = []
         for s in sweep_results:
-            pts = [p for p in s["points"] if p["decode_failures"] == 0]
-            hit = cheapest_meeting(pts, target_rmse)
+            hit = cheapest_meeting([p for p in s["points"] if p["decode_failures"] == 0], target_rmse) or {}
             per_sweep.append({
-                "spec": s["spec"], "scheme": s["scheme"], "param": s["param"],
-                "value": hit["value"] if hit else None,
-                "tokens_mean": hit["tokens_mean"] if hit else None,
-                "rmse": hit["rmse"] if hit else None,
+                "spec": s["spec"], "scheme": s["scheme"], "param": s["param"], "value": hit.get("value"),
+                "tokens_mean": hit.get("tokens_mean"), "rmse": hit.get("rmse"),
                 "best_rmse": min((p["rmse"] for p in s["points"] if p["rmse"] is not None), default=None),
             })
         # Across everything scored: compared tokenizers and every sweep setting.
         everything = cands + [{"name": f'{s["scheme"]} {s["param"]}={p["value"]}', "tokens_mean": p["tokens_mean"],
                                "rmse": p["rmse"]}
                               for s in sweep_results for p in s["points"] if p["decode_failures"] == 0]
-        overall = cheapest_meeting(everything, target_rmse)
-        target = {"rmse": float(target_rmse), "space": "scaled",
-                  "compared": len(cands),
-                  "cheapest_scheme": best["name"] if best else None,
-                  "cheapest_scheme_tokens_mean": best["tokens_mean"] if best else None,
-                  "sweeps": per_sweep,
-                  "cheapest_overall": overall["name"] if overall else None,
-                  "cheapest_overall_tokens_mean": overall["tokens_mean"] if overall else None,
-                  "cheapest_overall_rmse": overall["rmse"] if overall else None}
+        overall = cheapest_meeting(everything, target_rmse) or {}
+        target = {"rmse": float(target_rmse), "space": "scaled", "compared": len(cands),
+                  "cheapest_scheme": best.get("name"), "cheapest_scheme_tokens_mean": best.get("tokens_mean"),
+                  "sweeps": per_sweep, "cheapest_overall": overall.get("name"),
+                  "cheapest_overall_tokens_mean": overall.get("tokens_mean"), "cheapest_overall_rmse": overall.get("rmse")}
 
     first = results[0] if results else None
     if first is not None:
