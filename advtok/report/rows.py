@@ -50,31 +50,23 @@ def summary_rows(result: dict) -> list[tuple[str, str, list[str], list[bool]]]:
     add("tokens", "p50 / p95 / max", [f'{t["p50"]:g} / {t["p95"]:g} / {t["max"]}' for t in tk])
     add("tokens", "vs H·D naive bins", [f'{num(t["compression"], 3)}× (H·D = {t["naive"]})' for t in tk])
     add("tokens", "total tokens", [f'{t["total"]:,}' for t in tk])
-    es = [s["error"]["scaled"] for s in S]
-    en = [s["error"]["normalized"] for s in S]
-    ep = [s["error"]["physical"] for s in S]
-    sec = "error, scaled to the data range"
-    add(sec, "RMSE", [num(e["rmse"]) for e in es])
-    add(sec, "MAE", [num(e["mae"]) for e in es])
-    add(sec, "max abs", [num(e["max_abs"]) for e in es])
-    add("error, tokenizer-normalized", "RMSE", [num(e["rmse"]) for e in en])
-    add("error, tokenizer-normalized", "max abs", [num(e["max_abs"]) for e in en])
-    bounds = []
-    alarms = []
-    for s in S:
-        b = s.get("bound")
+    def errors(space: str, section: str, stats: tuple[str, ...]) -> None:
+        for stat in stats:
+            add(section, {"rmse": "RMSE", "mae": "MAE", "max_abs": "max abs"}[stat],
+                [num(s["error"][space][stat]) for s in S])
+
+    def over_bound(b: dict | None) -> str:
         if not b:
-            bounds.append("–")
-            alarms.append(False)
-            continue
+            return "–"
         limit = num(b["bound"]["value"], 3)
         rule = f"L2 ≤ {limit}" if b["bound"]["kind"] == "l2" else f"each ≤ {limit}"
-        bounds.append(f'{b["out_of_bound"]} ({rule})')
-        alarms.append(b["out_of_bound"] > 0)
-    add("error, tokenizer-normalized", "chunks over the bound", bounds, alarms)
-    add("error, physical units", "RMSE", [num(e["rmse"]) for e in ep])
-    add("error, physical units", "MAE", [num(e["mae"]) for e in ep])
-    add("error, physical units", "max abs", [num(e["max_abs"]) for e in ep])
+        return f'{b["out_of_bound"]} ({rule})'
+
+    errors("scaled", "error, scaled to the data range", ("rmse", "mae", "max_abs"))
+    errors("normalized", "error, tokenizer-normalized", ("rmse", "max_abs"))
+    add("error, tokenizer-normalized", "chunks over the bound", [over_bound(s.get("bound")) for s in S],
+        [bool(s.get("bound")) and s["bound"]["out_of_bound"] > 0 for s in S])
+    errors("physical", "error, physical units", ("rmse", "mae", "max_abs"))
     add("clipping", "clipped by normalization",
         [f'{c["normalization"]:,} ({100 * c["normalization_share"]:.2f}%)' for c in cl])
     add("clipping", "outside the code range", [f'{c["code_range"]:,}' for c in cl], [c["code_range"] > 0 for c in cl])
