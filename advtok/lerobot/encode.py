@@ -35,7 +35,6 @@ import sys
 import time
 import warnings
 from collections import Counter
-from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
@@ -52,9 +51,9 @@ from advtok.lerobot.chunks import delta_timestamps
 from advtok.lerobot.filework import (FileJob, TokenStore, encode_files, keep_tokenizer, tokenize_files, tokenize_kept,
                                      tokenizer_at, write_files, write_kept)
 from advtok.lerobot.layouts import ADVTOK_META, INFO_PATH, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN
+from advtok.lerobot.engines import Progress
 from advtok.lerobot.reader import DatasetWarning, LeRobotSource, open_dataset, walk
 
-Progress = Callable[[str, int, int], None]
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
 # A Ray task waits a round trip to the driver before its worker gets the next one (about 3 ms a task on two
 # busy cores, which a process pool's queue hides), so Ray's tasks carry more: about 8 encode batches each.
@@ -87,10 +86,6 @@ class EncodeResult:
 
     def to_json(self) -> dict:
         return asdict(self)
-
-
-def _noop(stage: str, done: int, total: int) -> None:
-    pass
 
 
 def _groups(jobs: list[FileJob], parts: int = 1, batches: int = 1) -> list[list[FileJob]]:
@@ -200,7 +195,7 @@ def encode_dataset(
     ``unchanged`` (copy, hardlink, symlink) says how files that are not rewritten
     reach ``out`` (``unchanged``).
     """
-    progress = progress or _noop
+    progress = progress or engines.no_progress
     t0 = time.perf_counter()
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
         raise DatasetError(f"--workers must be a whole number of processes, at least 1; got {workers!r}. "

@@ -55,6 +55,7 @@ from advtok import _parallel
 from advtok.errors import AdvtokError, DatasetError, MissingExtraError
 
 ENGINES = ("local", "ray")
+Progress = Callable[[str, int, int], None]  # (stage, done, total): how a command shows its work as it goes
 RETRIES = 3  # attempts after the first, for a task whose worker died or that raised something unexpected
 CONNECT_TIMEOUT = 5.0  # seconds to reach --ray-address before calling it unreachable
 # Ray binds its servers to the node IP it picks; with this switch off it picks the loopback address,
@@ -174,10 +175,13 @@ def describe(item) -> str:
     return str(getattr(item, "src", item))
 
 
-def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], None],
-        size: Callable = lambda item: 1, merge: Callable | None = None, split: bool = False,
-        kept: list | None = None):
-    """Map ``fn`` over ``items`` in ``pool`` (None = this process); progress counts ``size(item)``.
+def no_progress(stage: str, done: int, total: int) -> None:
+    """A ``Progress`` that shows nothing."""
+
+
+def run(fn, items: list, pool, stage: str, progress: Progress | None, size: Callable = lambda item: 1,
+        merge: Callable | None = None, split: bool = False, kept: list | None = None):
+    """Map ``fn`` over ``items`` in ``pool`` (None = this process); ``progress`` (if any) counts ``size(item)``.
 
     Returns the results in order; with ``merge``, their fold ``merge(merge(r0, r1), ...)`` instead,
     taken as results arrive (``merge`` must be exact and commutative), so only a few are held at once.
@@ -185,11 +189,12 @@ def run(fn, items: list, pool, stage: str, progress: Callable[[str, int, int], N
     ``small`` passes through the driver (``keeps``). With ``kept`` (a ``Kept`` per item), unit i is
     ``fn(items[i], kept[i]'s value)``.
 
-    >>> run(abs, [-1, 2], None, "demo", lambda *a: None)
+    >>> run(abs, [-1, 2], None, "demo", None)
     [1, 2]
-    >>> run(abs, [-1, 2], None, "demo", lambda *a: None, merge=lambda a, b: a + b)
+    >>> run(abs, [-1, 2], None, "demo", None, merge=lambda a, b: a + b)
     3
     """
+    progress = progress or no_progress
     results: list = [None] * len(items)
     acc, empty = None, True
     sizes = [size(item) for item in items]

@@ -27,7 +27,6 @@ from advtok.lerobot.stats import (NORMALIZATIONS, chunk_error, clip_policy, data
 FIT_INFO = "advtok_dataset_fit.json"
 VALUES_PER_TASK = 1 << 23  # action values (64 MB of float64) a task of --engine ray reads at most, about
 
-Progress = Callable[[str, int, int], None]  # (stage, done, total)
 
 
 @dataclass
@@ -55,10 +54,6 @@ class FitResult:
 
     def to_json(self) -> dict:
         return asdict(self)
-
-
-def _noop(stage: str, done: int, total: int) -> None:
-    pass
 
 
 @dataclass(frozen=True)
@@ -146,7 +141,7 @@ def fit_dataset(
     max_chunks: int | None = 200_000,
     seed: int = 0,
     overwrite: bool = False,
-    progress: Progress | None = None,
+    progress: engines.Progress | None = None,
     engine: str = "local",
     ray_address: str | None = None,
 ) -> FitResult:
@@ -169,7 +164,7 @@ def fit_dataset(
     import advtok
     from advtok.tokenizer import check_fit_params
 
-    progress = progress or _noop
+    progress = progress or engines.no_progress
     code_params = dict(scale=scale, vocab_size=vocab_size, bins=bins, vla0_max=vla0_max, vlm_tokenizer=vlm_tokenizer)
     check_fit_params(scheme, compat, spell=lambda name: "--" + name.replace("_", "-"), **code_params)
     engines.check_engine(engine, ray_address)

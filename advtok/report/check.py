@@ -155,7 +155,7 @@ class EncodedDataset:
         idx, pad = chunk_index(self.data.starts, self.data.stops, H)
         state = engines.share(pool, (self, tok, idx, pad))  # sent once, not with every range
         ranges = [_RowRange(state, a, min(n, a + batch), str(self.root)) for a in range(0, n, batch)]
-        parts = engines.run(_check_range, ranges, pool, "check", progress or (lambda *a: None),
+        parts = engines.run(_check_range, ranges, pool, "check", progress,
                             size=lambda r: r.stop - r.start)
         counts = {kind: sum(part["counts"][kind] for part in parts) for kind in FAILURES}
         failures: list[dict] = []

@@ -161,7 +161,7 @@ class EngineCodec:
     """
 
     def __init__(self, pool, progress=None):
-        self.pool, self.progress = pool, progress or (lambda stage, done, total: None)
+        self.pool, self.progress = pool, progress
         self._shared: dict[int, tuple] = {}  # id(tok) -> (tok, its Shared handle): one put per tokenizer
 
     def __call__(self, tok, chunks: np.ndarray):
