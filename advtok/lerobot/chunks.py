@@ -54,13 +54,13 @@ def delta_timestamps(horizon: int, fps: float) -> list[float]:
     return [k / float(fps) for k in range(horizon)]
 
 
-def frame_bounds(episodes: Iterable[tuple[int, int]], rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row episode ``start`` and ``stop`` (row numbers within the file)."""
+def frame_bounds(episodes: Iterable[tuple[int, int]], rows: int, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row episode ``start`` and ``stop``: row numbers within the file, plus ``offset`` (0 for rows in no episode)."""
     start = np.zeros(rows, dtype=np.int64)
     stop = np.zeros(rows, dtype=np.int64)
     for s, e in episodes:
-        start[s:e] = s
-        stop[s:e] = e
+        start[s:e] = s + offset
+        stop[s:e] = e + offset
     return start, stop
 
 

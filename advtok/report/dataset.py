@@ -19,6 +19,7 @@ import numpy as np
 from advtok import fs
 from advtok.errors import DatasetError
 from advtok.lerobot import chunk_index, engines, open_dataset, read_actions
+from advtok.lerobot.chunks import frame_bounds
 from advtok.lerobot.reader import feature_names
 from advtok.report.metrics import dim_labels, round_trip
 
@@ -121,12 +122,9 @@ def episode_bounds(rows: int, runs: Sequence[tuple[int, int, int]], offset: int 
     >>> s.tolist(), e.tolist(), ep.tolist()
     ([10, 10, 10, 13], [13, 13, 13, 14], [7, 7, 7, 8])
     """
-    s = np.zeros(rows, dtype=np.int64)
-    e = np.zeros(rows, dtype=np.int64)
+    s, e = frame_bounds([(start, stop) for _, start, stop in runs], rows, offset)
     ep = np.full(rows, -1, dtype=np.int64)
     for index, start, stop in runs:
-        s[start:stop] = start + offset
-        e[start:stop] = stop + offset
         ep[start:stop] = index
     return s, e, ep
 
