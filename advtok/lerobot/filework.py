@@ -365,11 +365,8 @@ def _hf_metadata(meta: dict | None, length: int) -> dict | None:
         feats = hf["info"]["features"]
     except (ValueError, KeyError, TypeError):
         return meta
-    list_type = "List"
-    for ft in feats.values():
-        if isinstance(ft, dict) and "length" in ft and ft.get("_type") in ("List", "Sequence"):
-            list_type = ft["_type"]
-            break
+    list_type = next((ft["_type"] for ft in feats.values()  # the file's own name for a fixed-length list
+                      if isinstance(ft, dict) and "length" in ft and ft.get("_type") in ("List", "Sequence")), "List")
     feats[TOKENS_COLUMN] = {"feature": {"dtype": "int32", "_type": "Value"}, "length": length, "_type": list_type}
     feats[TOKEN_LEN_COLUMN] = {"dtype": "int32", "_type": "Value"}
     feats[PAD_STEPS_COLUMN] = {"dtype": "int32", "_type": "Value"}

@@ -160,18 +160,17 @@ class AdvtokActionTokenizerStep(ProcessorStep):
         single = x.ndim == 2
         ids, lengths, valid = self._tokenizer().encode_padded(x[None] if single else x, pad_id=self._pad(),
                                                               on_error="mask")
-        out = self._fixed(ids, lengths, valid)
-        return tuple(a[0] for a in out) if single else out
+        return self._fixed(ids, lengths, valid, single)
 
     def _from_stored(self, tokens, token_len):
         t, n = as_numpy(tokens), as_numpy(token_len)
         single = t.ndim == 1
         t = t[None] if single else t
         n = n.reshape(len(t), -1)[:, 0].astype(np.int64)
-        out = self._fixed(t, n, n > 0)
-        return tuple(a[0] for a in out) if single else out
+        return self._fixed(t, n, n > 0, single)
 
-    def _fixed(self, ids: np.ndarray, lengths: np.ndarray, valid: np.ndarray):
+    def _fixed(self, ids: np.ndarray, lengths: np.ndarray, valid: np.ndarray, single: bool):
+        """(tokens, mask, valid) at the step's width; for a ``single`` chunk, without the batch axis."""
         width = self.max_action_tokens
         if len(lengths) and int(lengths.max()) > width:
             i = int(np.argmax(lengths))
@@ -182,5 +181,6 @@ class AdvtokActionTokenizerStep(ProcessorStep):
         tokens = np.full((len(lengths), width), self._pad(), dtype=np.int64)
         k = min(width, ids.shape[1]) if ids.ndim == 2 else 0
         tokens[:, :k] = np.where(mask[:, :k], ids[:, :k], self._pad())
-        return tokens, mask, np.asarray(valid, dtype=bool)
+        out = tokens, mask, np.asarray(valid, dtype=bool)
+        return tuple(a[0] for a in out) if single else out
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import platform
+from collections import Counter
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -93,9 +94,7 @@ def _holdout_info(fraction: float, ids: dict | None, n_fit: int) -> dict | None:
 
 def _unique_names(results: list[dict]) -> None:
     """Two tokenizers with the same label (say, two fast scale-10 folders) get their folder name added."""
-    seen: dict[str, int] = {}
-    for m in results:
-        seen[m["name"]] = seen.get(m["name"], 0) + 1
+    seen = Counter(m["name"] for m in results)
     for m in results:
         if seen[m["name"]] > 1:
             tag = Path(m["source"]).name if not m.get("fitted_here") else "fitted here"

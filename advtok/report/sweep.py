@@ -111,8 +111,7 @@ def run_sweep(
     return {"scheme": spec.scheme, "param": spec.param, "spec": spec.text, "points": points}
 
 
-def cheapest_meeting(candidates: list[dict], target_rmse: float,
-                     tokens_key: str = "tokens_mean", rmse_key: str = "rmse") -> dict | None:
+def cheapest_meeting(candidates: list[dict], target_rmse: float) -> dict | None:
     """The candidate with the fewest mean tokens whose RMSE is <= target, or None.
 
     Ties go to the smaller ``value`` (a smaller vocabulary), then to the lower RMSE.
@@ -120,8 +119,8 @@ def cheapest_meeting(candidates: list[dict], target_rmse: float,
     >>> cheapest_meeting([{"tokens_mean": 9, "rmse": .1}, {"tokens_mean": 5, "rmse": .01}], .05)
     {'tokens_mean': 5, 'rmse': 0.01}
     """
-    ok = [c for c in candidates if c.get(rmse_key) is not None and c[rmse_key] <= target_rmse]
+    ok = [c for c in candidates if c.get("rmse") is not None and c["rmse"] <= target_rmse]
     if not ok:
         return None
     # Equal token counts (bins always use H*D): the smaller setting is cheaper in vocabulary.
-    return min(ok, key=lambda c: (c[tokens_key], c.get("value", 0), c[rmse_key]))
+    return min(ok, key=lambda c: (c["tokens_mean"], c.get("value", 0), c["rmse"]))
