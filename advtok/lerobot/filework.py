@@ -117,15 +117,16 @@ class _Tokens:
         )
 
 
-def _chunk_count(count, rows: np.ndarray, weight: np.ndarray, horizon: int, of_rows=None):
-    """An elementwise ``count`` summed over every chunk's values, computed from the rows.
+def _chunk_count(count, rows: np.ndarray, job: FileJob, of_rows):
+    """An elementwise ``count`` summed over the values of every chunk of ``job``'s file, computed from its rows.
 
-    Row r occurs ``weight[r]`` times in the chunks; most rows occur exactly H
-    times, so this counts all rows H times and corrects for the few that occur
-    more (episode ends) or less (episode starts). ``of_rows`` is ``count(rows)``
-    when the caller has it already.
+    Row r occurs ``weight[r]`` times in the chunks (``row_multiplicity``); most rows occur exactly H
+    times, so this counts all rows H times and corrects for the few that occur more (episode ends)
+    or less (episode starts). ``of_rows`` is ``count(rows)``, which the caller has already.
     """
-    total = horizon * (count(rows) if of_rows is None else of_rows)
+    horizon = job.horizon
+    weight = row_multiplicity(job.episodes, job.rows, horizon)
+    total = horizon * of_rows
     more, less = weight > horizon, weight < horizon
     if more.any():
         total = total + count(np.repeat(rows[more], weight[more] - horizon, axis=0))
@@ -156,9 +157,7 @@ def _rows(job: FileJob, column) -> _Rows:
     actions = actions_from_column(column, job.action_dim, job.src, job.action_key)
     z, counts = tok.normalize_counted(actions, check=False)  # without normalization: the input as it is
     if np.any(counts):
-        weight = row_multiplicity(job.episodes, job.rows, job.horizon)
-        counts = _chunk_count(lambda r: tok.normalize_counted(r, check=False)[1], actions, weight, job.horizon,
-                              of_rows=counts)
+        counts = _chunk_count(lambda r: tok.normalize_counted(r, check=False)[1], actions, job, of_rows=counts)
     return _Rows(job, z, np.asarray(counts, dtype=np.int64), *frame_bounds(job.episodes, job.rows))
 
 
@@ -244,9 +243,7 @@ def _row_wise_tokens(job: FileJob, tok, z: np.ndarray, start, stop, clipped_norm
             flat, _, clipped_rows = tok.encode_normalized(z[None])
             step_ids = flat.reshape(rows, d)
             if clipped_rows:  # counted over chunk values, from the rows' own count
-                weight = row_multiplicity(job.episodes, job.rows, job.horizon)
-                clipped_code = int(_chunk_count(lambda r: tok.encode_normalized(r[None])[2], z, weight, job.horizon,
-                                                of_rows=clipped_rows))
+                clipped_code = int(_chunk_count(lambda r: tok.encode_normalized(r[None])[2], z, job, clipped_rows))
     except AdvtokError as exc:
         raise DatasetError(f"{job.src}: could not be tokenized: {exc}") from None
     idx, pad = chunk_index(start, stop, job.horizon)
