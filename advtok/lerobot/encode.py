@@ -377,10 +377,7 @@ def _die_with(parent: int) -> None:
 
 def _init_worker(tokenizer_dir: str, threads: int, parent: int) -> None:
     _die_with(parent)
-    warnings.simplefilter("ignore")  # workers report clipping in their summaries, not as warnings
-    # The processes share the cores: each gets its share of threads, and oversubscribing them costs time.
-    os.environ["TOKENIZERS_PARALLELISM"] = "false"
-    _parallel.THREADS = threads
+    engines.quiet_worker(threads)
     tokenizer_at(tokenizer_dir)
 
 

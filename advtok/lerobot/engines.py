@@ -154,15 +154,20 @@ def _warm(item) -> None:
 _PREPARED = False
 
 
-def _prepare_worker() -> None:
-    """Once per Ray worker process: the threads this task's one CPU allows, no per-call warnings."""
-    global _PREPARED
-    if _PREPARED:
-        return
-    warnings.simplefilter("ignore")  # units report clipping in their summaries, not as warnings
+def quiet_worker(threads: int) -> None:
+    """Set up a worker process: no per-call warnings (units report clipping in their summaries) and its share
+    of the threads (the processes share the cores, and oversubscribing them costs time)."""
+    warnings.simplefilter("ignore")
     os.environ["TOKENIZERS_PARALLELISM"] = "false"
-    _parallel.THREADS = 1  # each task holds one CPU of the cluster
-    _PREPARED = True
+    _parallel.THREADS = threads
+
+
+def _prepare_worker() -> None:
+    """Once per Ray worker process: ``quiet_worker`` with the threads of this task's one CPU of the cluster."""
+    global _PREPARED
+    if not _PREPARED:
+        quiet_worker(1)
+        _PREPARED = True
 
 
 def describe(item) -> str:

@@ -333,7 +333,6 @@ def report_dataset(
     """
     root = fs.resolve(dataset).expanduser()  # a local path or a URI (advtok.fs)
     scheme_list = parse_schemes(schemes)
-    engines.check_engine(engine, ray_address)
     check_result = None
     with engine_codec(engine, ray_address, progress) as (pool, codec):
         if is_encoded(root):
