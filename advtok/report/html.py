@@ -170,10 +170,8 @@ def _figures(r: dict) -> list[str]:
     if r.get("sweeps"):
         series = [(s["spec"], [(p["tokens_mean"], p["rmse"], f'{s["param"]}={p["value"]}') for p in s["points"]])
                   for s in r["sweeps"]]
-        hi = []
-        for s in (r.get("target") or {}).get("sweeps", []):
-            if s["value"] is not None:
-                hi.append((s["tokens_mean"], s["rmse"]))
+        hi = [(s["tokens_mean"], s["rmse"]) for s in (r.get("target") or {}).get("sweeps", [])
+              if s["value"] is not None]
         out.append(_figure("sweep", svg.curve(series, title="Tokens against error", xlabel="mean tokens per chunk",
                                               ylabel="RMSE (scaled, log)", hline=target, highlight=hi),
                            "Each sweep refits its scheme at every setting; lower left is better. "
@@ -215,18 +213,13 @@ def render_html(result: dict[str, Any], *, title: str | None = None) -> str:
     parts = [f"<h1>{escape(title)}</h1>", f'<p class="meta">{escape(" · ".join(str(m) for m in meta))}</p>']
     parts.append(_check_section(result.get("check")))
     if result.get("schemes"):
-        parts.append("<h2>Summary</h2>")
-        parts.append(_summary_table(result))
+        parts += ["<h2>Summary</h2>", _summary_table(result)]
     parts.append(_target_section(result))
     figs = _figures(result)
     if figs:
-        parts.append("<h2>Pictures</h2>")
-        parts.extend(figs)
+        parts += ["<h2>Pictures</h2>", *figs]
     if result.get("schemes"):
-        parts.append("<h2>Error per dim</h2>")
-        parts.append(_per_dim_table(result))
-        parts.append("<h2>Worst chunks</h2>")
-        parts.append(_worst_table(result))
+        parts += ["<h2>Error per dim</h2>", _per_dim_table(result), "<h2>Worst chunks</h2>", _worst_table(result)]
     if result.get("sweeps"):
         parts.append("<h2>Sweeps</h2>")
         for s in result["sweeps"]:

@@ -260,18 +260,12 @@ def evaluate(
     # Worst chunks by scaled RMSE: comparable across dims, and clipping counts.
     per_chunk = np.sqrt(np.mean(err_s.reshape(len(ok), -1) ** 2, axis=1)) if len(ok) else np.zeros(0)
     order = _distinct_worst(np.argsort(-per_chunk, kind="stable"), ok, frame_ids, h, n_worst)
-    worst = []
-    for j in order:
-        i = int(ok[j])
-        ref = _frame_ref(frame_ids, i)
-        ref.update({
-            "rmse": float(per_chunk[j]),
-            "max_abs": float(np.abs(err_s[j]).max()),
-            "rmse_normalized": float(np.sqrt(np.mean(err_n[j] ** 2))),
-            "max_abs_physical": float(np.abs(err_p[j]).max()),
-            "tokens": int(lengths[i]),
-        })
-        worst.append(ref)
+    worst = [{**_frame_ref(frame_ids, int(ok[j])),
+              "rmse": float(per_chunk[j]),
+              "max_abs": float(np.abs(err_s[j]).max()),
+              "rmse_normalized": float(np.sqrt(np.mean(err_n[j] ** 2))),
+              "max_abs_physical": float(np.abs(err_p[j]).max()),
+              "tokens": int(lengths[ok[j]])} for j in order]
 
     trajectory = None
     if len(order):

@@ -98,8 +98,7 @@ def render_table(result: dict[str, Any], console: Console | None = None) -> None
     items: list = [Text(head, style="bold")]
     if result.get("schemes"):
         items += [summary_table(result), per_dim_table(result), worst_table(result)]
-    for s in result.get("sweeps") or []:
-        items.append(sweep_table(s))
+    items += [sweep_table(s) for s in result.get("sweeps") or []]
     t = result.get("target")
     if t:
         if t["cheapest_scheme"]:
