@@ -422,11 +422,7 @@ def copy(src, dst) -> None:
             src.fs.copy_file(src.path, dst.path)  # S3: CopyObject, the bytes never leave the store
         return
     with open_input(src) as fin, open_output(dst) as fout:
-        while True:
-            block = fin.read(COPY_BLOCK)
-            if not block:
-                break
-            fout.write(block)
+        shutil.copyfileobj(fin, fout, COPY_BLOCK)
 
 
 def copy_tree(src, dst) -> None:

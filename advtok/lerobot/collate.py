@@ -140,6 +140,4 @@ def tokenizer_of(value):
 
 
 def _vlm(value):
-    if hasattr(value, "encode"):
-        return value
-    return load_vlm_tokenizer(value)
+    return value if hasattr(value, "encode") else load_vlm_tokenizer(value)

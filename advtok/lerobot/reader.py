@@ -173,11 +173,9 @@ def read_columns(pf, path, columns: list[str]):
 
 
 def _is_float_list(arrow_type) -> bool:
-    pa = _pa()
-    t = pa.types
-    if not (t.is_fixed_size_list(arrow_type) or t.is_list(arrow_type) or t.is_large_list(arrow_type)):
-        return False
-    return t.is_floating(arrow_type.value_type)
+    t = _pa().types
+    is_list = t.is_fixed_size_list(arrow_type) or t.is_list(arrow_type) or t.is_large_list(arrow_type)
+    return is_list and t.is_floating(arrow_type.value_type)
 
 
 def to_numpy(arr) -> np.ndarray:
@@ -364,8 +362,7 @@ def list_lengths(arr) -> np.ndarray:
     ``pyarrow.compute`` would do the same, but importing it costs 75 ms per
     process, more than reading a small data file.
     """
-    offsets = to_numpy(arr.offsets)
-    return np.diff(offsets)
+    return np.diff(to_numpy(arr.offsets))
 
 
 def _compare_with_info(src: LeRobotSource) -> None:

@@ -43,9 +43,7 @@ def default_action_key(root: Path) -> str:
         feats = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8")).get("features") or {}
     except (OSError, ValueError, AttributeError):
         return "action"
-    if "action" not in feats and "actions" in feats:
-        return "actions"
-    return "action"
+    return "actions" if "action" not in feats and "actions" in feats else "action"
 
 
 class DatasetChunks:
