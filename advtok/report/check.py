@@ -31,7 +31,7 @@ from advtok.lerobot import (ADVTOK_META, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOK
                             chunk_index)
 from advtok.lerobot.reader import actions_from_column, episode_runs, file_episode_runs, parquet_file, walk
 from advtok.report.dataset import DatasetChunks, action_names
-from advtok.report.metrics import chunk_bound_excess, round_trip_bound
+from advtok.report.metrics import chunk_bound_excess, decode_shape, round_trip_bound
 
 MAX_LISTED = 200  # failures listed in full; the count is always exact
 FAILURES = ("bad_length", "bad_padding", "bad_pad_steps", "decode_failure", "out_of_bound")  # what a frame can fail
@@ -217,7 +217,7 @@ def _check_range(rows: _RowRange) -> dict[str, Any]:
         if len(failures) < MAX_LISTED:  # reasons can cost a decode each: only for listed frames
             failures.append({**enc.frame_ref(i), "kind": kind, "reason": reason() if callable(reason) else reason})
 
-    decode_kwargs = {} if getattr(tok, "horizon", None) else {"horizon": H, "action_dim": D}
+    decode_kwargs = decode_shape(tok, H, D)
     rows_ = np.arange(rows.start, rows.stop)
     chunks = enc.data.actions[idx[rows_]]
     lens = enc.lengths[rows_]

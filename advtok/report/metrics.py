@@ -190,6 +190,11 @@ def _distinct_worst(ranked: np.ndarray, ok: np.ndarray, frame_ids, horizon: int,
     return chosen
 
 
+def decode_shape(tok, horizon: int, action_dim: int) -> dict:
+    """The chunk shape to pass to ``tok.decode`` where the tokenizer records none (reference pi-FAST folders)."""
+    return {} if getattr(tok, "horizon", None) else {"horizon": horizon, "action_dim": action_dim}
+
+
 def round_trip(tok, chunks: np.ndarray):
     """Encode ``chunks`` (N, H, D) with ``tok`` and decode them again: ``(ids, decoded, valid, encode
     seconds, decode seconds)``, where ``decoded`` (N, H, D) is float64 and ``valid`` (N,) marks the chunks
@@ -202,11 +207,8 @@ def round_trip(tok, chunks: np.ndarray):
         t0 = time.perf_counter()
         ids = tok.encode(chunks)
         enc_s = time.perf_counter() - t0
-    decode_kwargs = {}
-    if getattr(tok, "horizon", None) is None:
-        decode_kwargs = {"horizon": h, "action_dim": d}
     t0 = time.perf_counter()
-    decoded, valid = tok.decode(ids, on_error="mask", **decode_kwargs)
+    decoded, valid = tok.decode(ids, on_error="mask", **decode_shape(tok, h, d))
     dec_s = time.perf_counter() - t0
     return ids, np.asarray(decoded, dtype=np.float64), np.asarray(valid, dtype=bool), enc_s, dec_s
 
