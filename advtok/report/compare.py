@@ -49,17 +49,6 @@ def parse_schemes(text: str | Sequence[str] | None) -> list[str]:
     return out
 
 
-def _fitter(vlm_tokenizer: str | None, normalization: Any) -> Callable[..., Any]:
-    def fit(chunks, scheme, **kw):
-        if CODES[scheme].TEXT:
-            kw.setdefault("vlm_tokenizer", vlm_tokenizer or "qwen2.5")
-        if normalization is not None:
-            kw.setdefault("normalization", normalization)
-        return advtok.fit(chunks, scheme=scheme, **kw)
-
-    return fit
-
-
 def holdout_mask(n: int, frame_ids: dict | None, fraction: float) -> np.ndarray:
     """True for the chunks to fit on; the rest (about ``fraction``) are held out for scoring.
 
@@ -206,7 +195,14 @@ def report_chunks(
         x, ids = chunks_for(h)
         return x if not holdout else x[holdout_mask(x.shape[0], ids, holdout)]
 
-    fit = _fitter(vlm_tokenizer, normalization)
+    def fit(x, scheme, **kw):
+        """``advtok.fit`` with this report's VLM tokenizer (text schemes) and normalization."""
+        if CODES[scheme].TEXT:
+            kw.setdefault("vlm_tokenizer", vlm_tokenizer or "qwen2.5")
+        if normalization is not None:
+            kw.setdefault("normalization", normalization)
+        return advtok.fit(x, scheme=scheme, **kw)
+
     # One reference scale for every tokenizer, so their scaled errors compare.
     scale_ref = data_scale(scored(default_h)[0])
     half = scale_ref["half_range"]
