@@ -37,7 +37,6 @@ import warnings
 from collections import Counter
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +51,7 @@ from advtok.lerobot.filework import (FileJob, TokenStore, encode_files, keep_tok
                                      tokenizer_at, write_files, write_kept)
 from advtok.lerobot.layouts import ADVTOK_META, INFO_PATH, PAD_STEPS_COLUMN, TOKEN_LEN_COLUMN, TOKENIZER_DIR, TOKENS_COLUMN
 from advtok.lerobot.engines import Progress
+from advtok.lerobot.fit import FIT_INFO
 from advtok.lerobot.reader import DatasetWarning, LeRobotSource, open_dataset, walk
 
 TOKENS_IN_MEMORY = 128 << 20  # token arrays held between the two stages in one process; more goes to token files
@@ -209,7 +209,7 @@ def encode_dataset(
             raise DatasetError(f"{tok_dir}: no such tokenizer folder; pass the --out folder of advtok fit-bpe.")
         if action_key is None:
             action_key = "action"
-            fit_info = tok_dir / "advtok_dataset_fit.json"
+            fit_info = tok_dir / FIT_INFO
             if fit_info.is_file():
                 action_key = json.loads(fit_info.read_text()).get("action_key", "action")
         src = open_dataset(dataset, action_key=action_key)
@@ -265,7 +265,7 @@ def encode_dataset(
             clip_share, clip_warnings = clip_report(clipped_norm, clipped_code, frames * H * src.action_dim, tok)
             meta = {
                 "format_version": 1,
-                "advtok_version": _version(),
+                "advtok_version": advtok.__version__,  # as the tokenizer's manifest records it
                 "scheme": tok.scheme,
                 "horizon": H,
                 "action_key": action_key,
@@ -343,13 +343,6 @@ def clip_report(clipped_norm: list[int], clipped_code: int, values: int, tok) ->
            "fitted on another dataset?); refit it on this dataset with 'advtok fit-bpe', or check the data")
     warnings.warn(ClipShareWarning(msg), stacklevel=3)
     return share, [msg]
-
-
-def _version() -> str:
-    try:
-        return metadata.version("advtok")
-    except Exception:  # running from a source tree
-        return getattr(advtok, "__version__", "unknown")
 
 
 def file_jobs(src: LeRobotSource, horizon: int, tokenizer_dir: Path, scratch: Path) -> list[FileJob]:
