@@ -266,8 +266,7 @@ class ByteLevelBPE:
                 self._inner[b[:-1], b[1:]] = True
         self._bytes_len = np.array([len(b) for b in self._token_bytes], dtype=np.int64)
         self._bytes_off = np.cumsum(self._bytes_len) - self._bytes_len
-        self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8).astype(np.int64)
-        self._bytes_u8 = self._bytes_flat.astype(np.uint8)
+        self._bytes_flat = np.frombuffer(b"".join(self._token_bytes), dtype=np.uint8)
         # Code points of every token whose bytes are whole UTF-8 characters (most tokens).
         cps = []
         for b in self._token_bytes:
@@ -279,11 +278,6 @@ class ByteLevelBPE:
         self._cp_len = np.array([len(c) if c else 0 for c in cps], dtype=np.int64)
         self._cp_off = np.cumsum(self._cp_len) - self._cp_len
         self._cp_flat = np.array([v for c in cps if c for v in c], dtype=np.int64)
-        self._bytes_off_x = np.append(self._bytes_off, self._bytes_flat.size)
-        self._bytes_len_x = np.append(self._bytes_len, 0)
-        # Per token: how many characters start in it, and whether it opens with a continuation byte.
-        self._chars = np.array([sum((c & 0xC0) != 0x80 for c in b) for b in self._token_bytes], dtype=np.int64)
-        self._opens_cont = np.array([bool(b) and (b[0] & 0xC0) == 0x80 for b in self._token_bytes] + [False])
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -453,27 +447,26 @@ class ByteLevelBPE:
         return out, valid, self._reasons(valid, np.asarray(flat), lengths, k)
 
     def _decode_bytes(self, flat, lengths, k):
-        """Every row through its bytes: one gather and one UTF-8 decode for the whole batch."""
+        """Every row through its bytes: one gather and one UTF-8 decode for the whole batch. A row is valid
+        when its ids are in range and its own bytes are k whole characters: they start and end on character
+        boundaries and hold no malformed UTF-8 (which decodes to one escape character per byte)."""
         n = len(lengths)
-        row_of = np.repeat(np.arange(n), lengths)
         in_range = (flat >= 0) & (flat < self.vocab_size)
-        valid = np.bincount(row_of[~in_range], minlength=n) == 0
-        fast = self._decode_wellformed(np.where(in_range, flat, self.vocab_size), lengths, row_of, valid, k)
-        if fast is not None:
-            return fast
+        valid = np.bincount(np.repeat(np.arange(n), lengths)[~in_range], minlength=n) == 0
         codes = np.zeros((n, k), dtype=np.int64)
         safe = np.where(in_range, flat, 0)
-        data, blen = ragged.gather(self._bytes_flat, self._bytes_off, self._bytes_len, safe)
-        row_bytes = np.bincount(row_of, weights=blen, minlength=n).astype(np.int64)
-        text = data.astype(np.uint8).tobytes().decode("utf-8", errors="surrogateescape")
+        data = backend.gather_bytes(safe, self._bytes_flat, self._bytes_off, self._bytes_len)
+        text = data.decode("utf-8", errors="surrogateescape")
         cps = np.frombuffer(text.encode("utf-32-le", errors="surrogatepass"), dtype="<u4").astype(np.int64)
-        width = np.select([cps < 0x80, cps < 0x800, (cps >= 0xDC80) & (cps <= 0xDCFF), cps < 0x10000], [1, 2, 1, 3], 4)
+        escape = (cps >= 0xDC80) & (cps <= 0xDCFF)
+        width = 1 + (cps >= 0x80) + (cps >= 0x800) + (cps >= 0x10000) - 2 * escape  # each character's bytes
         char_at = np.concatenate([[0], np.cumsum(width)])  # byte offset where each char starts
-        row_start = np.concatenate([[0], np.cumsum(row_bytes)])
+        token_end = np.concatenate([[0], np.cumsum(self._bytes_len[safe])])
+        row_start = token_end[np.concatenate([[0], np.cumsum(lengths)])]
         first = np.searchsorted(char_at, row_start)  # first char of each row, if aligned
         aligned = char_at[np.minimum(first, len(char_at) - 1)] == row_start
         count = np.diff(first)
-        escaped = np.concatenate([[0], np.cumsum((cps >= 0xDC80) & (cps <= 0xDCFF))])
+        escaped = np.concatenate([[0], np.cumsum(escape)])
         clean = escaped[first[1:]] == escaped[first[:-1]]
         valid &= aligned[:-1] & aligned[1:] & clean & (count == k)
         rows = np.flatnonzero(valid)
@@ -481,36 +474,6 @@ class ByteLevelBPE:
             idx = first[rows][:, None] + np.arange(k)
             codes[rows] = cps[idx]
         return codes, valid, self._reasons(valid, flat, lengths, k)
-
-    def _decode_wellformed(self, safe, lengths, row_of, valid, k):
-        """The common case, in one UTF-8 call: the whole buffer is well-formed.
-
-        Returns None when it is not, and the caller takes the general path.
-        """
-        n = len(lengths)
-        # ``safe`` uses vocab_size for "no id": an empty entry
-        joined = backend.gather_bytes(safe, self._bytes_u8, self._bytes_off_x, self._bytes_len_x)
-        try:
-            text = joined.decode("utf-8")
-        except UnicodeDecodeError:
-            return None
-        chars = np.bincount(row_of, weights=self._chars[np.minimum(safe, self.vocab_size - 1)] * (safe < self.vocab_size),
-                            minlength=n).astype(np.int64)
-        starts = np.cumsum(lengths) - lengths
-        nonempty = lengths > 0
-        opens_cont = np.zeros(n, dtype=bool)
-        opens_cont[nonempty] = self._opens_cont[safe[starts[nonempty]]]
-        valid = valid & ~opens_cont & (chars == k)
-        # A row whose last character runs into the next row makes that next row open with a
-        # continuation byte, which is caught above; the row itself then has too few characters.
-        cps = np.frombuffer(text.encode("utf-32-le"), dtype="<u4").astype(np.int64)
-        if valid.all():
-            codes = cps.reshape(n, k)
-        else:
-            codes = np.zeros((n, k), dtype=np.int64)
-            if valid.any():
-                codes[valid] = ragged.fixed(cps, chars, valid, k)
-        return codes, valid, self._reasons(valid, safe, lengths, k)
 
     def _reasons(self, valid, flat, lengths, k: int) -> list[str | None]:
         """Why each row that is not valid is not (None for the valid rows)."""
