@@ -5,7 +5,6 @@ nothing of raw units; ``advtok.tokenizer.Tokenizer`` adds normalization.
 Every code has the same calls:
 
     encode_flat(x)                   -> (flat int32 ids, lengths (N,), values clipped by the code range)
-    encode(x)                        -> list of N int32 id arrays
     decode(flat, lengths, H, D)      -> (x (N, H, D) float64, valid (N,), reasons)
     clipped(x)                       -> how many values the code range clipped
 
@@ -107,10 +106,6 @@ class Code:
     def write_files(self, folder: Path) -> dict:
         """Write the code's own files into ``folder``; returns their sha256 by name for the manifest."""
         return {}
-
-    def encode(self, x: np.ndarray) -> list[np.ndarray]:
-        flat, lengths, _ = self.encode_flat(x)
-        return ragged.split(flat, lengths)
 
 
 @dataclass(frozen=True, eq=False)
