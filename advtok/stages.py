@@ -380,10 +380,7 @@ def check_finite(x: np.ndarray, what: str = "chunks",
     if x.dtype.kind in "iu" or np.isfinite(x).all():
         return
     bad = ~np.isfinite(x)
-    if bad.any():
-        pos = np.argwhere(bad)[0]
-        value = x[tuple(pos)]
-        where = f"chunk {pos[0]}, dim {pos[-1]}" if x.ndim == 3 else f"row {pos[0]}, dim {pos[-1]}"
-        raise NonFiniteError(
-            f"{what} must be finite; found {value} at {where} ({int(bad.sum())} non-finite values in all). {hint}"
-        )
+    pos = np.argwhere(bad)[0]
+    where = f"chunk {pos[0]}, dim {pos[-1]}" if x.ndim == 3 else f"row {pos[0]}, dim {pos[-1]}"
+    raise NonFiniteError(
+        f"{what} must be finite; found {x[tuple(pos)]} at {where} ({int(bad.sum())} non-finite values in all). {hint}")
