@@ -640,10 +640,9 @@ static int words_entries(Words *w, int64_t cap) {
     return ok;
 }
 
-/* A table of `size` slots (a power of two) holding every entry (the same table, cleared, at the same size). */
+/* A new table of `size` slots (a power of two) holding every entry. */
 static int words_slots(Words *w, int64_t size) {
-    int64_t *slot = size == w->size ? memset(w->slot, 0, (size_t)size * sizeof(int64_t))
-                                    : calloc((size_t)size, sizeof(int64_t));
+    int64_t *slot = calloc((size_t)size, sizeof(int64_t));
     if (!slot)
         return 0;
     for (int64_t e = 0; e < w->n; e++) {
@@ -652,8 +651,7 @@ static int words_slots(Words *w, int64_t size) {
             s = (s + 1) & (size - 1);
         slot[s] = e + 1;
     }
-    if (slot != w->slot)
-        free(w->slot);
+    free(w->slot);
     w->slot = slot;
     w->size = size;
     return 1;
