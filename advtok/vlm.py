@@ -295,22 +295,18 @@ class IntegerText:
         odd = np.flatnonzero(state != 0)
         if not odd.size:
             return vals, counts, np.ones(n, dtype=bool), reasons
-        starts, bounds = np.cumsum(counts) - counts, np.concatenate([[0], np.cumsum(lengths)])
-        as_text = odd[state[odd] == 1].tolist()
-        parsed = dict(zip(as_text, self.decode([flat[bounds[i]:bounds[i + 1]] for i in as_text])))
+        as_text = ragged.rows_where(state == 1, flat, lengths)
+        parsed = dict(zip([i for i, _ in as_text], self.decode([seq for _, seq in as_text])))
+        above = dict(ragged.rows_where(state == 2, vals, counts))  # rows of valid digits, a value too large
         rows = []
         for i in odd.tolist():
-            p = parsed.get(i)
-            if p is None:
-                p = f"value {int(vals[starts[i]:starts[i] + counts[i]].max())} is above the largest code {self.max_value}"
+            p = parsed[i] if i in parsed else f"value {int(above[i].max())} is above the largest code {self.max_value}"
             reasons[i] = p if isinstance(p, str) else None
             rows.append(np.zeros(0, np.int64) if isinstance(p, str) else p)
         redone = state != 0
         vals, counts = ragged.merge_rows(redone, (vals[np.repeat(~redone, counts)], counts[~redone]),
                                          ragged.concat(rows))
-        ok = np.ones(n, dtype=bool)
-        ok[[i for i in odd.tolist() if reasons[i] is not None]] = False
-        return vals, counts, ok, reasons
+        return vals, counts, np.array([r is None for r in reasons], dtype=bool), reasons
 
     def decode_flat(self, flat: np.ndarray, lengths: np.ndarray) -> list["np.ndarray | str"]:
         """Like ``decode`` on ragged ids: per row, its integers or the reason it is not a strict rendering."""
