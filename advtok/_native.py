@@ -50,6 +50,7 @@ def _load() -> tuple[ctypes.CDLL | None, str | None]:
 
 
 _P, _I64, _INT, _F32, _F64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_float, ctypes.c_double
+_TABLE = [_P, _I64, _P, _P, _P, _P, _P, _I64, _I64]  # a merge table: table_keys, n_keys, ..., n_ranks, n_ids
 # Each C function: its return type and its arguments (pointers for arrays), in the order of _native.c.
 _SIGNATURES = {
     "quantize_f32": (None, [_P, _I64, _F32, _I64, _I64, _P, _P]),
@@ -57,9 +58,8 @@ _SIGNATURES = {
     "dct_f64": (None, [_P, _I64, _I64, _I64, _P, _P]),
     "dct_quantize_f64": (None, [_P, _I64, _I64, _I64, _P, _F64, _I64, _I64, _P, _P, _P]),
     "build_table": (None, [_P, _P, _I64, _P, _P, _I64]),
-    "encode_symbol_rows": (_I64, [_P, _I64, _I64, _P, _P, _I64, _P, _P, _P, _P, _P, _I64, _I64, _P, _P, _P]),
-    "encode_byte_rows": (_I64, [_P, _I64, _I64, _P, _P, _P, _P, _P, _P, _P, _I64, _P, _P, _P, _P, _P, _I64, _I64,
-                                _P, _P, _P, _P, _P]),
+    "encode_symbol_rows": (_I64, [_P, _I64, _I64, _P, *_TABLE, _P, _P, _P]),
+    "encode_byte_rows": (_I64, [_P, _I64, _I64, _P, _P, _P, _P, _P, _P, *_TABLE, _P, _P, _P, _P, _P]),
     "words_open": (_P, []),
     "words_close": (None, [_P]),
     "tokens_to_values": (None, [_P, _P, _P, _I64, _I64, _P, _P, _P, _P, _I64, _P, _P]),
