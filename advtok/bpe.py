@@ -151,14 +151,10 @@ def gpt2_word_starts(codes: np.ndarray) -> np.ndarray:
     return start
 
 
-def _utf8_tables(top: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """First byte, last byte and byte count of the UTF-8 form of code points 0..top (or more)."""
-    return _utf8_tables_upto(1 << max(int(top), 255).bit_length())
-
-
 @lru_cache(maxsize=8)
-def _utf8_tables_upto(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    cp = np.arange(size, dtype=np.int64)
+def _utf8_tables(bits: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First byte, last byte and byte count of the UTF-8 form of the code points below 2**bits."""
+    cp = np.arange(1 << bits, dtype=np.int64)
     first = np.select([cp < 0x80, cp < 0x800, cp < 0x10000], [cp, 0xC0 | (cp >> 6), 0xE0 | (cp >> 12)],
                       0xF0 | (cp >> 18)).astype(np.uint8)
     last = np.where(cp < 0x80, cp, 0x80 | (cp & 0x3F)).astype(np.uint8)
@@ -343,7 +339,7 @@ class ByteLevelBPE:
             if fused is not None:
                 return fused
         starts2d = gpt2_word_starts(codes)
-        first_b, last_b, _ = _utf8_tables(int(codes.max()))
+        first_b, last_b, _ = _utf8_tables(max(int(codes.max()), 255).bit_length())
         # No token holds the byte pair across a "safe" boundary, so no merge can cross it and the
         # pieces on both sides merge independently: shorter pieces, which repeat more often.
         starts2d[:, 1:] |= ~self._inner[last_b[codes[:, :-1]], first_b[codes[:, 1:]]]
@@ -387,10 +383,8 @@ class ByteLevelBPE:
     def _fused_tables(self, bits: int) -> tuple:
         """Lookup tables of the compiled encoder for code points below 2**bits (immutable, kept per size)."""
         if bits not in self._tables:
-            top = (1 << bits) - 1
-            first_b, last_b, width = _utf8_tables(top)
-            self._tables[bits] = (_class_table(top // CLASS_BLOCK + 1), first_b, last_b, width, self._inner, self._byte_ids,
-                                  *self._merger.args)
+            classes = _class_table(((1 << bits) - 1) // CLASS_BLOCK + 1)
+            self._tables[bits] = (classes, *_utf8_tables(bits), self._inner, self._byte_ids, *self._merger.args)
         return self._tables[bits]
 
     def _encode_slow(self, codes):
