@@ -557,13 +557,12 @@ def _examples(tokenizer, prompts, actions, framing, pad_id, padding_side, length
     L = need if length is None else int(length)
     B = len(act_len)
     out = {name: np.empty((B, L), np.int64) for name in ("input_ids", "attention_mask", "position_ids", "labels")}
-    offsets = np.concatenate([[0], np.cumsum(act_len)])
     groups: dict = {}
     for i, p in enumerate(prompts):
         groups.setdefault(p.tobytes(), []).append(i)
     for rows in groups.values():
         idx = np.asarray(rows)
-        ids = np.concatenate([flat[offsets[i] : offsets[i + 1]] for i in rows]) if rows else flat[:0]
+        ids = flat[ragged.positions(act_len, idx)]  # the group's action ids, row after row
         lay = _layout(prompts[rows[0]], prefix, (ids, act_len[idx]), suffix, loss, pad, padding_side,
                       length=L, allow_empty=allow_empty)
         for name in ("input_ids", "attention_mask", "position_ids"):
