@@ -310,9 +310,7 @@ class FastCode(Code):
         values, nvals, bad_escape = unescape_symbols(symbols, counts, -self.min_token, self.escape_digits)
         valid = ~bad_id & ~bad_escape & (nvals == k)
         coef = np.zeros((n, k))
-        if valid.all():
-            coef[:] = values.reshape(n, k) / float(self.scale)
-        elif valid.any():
+        if valid.any():
             coef[valid] = ragged.fixed(values, nvals, valid, k) / float(self.scale)
         reasons: list[str | None] = [None] * n
         for i in np.flatnonzero(~valid).tolist():
