@@ -125,3 +125,20 @@ def test_many_rows_of_one_run(trained_on_runs):
     symbols = np.full((4000, 127), 2, dtype=np.int64)
     want = symbol.tokenizer.encode(SymbolBPE._row_str(symbols[0])).ids
     assert all(ids.tolist() == want for ids in symbol.encode(symbols))
+
+
+def test_a_row_of_partial_utf8_tokens_is_its_own_bytes_only():
+    """Rows whose tokens hold pieces of characters: a row never borrows the next row's bytes, and a bad id is named."""
+    rng = np.random.default_rng(0)
+    codes = np.clip(np.rint(np.cumsum(rng.normal(0, 3, size=(600, 40)), axis=1)) + 150, 0, 300).astype(np.int64)
+    bpe = ByteLevelBPE.train(codes, 900, 301)
+    lead, cont = bpe._token_bytes.index(b"\xc2"), bpe._token_bytes.index(b"\xa1")  # U+00A1 split over two tokens
+    ok = bpe._token_bytes.index(b"A")
+    # Row 0 ends in a lead byte whose continuation opens row 1; row 2 holds an id out of range.
+    _, valid, reasons = bpe.decode(np.array([lead, cont, ok, -5, ok]), np.array([1, 2, 2]), 1)
+    assert not valid.any(), reasons
+    assert "not valid UTF-8" in reasons[0] and "not valid UTF-8" in reasons[1], reasons
+    assert reasons[2].startswith("id -5 "), reasons
+    # The same two tokens inside one row spell the character whole.
+    values, valid, _ = bpe.decode(np.array([lead, cont]), np.array([2]), 1)
+    assert valid.all() and values.ravel().tolist() == [0xA1]
