@@ -152,19 +152,15 @@ def report_chunks(
 
     cache: dict[int, tuple[np.ndarray, dict | None]] = {}
 
-    def chunks_for(h: int | None):
+    def chunks_for(h: int):  # h is never None: default_h falls back to 10
         if callable(chunks):
-            if h is None:
-                raise AdvtokError(
-                    "expected a chunk horizon: pass --horizon H, or a --tokenizer that records its horizon"
-                )
             if h not in cache:
                 cache[h] = chunks(int(h))
             return cache[h]
         arr = np.asarray(chunks, dtype=np.float64)
         if arr.ndim != 3:
             raise ShapeError(f"expected action chunks of shape (N, H, D), got shape {arr.shape}")
-        if h is not None and arr.shape[1] != h:
+        if arr.shape[1] != h:
             raise AdvtokError(
                 f"the chunks have horizon {arr.shape[1]} but horizon {h} was asked for; "
                 "pass chunks of that horizon or drop --horizon"
