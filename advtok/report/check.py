@@ -226,7 +226,7 @@ def _check_range(rows: _RowRange) -> dict[str, Any]:
     decoded, valid = tok.decode(seqs, on_error="mask", **decode_kwargs)
     decoded = np.asarray(decoded, dtype=np.float64)
     excess = chunk_bound_excess(tok, chunks, decoded)
-    over = np.flatnonzero(valid & good_len & (excess > 0)) if excess is not None else np.zeros(0, int)
+    over = np.flatnonzero(valid & good_len & (excess > 0))
     as_encoded = _reencode_to(tok, chunks[over], [seqs[k] for k in over], over.tolist()) if over.size else {}
     for k, i in enumerate(rows_):
         i = int(i)
@@ -247,7 +247,7 @@ def _check_range(rows: _RowRange) -> dict[str, Any]:
             fail(i, "decode_failure", lambda k=k: "the stored tokens do not decode: " + _decode_reason(
                 tok, seqs[k], decode_kwargs))
             continue
-        if excess is not None and excess[k] > 0:
+        if excess[k] > 0:
             if as_encoded.get(k):
                 faithful += 1  # clipped by encode itself (counted and reported): not a corruption
                 continue
