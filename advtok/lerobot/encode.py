@@ -114,7 +114,7 @@ def _run_files(jobs: list[FileJob], tmp: Path, fixed: int | None, pad_id: int, p
     groups = _task_groups(jobs, pool, workers)  # even shares
     units = [[j] for j in jobs] if pool is None else groups
     if fixed:  # L is known before any file is read: one pass, each file read once
-        with _threads(len(jobs), pool) as runner:
+        with _runner(len(jobs), pool) as runner:
             return fixed, _flat(encode_files, [[(j, str(tmp / j.rel), fixed, pad_id) for j in u] for u in units],
                                 runner, "encode", progress)
     # L is the longest sequence: tokenize every file (small files in groups), then write. Ray keeps each task's
@@ -129,7 +129,7 @@ def _run_files(jobs: list[FileJob], tmp: Path, fixed: int | None, pad_id: int, p
     del tokenized  # the arrays stay in Ray's store (spilled to disk if it fills) until the writes end
     L = max(1, max((s.max_len for s in summaries), default=1))
     writes = [[(j.src, j.scratch, str(tmp / j.rel), L, pad_id) for j in u] for u in units]
-    with _threads(len(jobs), pool) as runner:
+    with _runner(len(jobs), pool) as runner:
         rewritten = _flat(store.write if store else write_kept if kept else write_files, writes, runner, "write",
                           progress, kept=arrays)
     for s, case in zip(summaries, rewritten):  # both in file order
@@ -397,7 +397,7 @@ def _pool(workers: int, jobs: int, tokenizer_dir: str, fork: bool = False):
 
 
 @contextmanager
-def _threads(jobs: int, pool=None):
+def _runner(jobs: int, pool=None):
     """``pool``, or without one threads over files in this process, for stages that mostly run without the GIL
     (pyarrow, numpy)."""
     n = min(_parallel.THREADS, jobs)
