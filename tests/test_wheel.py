@@ -7,7 +7,8 @@ with the extras of the README's main job (``[lerobot,qwen]``), and the installed
 runs fit-bpe, encode, report and export on the bundled fixture from a temporary folder.
 
 pip's own cache keeps the dependencies' downloads to the first run; the build and the venv are
-made once per test session.
+made once per test session. The build runs in the test's own environment when it holds the build
+requirements (``--no-isolation``), else in build's isolated one.
 """
 
 from __future__ import annotations
@@ -52,7 +53,12 @@ def _source_modules() -> set[str]:
 @pytest.fixture(scope="session")
 def dist(tmp_path_factory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("dist")
-    _check(_run([sys.executable, "-m", "build", "--outdir", out, REPO], cwd=out), "python -m build")
+    # In this venv when it holds the build requirements (build checks them and says which are missing), as
+    # an isolated build would only make two venvs and install setuptools into each (about 3 s of CPU).
+    res = _run([sys.executable, "-m", "build", "--no-isolation", "--outdir", out, REPO], cwd=out)
+    if res.returncode != 0 and "Missing dependencies" in res.stdout + res.stderr:
+        res = _run([sys.executable, "-m", "build", "--outdir", out, REPO], cwd=out)
+    _check(res, "python -m build")
     wheels, sdists = sorted(out.glob("advtok-*.whl")), sorted(out.glob("advtok-*.tar.gz"))
     assert len(wheels) == 1 and len(sdists) == 1, sorted(p.name for p in out.iterdir())
     return {"wheel": wheels[0], "sdist": sdists[0]}
