@@ -30,16 +30,17 @@ needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is a
 # within a file it is unchanged. test_ray.py and test_ray_cluster.py, whose processes join a Ray, lead: ray
 # must not be imported in a worker before without advtok's loopback switch (engines._import_ray). The tests
 # that need a local Ray in the test process are all in test_ray.py, which starts one for the module.
-# The files that import torch, transformers or lerobot (HEAVY_FILES) go to one worker as one unit
-# (pytest_xdist_make_scheduler below): the other worker then never imports them (about 6.5 s of CPU, as
-# they are imported on first use, see Deferred), and their first uses of lerobot and transformers, their
-# `qwen` tokenizer and their fitted tokenizers (_lerobot_common's caches) are paid once.
+# The files that import torch, transformers or lerobot (HEAVY_FILES; test_s3.py loads its output with
+# lerobot in one test) go to one worker as one unit (pytest_xdist_make_scheduler below): the other worker
+# then never imports them (about 6.5 s of CPU, as they are imported on first use, see Deferred), and their
+# first uses of lerobot and transformers, their `qwen` tokenizer and their fitted tokenizers
+# (_lerobot_common's caches) are paid once. The unit is about a third of the suite's CPU time.
 HEAVY_FILES = (
-    "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_trainer_vlm.py", "test_verify_model.py",
-    "test_trainer_collate.py", "test_trainer_step.py", "test_verify.py", "test_core_misc.py",
+    "test_s3.py", "test_export_autoprocessor.py", "test_lerobot_loader.py", "test_trainer_vlm.py",
+    "test_verify_model.py", "test_trainer_collate.py", "test_trainer_step.py", "test_verify.py", "test_core_misc.py",
 )
 LONGEST_FIRST = (
-    "test_ray.py", "test_ray_cluster.py", *HEAVY_FILES, "test_s3.py", "test_wheel.py", "test_defaults.py",
+    "test_ray.py", "test_ray_cluster.py", *HEAVY_FILES, "test_wheel.py", "test_defaults.py",
     "test_safety.py", "test_sanitizers.py", "test_report_numbers.py", "test_native.py", "test_lerobot_pipeline.py",
     "test_errors.py", "test_cli_errors.py", "test_fit_memory.py", "test_fuzz.py",
     "test_lerobot_cli.py", "test_bpe.py",
