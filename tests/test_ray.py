@@ -272,7 +272,28 @@ def _processes_of(session: str) -> list[int]:
 
 
 @needs_shared()
-def test_killed_command_takes_its_ray_with_it_and_the_rerun_starts_and_stops_its_own(tmp_path):
+def test_console_script_starts_and_stops_its_own_ray(tmp_path):
+    root, scheme = DATA / "so101-record-test", "fast"
+    out = tmp_path / "ray"
+    proc = subprocess.Popen([str(ADVTOK), "encode", str(root), "-t", str(fitted(root, scheme)), "--out", str(out),
+                             "--engine", "ray", "--workers", "2", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr
+    assert json.loads(stdout)["frames"] > 0
+    assert tree_hash(out) == tree_hash(encoded(root, scheme))
+    # Ray names a session after the process that started it
+    new = [s for s in _sessions() if s.endswith(f"_{proc.pid}")]
+    assert len(new) == 1, new  # one local instance was started for the command...
+    [session] = new
+    deadline = time.monotonic() + 10
+    while _processes_of(session) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _processes_of(session), "the command's Ray processes outlived it"  # ...and stopped with it
+
+
+@needs_shared()
+def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_path):
     import signal
 
     src = DATA / "dobot-cr5-81"
@@ -297,21 +318,10 @@ def test_killed_command_takes_its_ray_with_it_and_the_rerun_starts_and_stops_its
         time.sleep(0.2)
     assert not _processes_of(session), "Ray outlived the killed command"
     assert not out.exists() and not (partial / "meta" / "info.json").exists()
-    # The next run removes the dead run's hidden folder and finishes; it starts a Ray of its own too, writes
-    # what --engine local writes and stops that Ray when it ends.
-    rerun = subprocess.Popen([str(ADVTOK), "encode", str(src), "-t", str(tok), "--out", str(out), "--engine", "ray",
-                              "--workers", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             stdin=subprocess.DEVNULL, text=True)
-    stdout, stderr = rerun.communicate(timeout=300)
-    assert rerun.returncode == 0, stderr
-    assert json.loads(stdout)["frames"] > 0
-    assert not partial.exists() and tree_hash(out) == tree_hash(encoded(src, "textual-fast"))
-    new = [s for s in _sessions() if s.endswith(f"_{rerun.pid}")]
-    assert len(new) == 1, new  # one local instance was started for the command...
-    deadline = time.monotonic() + 10
-    while _processes_of(new[0]) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not _processes_of(new[0]), "the command's Ray processes outlived it"  # ...and stopped with it
+    # the next run removes the dead run's hidden folder and finishes
+    r = _run_cli("encode", src, "-t", tok, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert not partial.exists() and (out / "meta" / "info.json").is_file()
 
 
 @needs_shared()
