@@ -275,6 +275,7 @@ def _processes_of(session: str) -> list[int]:
 def test_console_script_starts_and_stops_its_own_ray(tmp_path):
     root, scheme = DATA / "so101-record-test", "fast"
     out = tmp_path / "ray"
+    before = _sessions()  # pids wrap: an old session may carry this command's pid too
     proc = subprocess.Popen([str(ADVTOK), "encode", str(root), "-t", str(fitted(root, scheme)), "--out", str(out),
                              "--engine", "ray", "--workers", "2", "--json"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
@@ -283,7 +284,7 @@ def test_console_script_starts_and_stops_its_own_ray(tmp_path):
     assert json.loads(stdout)["frames"] > 0
     assert tree_hash(out) == tree_hash(encoded(root, scheme))
     # Ray names a session after the process that started it
-    new = [s for s in _sessions() if s.endswith(f"_{proc.pid}")]
+    new = [s for s in _sessions() - before if s.endswith(f"_{proc.pid}")]
     assert len(new) == 1, new  # one local instance was started for the command...
     [session] = new
     deadline = time.monotonic() + 10
@@ -299,6 +300,7 @@ def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_pa
     src = DATA / "dobot-cr5-81"
     tok = fitted(src, "textual-fast")  # the slowest scheme: time to kill it in the middle
     out = tmp_path / "enc"
+    before = _sessions()  # pids wrap: an old session may carry this command's pid too
     proc = subprocess.Popen([str(ADVTOK), "encode", str(src), "-t", str(tok), "--out", str(out), "--engine", "ray",
                              "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             stdin=subprocess.DEVNULL)
@@ -312,7 +314,7 @@ def test_killed_command_takes_its_ray_with_it_and_leaves_nothing_finished(tmp_pa
     assert partial is not None and proc.poll() is None, "the run ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    [session] = [s for s in _sessions() if s.endswith(f"_{proc.pid}")]
+    [session] = [s for s in _sessions() - before if s.endswith(f"_{proc.pid}")]
     deadline = time.monotonic() + 30
     while _processes_of(session) and time.monotonic() < deadline:
         time.sleep(0.2)
