@@ -390,10 +390,18 @@ def _stopped(proc, timeout: float = 10.0) -> bool:
     return False
 
 
+# The console script as a terminal starts it, with SIGINT at its default. A command that a shell runs in the
+# background without job control (`( pytest ... & )`, some CI runners) starts with SIGINT and SIGQUIT ignored,
+# every process below it inherits that, and Python then leaves Ctrl-C ignored, as a background job should. The
+# command is exec'd from a bare interpreter that first restores the default, so it keeps the pid.
+AS_FROM_A_TERMINAL = [sys.executable, "-S", "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                      "os.execv(sys.argv[1], sys.argv[1:])", str(ADVTOK)]
+
+
 def _stopped_before_commit(cmd, out: Path, cwd: Path, attempts: int = 8):
     """Start ``cmd`` and SIGSTOP it once its hidden partial exists but ``out`` does not; returns the process."""
     for _ in range(attempts):
-        proc = subprocess.Popen([str(ADVTOK), *map(str, cmd)], cwd=cwd, stdout=subprocess.PIPE,
+        proc = subprocess.Popen([*AS_FROM_A_TERMINAL, *map(str, cmd)], cwd=cwd, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         partial = out.parent / f".{out.name}.advtok-partial-{proc.pid}"
         deadline = time.monotonic() + 60
