@@ -107,7 +107,9 @@ def median_cold_rate(make, arg, n, repeats):
     return n / statistics.median(times)
 
 
-# One fresh process: the first encode and the first decode of 256 chunks after advtok.load.
+# One fresh process: the first encode and the first decode of 256 chunks after advtok.load. It runs with -P, so
+# that it imports the advtok this script imported, not a source tree in the working directory (one without its
+# C library built would time the reference backend).
 FRESH = """
 import json, sys, time, warnings
 import numpy as np, advtok
@@ -139,7 +141,7 @@ def fresh_runs(chunks, tmp: Path, repeats: int) -> list:
         folder = tok.save(tmp / f"{scheme}-{compat}")
         runs = []
         for _ in range(repeats):
-            proc = subprocess.run([sys.executable, "-c", FRESH, str(folder), str(tmp / "chunks.npy"), str(int(text))],
+            proc = subprocess.run([sys.executable, "-P", "-c", FRESH, str(folder), str(tmp / "chunks.npy"), str(int(text))],
                                   capture_output=True, text=True, check=True)
             runs.append(json.loads(proc.stdout.splitlines()[-1]))
         out.append((scheme + (f" ({compat})" if compat else ""), statistics.median(r["encode"] for r in runs),
